@@ -1,0 +1,36 @@
+# Two entry points: `make test` and `make demo`. Both create or reuse .venv; a stamp keyed on pyproject.toml makes a
+# second run skip pip entirely (seconds instead of minutes).
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.reliable-depth-installed
+SYSROOT := $(abspath $(VENV))/sysroot
+# open3d (nerfstudio's PLY loader) needs libusb; without root it is unpacked into the venv instead.
+export LD_LIBRARY_PATH := $(SYSROOT)/usr/lib/x86_64-linux-gnu:$(LD_LIBRARY_PATH)
+DEMO_OUT ?= demo_out
+
+.PHONY: install test demo lint clean
+
+$(PY):
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q -U pip
+
+$(STAMP): pyproject.toml | $(PY)
+	@bash scripts/install_system_deps.sh $(SYSROOT)
+	$(PY) -m pip install -e ".[dev]"
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+demo: $(STAMP)
+	$(VENV)/bin/reliable-depth demo --output $(DEMO_OUT)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check reliable_depth tests scripts
+	$(VENV)/bin/ruff format --check reliable_depth tests scripts
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT)

@@ -1,0 +1,1 @@
+"""Data stage: KITTI preparation and the depth-prior data path shared by both methods."""

@@ -1,0 +1,85 @@
+"""Method specifications registered with nerfstudio (`ns-train splatfacto-masked`).
+
+Built explicitly rather than copied from `nerfstudio.configs.method_configs`: importing that module from a plugin
+is circular. `splatfacto_masked_config(iterations)` stretches Splatfacto's iteration-dependent schedule (stock
+splatfacto hard-codes 30k) so a 50k run decays its learning rate and stops densifying where a 30k run would,
+proportionally.
+"""
+
+from __future__ import annotations
+
+from nerfstudio.configs.base_config import ViewerConfig
+from nerfstudio.engine.optimizers import AdamOptimizerConfig
+from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
+from nerfstudio.engine.trainer import TrainerConfig
+from nerfstudio.plugins.types import MethodSpecification
+
+from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
+from reliable_depth.data.datamanagers import ReliableDepthFullImageDatamanagerConfig
+from reliable_depth.models.evaluation import ReliableDepthPipelineConfig
+from reliable_depth.models.splatfacto_masked import SplatfactoMaskedModelConfig
+
+SPLATFACTO_ITERATIONS = 30000
+
+
+def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> TrainerConfig:
+    """Stock Splatfacto's trainer config with the masked model and shared data path, scheduled for `iterations`."""
+    s = iterations / SPLATFACTO_ITERATIONS
+
+    def steps(n: int) -> int:
+        return max(1, round(n * s))
+
+    model = SplatfactoMaskedModelConfig(
+        warmup_length=steps(500),
+        resolution_schedule=steps(3000),
+        sh_degree_interval=steps(1000),
+        stop_screen_size_at=steps(4000),
+        stop_split_at=steps(15000),
+    )
+    return TrainerConfig(
+        method_name="splatfacto-masked",
+        steps_per_eval_image=100,
+        steps_per_eval_batch=0,
+        steps_per_save=2000,
+        steps_per_eval_all_images=1000,
+        max_num_iterations=iterations,
+        mixed_precision=False,
+        pipeline=ReliableDepthPipelineConfig(
+            datamanager=ReliableDepthFullImageDatamanagerConfig(
+                dataparser=ReliableDepthDataParserConfig(load_3D_points=True),
+                cache_images_type="uint8",
+            ),
+            model=model,
+        ),
+        optimizers={
+            "means": {
+                "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=iterations),
+            },
+            "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+            "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+            "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
+            "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
+            "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+            "camera_opt": {
+                "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(
+                    lr_final=5e-7, max_steps=iterations, warmup_steps=steps(1000), lr_pre_warmup=0
+                ),
+            },
+            "bilateral_grid": {
+                "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(
+                    lr_final=1e-4, max_steps=iterations, warmup_steps=steps(1000), lr_pre_warmup=0
+                ),
+            },
+        },
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 15),
+        vis="viewer",
+    )
+
+
+splatfacto_masked = MethodSpecification(
+    config=splatfacto_masked_config(),
+    description="Splatfacto + aligned monocular depth prior, supervised only where a fixed reliability mask allows",
+)

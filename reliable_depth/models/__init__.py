@@ -1,0 +1,1 @@
+"""Models: splatfacto-masked and mipnerf360-masked, with the evaluation pieces they share."""

@@ -1,0 +1,137 @@
+"""Evaluation shared by both methods: offline-safe LPIPS, depth metrics in metres, eval images, null metrics."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import math
+import warnings
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Dict, Iterator, Optional, Type
+
+import torch
+from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
+from nerfstudio.utils import colormaps
+from torch import Tensor, nn
+
+ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
+ALEXNET_SHA256_PREFIX = "7be5be79"
+MAX_EVAL_DEPTH = 80.0
+
+
+@lru_cache(maxsize=1)
+def real_alexnet_weights() -> Optional[Path]:
+    """The torchvision ImageNet AlexNet checkpoint in the local torch hub cache, if present and genuine."""
+    path = Path(torch.hub.get_dir()) / "checkpoints" / ALEXNET_FILE
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return path if digest.hexdigest().startswith(ALEXNET_SHA256_PREFIX) else None
+
+
+class OfflineLPIPS(nn.Module):
+    """LPIPS (AlexNet) computed only from the real ImageNet weights in the local torch hub cache.
+
+    Without them the value is NaN (reported as null) after one warning: a random backbone would give a number
+    that means nothing. The wrapped metric is kept out of the state dict, so checkpoints do not depend on it.
+    """
+
+    _warned = False
+
+    def __init__(self, normalize: bool = True, **_) -> None:
+        super().__init__()
+        self.normalize = normalize
+        self._metric: list = []  # a list keeps the metric out of state_dict()
+        if real_alexnet_weights() is not None:
+            from torchmetrics.image.lpip import LearnedPerceptualImagePatchSimilarity
+
+            self._metric.append(LearnedPerceptualImagePatchSimilarity(normalize=normalize))
+        elif not OfflineLPIPS._warned:
+            OfflineLPIPS._warned = True
+            warnings.warn(
+                f"LPIPS unavailable: no genuine {ALEXNET_FILE} in {Path(torch.hub.get_dir()) / 'checkpoints'}; "
+                "LPIPS is reported as null. Copy torchvision's ImageNet AlexNet checkpoint there to enable it.",
+                stacklevel=2,
+            )
+
+    @property
+    def available(self) -> bool:
+        return bool(self._metric)
+
+    def forward(self, preds: Tensor, target: Tensor) -> Tensor:
+        if not self._metric:
+            return torch.tensor(float("nan"))
+        metric = self._metric[0].to(preds.device)
+        return metric(preds, target)
+
+
+@contextlib.contextmanager
+def offline_lpips() -> Iterator[None]:
+    """Build nerfstudio models with OfflineLPIPS in place of torchmetrics' LPIPS, which downloads its backbone."""
+    import torchmetrics.image.lpip as lpip_module
+
+    original = lpip_module.LearnedPerceptualImagePatchSimilarity
+    lpip_module.LearnedPerceptualImagePatchSimilarity = OfflineLPIPS  # type: ignore[misc]
+    try:
+        yield
+    finally:
+        lpip_module.LearnedPerceptualImagePatchSimilarity = original  # type: ignore[misc]
+
+
+def depth_metrics(pred: Tensor, gt: Optional[Tensor], max_depth: float = MAX_EVAL_DEPTH) -> Dict[str, float]:
+    """AbsRel, RMSE and MAE in metres over pixels with ground truth in (0, max_depth]; NaN when there are none.
+
+    Both inputs are metric depth maps of the same shape. The keys are the same whatever the data.
+    """
+    if gt is None:
+        return {"depth_abs_rel": math.nan, "depth_rmse": math.nan, "depth_mae": math.nan, "depth_gt_pixels": 0.0}
+    gt = gt.to(pred.device)
+    valid = torch.isfinite(gt) & (gt > 0) & (gt <= max_depth)
+    n = int(valid.sum())
+    if n == 0:
+        return {"depth_abs_rel": math.nan, "depth_rmse": math.nan, "depth_mae": math.nan, "depth_gt_pixels": 0.0}
+    p, g = pred[valid], gt[valid]
+    err = p - g
+    return {
+        "depth_abs_rel": float((err.abs() / g).mean()),
+        "depth_rmse": float(torch.sqrt((err**2).mean())),
+        "depth_mae": float(err.abs().mean()),
+        "depth_gt_pixels": float(n),
+    }
+
+
+def depth_eval_images(pred: Tensor, prior: Tensor, mask: Tensor) -> Dict[str, Tensor]:
+    """Colour-mapped depth prior next to rendered depth (one shared range), and the reliability mask."""
+    valid = prior > 0
+    hi = float(prior[valid].max()) if valid.any() else float(pred.max())
+    lo = float(prior[valid].min()) if valid.any() else float(pred.min())
+    prior_img = colormaps.apply_depth_colormap(prior, accumulation=valid.float(), near_plane=lo, far_plane=hi)
+    pred_img = colormaps.apply_depth_colormap(pred, near_plane=lo, far_plane=hi)
+    return {
+        "depth_prior_vs_render": torch.cat([prior_img, pred_img], dim=1),
+        "reliability_mask": mask.float().expand(*mask.shape[:2], 3),
+    }
+
+
+class ReliableDepthPipeline(VanillaPipeline):
+    """VanillaPipeline whose averaged eval metrics report unavailable values (NaN, e.g. LPIPS) as None.
+
+    Only for ns-eval's call (the one with `get_std=True`), whose JSON then says null; the trainer's own call
+    feeds tensorboard, which takes NaN but not None.
+    """
+
+    def get_average_image_metrics(self, data_loader, image_prefix, step=None, output_path=None, get_std=False):
+        metrics = super().get_average_image_metrics(data_loader, image_prefix, step, output_path, get_std)
+        if not get_std:
+            return metrics
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
+
+
+@dataclass
+class ReliableDepthPipelineConfig(VanillaPipelineConfig):
+    _target: Type = field(default_factory=lambda: ReliableDepthPipeline)
