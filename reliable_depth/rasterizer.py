@@ -237,6 +237,7 @@ def composite_tiles(
     background: Optional[Tensor] = None,  # [D]
     absgrad_out: Optional[Tensor] = None,  # [N, 2], accumulated during backward
     max_chunk_elements: int = 1 << 22,
+    depth_block: int = 64,
 ) -> Tuple[Tensor, Tensor]:
     """Front-to-back alpha compositing of one camera's projected Gaussians, tile by tile.
 
@@ -259,46 +260,43 @@ def composite_tiles(
     iy, ix = torch.meshgrid(torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij")
     local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
 
-    out_colors = means2d.new_zeros(n_tiles, P, D)
+    out_colors = means2d.new_zeros(n_tiles, P, D) + colors.sum() * 0.0  # graph stays connected if nothing is hit
     out_alpha = means2d.new_zeros(n_tiles, P, 1)
-    out_colors = out_colors + colors.sum() * 0.0  # keep the graph connected when no tile has a Gaussian
     busy = torch.nonzero(tile_counts).squeeze(-1)
     busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
     busy_counts = tile_counts[busy].tolist()
     i = 0
     while i < len(busy_counts):
-        # Grow the chunk while pixels x (padded) Gaussians stays under the budget.
+        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
         j = i + 1
-        while j < len(busy_counts) and (j + 1 - i) * P * busy_counts[j] <= max_chunk_elements:
+        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
             j += 1
         tiles = busy[i:j]
-        K = busy_counts[j - 1]
-        slot = torch.arange(K, device=device)
-        valid = slot[None, :] < tile_counts[tiles][:, None]  # [T, K]
-        idx = torch.where(valid, tile_starts[tiles][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
-        g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [T, K]
-
         corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
         pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
-        delta = means2d[g][:, None, :, :] - pix[:, :, None, :]  # [T, P, K, 2], mean - pixel as in gsplat
-        if absgrad_out is not None and delta.requires_grad:
-            delta.register_hook(_absgrad_hook(absgrad_out, g, valid))
-        conic = conics[g][:, None]  # [T, 1, K, 3]
-        sigma = 0.5 * (conic[..., 0] * delta[..., 0] ** 2 + conic[..., 2] * delta[..., 1] ** 2) + (
-            conic[..., 1] * delta[..., 0] * delta[..., 1]
-        )  # [T, P, K]
-        alpha = torch.clamp_max(opacities[g][:, None, :] * torch.exp(-sigma), MAX_ALPHA)
-        keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[:, None, :]
-        alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-        log_t = torch.log1p(-alpha)
-        log_t_incl = torch.cumsum(log_t, dim=-1)
-        # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
-        alive = log_t_incl > _LOG_T_EPS
-        weights = torch.where(alive, alpha * torch.exp(log_t_incl - log_t), torch.zeros_like(alpha))  # [T, P, K]
-        chunk_colors = torch.einsum("tpk,tkd->tpd", weights, colors[g] * valid[..., None])
-        chunk_alpha = weights.sum(-1, keepdim=True)
-        out_colors = out_colors.index_put((tiles,), chunk_colors)
-        out_alpha = out_alpha.index_put((tiles,), chunk_alpha)
+        counts, starts = tile_counts[tiles], tile_starts[tiles]
+        log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block
+        acc_colors = means2d.new_zeros(len(tiles), P, D)
+        acc_alpha = means2d.new_zeros(len(tiles), P, 1)
+        active = torch.arange(len(tiles), device=device)
+        for k0 in range(0, busy_counts[j - 1], depth_block):
+            # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
+            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
+            valid = slot[None, :] < counts[active][:, None]  # [A, B]
+            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
+            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
+            w, log_t_after = _composite_block(
+                means2d, conics, opacities, g, valid, pix[active], log_t[active], absgrad_out
+            )
+            acc_colors = acc_colors.index_add(0, active, torch.einsum("apb,abd->apd", w, colors[g] * valid[..., None]))
+            acc_alpha = acc_alpha.index_add(0, active, w.sum(-1, keepdim=True))
+            log_t = log_t.index_put((active,), log_t_after)
+            alive = (log_t_after > _LOG_T_EPS).any(-1) & (counts[active] > k0 + depth_block)
+            active = active[alive]
+            if len(active) == 0:
+                break
+        out_colors = out_colors.index_put((tiles,), acc_colors)
+        out_alpha = out_alpha.index_put((tiles,), acc_alpha)
         i = j
 
     if background is not None:
@@ -325,6 +323,35 @@ def footprint(conics: Tensor, opacities: Tensor, radii: Tensor) -> Tensor:
     half = torch.sqrt(2.0 * level[:, None] * cov_diag) * 1.001 + 0.01
     half = torch.minimum(half, radii.to(half.dtype)[:, None])
     return torch.where((radii > 0)[:, None] & (level > 0)[:, None], half, torch.zeros_like(half))
+
+
+def _composite_block(
+    means2d: Tensor,
+    conics: Tensor,
+    opacities: Tensor,
+    g: Tensor,  # [A, B] Gaussian ids of a block, depth-sorted
+    valid: Tensor,  # [A, B]
+    pix: Tensor,  # [A, P, 2] pixel centres
+    log_t: Tensor,  # [A, P] log transmittance in front of the block
+    absgrad_out: Optional[Tensor],
+) -> Tuple[Tensor, Tensor]:
+    """Blending weights [A, P, B] of one depth block and the log transmittance behind it."""
+    delta = means2d[g][:, None, :, :] - pix[:, :, None, :]  # [A, P, B, 2], mean - pixel as in gsplat
+    if absgrad_out is not None and delta.requires_grad:
+        delta.register_hook(_absgrad_hook(absgrad_out, g, valid))
+    conic = conics[g][:, None]  # [A, 1, B, 3]
+    sigma = 0.5 * (conic[..., 0] * delta[..., 0] ** 2 + conic[..., 2] * delta[..., 1] ** 2) + (
+        conic[..., 1] * delta[..., 0] * delta[..., 1]
+    )
+    alpha = torch.clamp_max(opacities[g][:, None, :] * torch.exp(-sigma), MAX_ALPHA)
+    keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[:, None, :]
+    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
+    log_1ma = torch.log1p(-alpha)
+    log_t_incl = log_t[..., None] + torch.cumsum(log_1ma, dim=-1)
+    # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
+    alive = log_t_incl > _LOG_T_EPS
+    weights = torch.where(alive, alpha * torch.exp(log_t_incl - log_1ma), torch.zeros_like(alpha))
+    return weights, log_t_incl[..., -1]
 
 
 def _absgrad_hook(absgrad_out: Tensor, g: Tensor, valid: Tensor):
