@@ -38,13 +38,22 @@ class PrepareKitti:
     """Voxel size in metres for the accumulated LiDAR seed points."""
     max_points: int = 300_000
     """Random subset of at most this many seed points."""
+    far_points_per_frame: int = 400
+    """Seed points per frame on pixels above the LiDAR's coverage (sky, tall far structure), placed at 80 m."""
 
     def main(self) -> None:
         from reliable_depth.data.kitti import prepare_kitti
 
         split = SplitSpec(self.first, self.num_frames, self.subsample, self.test_every)
         meta = prepare_kitti(
-            self.kitti_root, self.sequence, self.output, split, self.downscale, self.voxel_size, self.max_points
+            self.kitti_root,
+            self.sequence,
+            self.output,
+            split,
+            self.downscale,
+            self.voxel_size,
+            self.max_points,
+            far_points_per_frame=self.far_points_per_frame,
         )
         print(
             f"{self.output}: {len(meta['train_filenames'])} train / {len(meta['test_filenames'])} test frames at "
@@ -52,9 +61,7 @@ class PrepareKitti:
         )
 
 
-Commands = Union[
-    Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
-]
+Commands = Union[Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],]
 
 
 def entrypoint() -> None:

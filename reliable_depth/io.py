@@ -109,7 +109,9 @@ def write_mask(path: Path, mask: np.ndarray) -> None:
 
 def write_ply_points(path: Path, xyz: np.ndarray, rgb: np.ndarray) -> None:
     """Binary little-endian PLY with float xyz and uchar colours (what nerfstudio's seed-point loader reads)."""
-    vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    vertex = np.empty(
+        len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    )
     vertex["x"], vertex["y"], vertex["z"] = xyz.T.astype(np.float32)
     vertex["red"], vertex["green"], vertex["blue"] = rgb.T.astype(np.uint8)
     header = (

@@ -257,7 +257,9 @@ def composite_tiles(
     tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
 
     # Pixel centres of a tile, relative to the tile's corner.
-    iy, ix = torch.meshgrid(torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij")
+    iy, ix = torch.meshgrid(
+        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
+    )
     local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
 
     out_colors = means2d.new_zeros(n_tiles, P, D) + colors.sum() * 0.0  # graph stays connected if nothing is hit
@@ -301,6 +303,7 @@ def composite_tiles(
 
     if background is not None:
         out_colors = out_colors + (1.0 - out_alpha) * background
+
     # [tiles_y, tiles_x, ty, tx, D] -> [H, W, D]
     def to_image(t: Tensor) -> Tensor:
         t = t.reshape(tile_height, tile_width, tile_size, tile_size, t.shape[-1]).permute(0, 2, 1, 3, 4)

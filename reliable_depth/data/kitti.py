@@ -137,13 +137,16 @@ def prepare_kitti(
     voxel_size: float = 0.1,
     max_points: int = 300_000,
     max_depth: float = 80.0,
+    far_points_per_frame: int = 400,
     seed: int = 0,
 ) -> Dict:
     """Write a nerfstudio scene for a KITTI odometry sequence; returns the scene summary written to transforms.json."""
     kitti_root, output = Path(kitti_root), Path(output)
     seq_dir = kitti_root / "sequences" / sequence
     if not seq_dir.is_dir():
-        known = sorted(p.name for p in (kitti_root / "sequences").glob("*")) if (kitti_root / "sequences").is_dir() else []
+        known = (
+            sorted(p.name for p in (kitti_root / "sequences").glob("*")) if (kitti_root / "sequences").is_dir() else []
+        )
         raise DataError(f"{seq_dir}: unknown sequence {sequence!r} (sequences found: {known or 'none'})")
     read_calib(seq_dir / "calib.txt")  # validate first: pykitti raises a bare KeyError on a malformed file
     n_poses = len(read_poses(kitti_root / "poses" / f"{sequence}.txt"))  # pykitti only prints if it is missing
@@ -152,6 +155,8 @@ def prepare_kitti(
         raise DataError(f"{seq_dir / 'image_2'}: no PNG images")
     if n_poses < len(image_files):
         raise DataError(f"{kitti_root / 'poses' / (sequence + '.txt')}: {n_poses} poses for {len(image_files)} images")
+    if not (seq_dir / "times.txt").exists():
+        raise DataError(f"{seq_dir / 'times.txt'}: timestamps file not found (pykitti needs it)")
     train, test = split_frames(len(image_files), split)
     frames = sorted(train + test)
     for f in frames:  # pykitti pairs images and scans by sorted position, so check names before reading
@@ -190,6 +195,9 @@ def prepare_kitti(
         xyz_cam0 = np.concatenate([scan[idx[near], :3], np.ones((near.sum(), 1))], 1) @ Tr.T
         points_world.append((xyz_cam0 @ kitti.poses[i].T)[:, :3])
         colors.append(image[rows[near], cols[near]])
+        far_xyz, far_rgb = _far_seed_points(image, rows, cols, K, max_depth, far_points_per_frame, rng)
+        points_world.append((far_xyz @ T_cam0_cam2.T @ kitti.poses[i].T)[:, :3])
+        colors.append(far_rgb)
         c2w = kitti.poses[i] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
         out_frames.append({"file_path": f"images/{stem}.png", "transform_matrix": c2w.tolist(), "kitti_frame": f})
 
@@ -230,6 +238,27 @@ def prepare_kitti(
     }
     write_json(output / "transforms.json", meta)  # written last: its presence marks a complete scene
     return meta
+
+
+def _far_seed_points(image, rows, cols, K, depth: float, count: int, rng) -> Tuple[np.ndarray, np.ndarray]:
+    """Seed points for what the LiDAR never sees: pixels above its coverage in each column, placed at `depth`.
+
+    KITTI's Velodyne covers only the lower part of the image, and Splatfacto can only refine Gaussians it starts
+    with, so sky and tall far structure would otherwise start empty. Returns camera-2 homogeneous points (n, 4)
+    and their image colours.
+    """
+    height, width = image.shape[:2]
+    top = np.full(width, height)
+    np.minimum.at(top, cols, rows)  # first LiDAR row per column
+    candidates = np.argwhere(np.arange(height)[:, None] < top[None, :])
+    if count <= 0 or len(candidates) == 0:
+        return np.zeros((0, 4)), np.zeros((0, 3), np.uint8)
+    pick = candidates[rng.choice(len(candidates), min(count, len(candidates)), replace=False)]
+    v, u = pick[:, 0], pick[:, 1]
+    # Pixel centres (OpenCV convention) back-projected to z = depth.
+    rays = np.linalg.solve(K, np.stack([u, v, np.ones_like(u)]).astype(float)).T
+    xyz = np.concatenate([rays * depth, np.ones((len(u), 1))], axis=1)
+    return xyz, image[v, u]
 
 
 def _voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> Tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,45 @@
+"""The masked depth objective on hand-computed cases, and the resolution-schedule downscaling."""
+
+from __future__ import annotations
+
+import torch
+
+from reliable_depth.losses import downscale_depth_and_mask, masked_depth_mse, valid_depth
+
+
+def test_masked_mse_hand_computed():
+    pred = torch.tensor([[1.0], [2.0], [3.0], [4.0]])
+    target = torch.tensor([[1.5], [0.0], [5.0], [4.0]])
+    mask = torch.tensor([[True], [True], [True], [False]])
+    m_eff = mask & valid_depth(target)  # the zero target is not supervised
+    assert m_eff.squeeze().tolist() == [True, False, True, False]
+    assert masked_depth_mse(pred, target, m_eff).item() == (0.25 + 4.0) / 2
+    assert masked_depth_mse(pred, target, m_eff, normalization="all").item() == (0.25 + 4.0) / 4
+
+
+def test_empty_mask_gives_zero_not_nan():
+    pred = torch.rand(5, 7, 1, requires_grad=True)
+    loss = masked_depth_mse(pred, torch.rand(5, 7, 1), torch.zeros(5, 7, 1, dtype=torch.bool))
+    assert loss.item() == 0.0
+    loss.backward()
+    assert torch.equal(pred.grad, torch.zeros_like(pred))
+
+
+def test_all_true_mask_is_plain_mse():
+    pred, target = torch.rand(6, 4, 1), torch.rand(6, 4, 1) + 0.1
+    assert torch.isclose(
+        masked_depth_mse(pred, target, torch.ones(6, 4, 1, dtype=torch.bool)), ((pred - target) ** 2).mean()
+    )
+
+
+def test_downscale_never_averages_invalid_zeros():
+    depth = torch.tensor([[2.0, 0.0, 7.0, 9.0], [4.0, 0.0, 0.0, 0.0], [1.0, 1.0, 3.0, 3.0]])[..., None]
+    mask = depth > 0
+    mask[0, 3] = False  # a valid depth that the reliability mask excludes
+    d, m = downscale_depth_and_mask(depth, mask, 2)
+    assert d.shape == (1, 2, 1) and m.dtype == torch.bool  # cropped to (H // 2, W // 2) like Splatfacto's resize
+    assert d[0, 0, 0].item() == 3.0  # mean of 2 and 4, not of 2, 0, 4, 0
+    assert d[0, 1, 0].item() == 7.0  # 9 is masked out
+    assert m.all()
+    empty_d, empty_m = downscale_depth_and_mask(torch.zeros(4, 4, 1), torch.zeros(4, 4, 1, dtype=torch.bool), 2)
+    assert not empty_m.any() and torch.equal(empty_d, torch.zeros(2, 2, 1))
