@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Union
+from typing import Literal, Optional, Tuple, Union
 
 import tyro
 from typing_extensions import Annotated
@@ -61,7 +61,156 @@ class PrepareKitti:
         )
 
 
-Commands = Union[Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],]
+@dataclass
+class Prior:
+    """Run a monocular network over every image of a scene; raw maps to SCENE/priors/NAME/ (resumable)."""
+
+    data: Path
+    """Scene folder (transforms.json)."""
+    backend: Literal["pydnet", "depth-anything-v2", "precomputed"] = "pydnet"
+    """pydnet: the shipped MIT PyDNet-KITTI (or another PyDNet .tflite via --checkpoint); depth-anything-v2:
+    Hugging Face weights from --checkpoint DIR or the local HF cache; precomputed: maps from --maps."""
+    checkpoint: Optional[Path] = None
+    """Weights: a .tflite file (pydnet) or a Hugging Face checkpoint folder (depth-anything-v2)."""
+    model: str = "small"
+    """Depth Anything V2 variant when no --checkpoint: small, base, large, metric-outdoor-{small,base,large}."""
+    maps: Optional[Path] = None
+    """Folder of <image stem>.npy (float) or 16-bit .png maps for --backend precomputed."""
+    sense: Optional[Literal["disparity", "depth"]] = None
+    """Whether precomputed maps grow with disparity or with depth (required for precomputed)."""
+    name: Optional[str] = None
+    """Output name under SCENE/priors/ (default: the backend name)."""
+    batch_size: int = 4
+    """Images per forward pass (Depth Anything; the TFLite PyDNet runs one at a time)."""
+    device: str = "cpu"
+    """Torch device for Depth Anything."""
+    overwrite: bool = False
+    """Recompute every frame, replacing maps from another backend."""
+
+    def main(self) -> None:
+        from reliable_depth.prior import DepthAnythingV2Backend, PrecomputedBackend, PyDNetBackend, run_prior
+
+        if self.backend == "pydnet":
+            backend = PyDNetBackend(self.checkpoint)
+        elif self.backend == "depth-anything-v2":
+            backend = DepthAnythingV2Backend(self.checkpoint, self.model, self.batch_size, self.device)
+        else:
+            if self.maps is None or self.sense is None:
+                raise DataError("--backend precomputed needs --maps DIR and --sense disparity|depth")
+            backend = PrecomputedBackend(self.maps, self.sense)
+        run = run_prior(self.data, backend, self.name, self.overwrite)
+        print(f"{run.folder}: {len(run.computed)} computed, {len(run.skipped)} already done ({backend.sense}-like)")
+
+
+@dataclass
+class Align:
+    """Fit a per-image scale and shift of a raw prior to the metric anchors; aligned depth to SCENE/depth_prior/."""
+
+    data: Path
+    """Scene folder."""
+    prior: Optional[str] = None
+    """Which SCENE/priors/NAME to align (the only one if omitted)."""
+    space: Optional[Literal["depth", "disparity"]] = None
+    """Fit d = s r + t (depth) or 1/d = s r + t (disparity). Default: from the prior's recorded sense."""
+    fit: Literal["lsq", "robust"] = "lsq"
+    """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
+    max_depth: float = 80.0
+    """Clip aligned depth to (0, max-depth] metres."""
+    num_anchors: Optional[int] = None
+    """Fit on this many random anchors per frame (all if omitted); the rest are scored as held out."""
+    seed: int = 0
+    """Seed for --num-anchors."""
+    output: str = "depth_prior"
+    """Output folder name inside the scene (what reliable-depth-data --depth-dir reads)."""
+    anchors: str = "lidar_depth"
+    """Folder of sparse metric anchor depth maps (prepare-kitti writes lidar_depth/)."""
+
+    def main(self) -> None:
+        from reliable_depth.alignment import align_scene
+        from reliable_depth.report import fmt
+
+        rec = align_scene(
+            self.data,
+            self.prior,
+            self.space,
+            self.fit,
+            self.max_depth,
+            self.num_anchors,
+            self.seed,
+            self.output,
+            self.anchors,
+        )
+        o = rec["overall"]
+        print(
+            f"aligned {o['prior']} ({o['sense']}-like) in {o['space']} space with {o['fit']}: {o['frames_ok']} ok, "
+            f"{o['frames_failed']} failed; MAE {fmt(o['mae'], 2)} m, AbsRel {fmt(o['abs_rel'])}, "
+            f"RMSE {fmt(o['rmse'], 2)} m ({o['seconds']:.2f} s)"
+        )
+        for stem, f in rec["frames"].items():
+            if f["status"] != "ok":
+                print(f"  {stem}: not aligned: {f['status']}")
+        if o["frames_ok"] == 0:
+            raise DataError(f"{self.data}: no frame could be aligned")
+
+
+@dataclass
+class AnchorDensity:
+    """Alignment MAE against all valid LiDAR pixels vs anchors per frame (the paper's anchor-density table)."""
+
+    data: Path
+    """Scene folder."""
+    output: Optional[Path] = None
+    """Folder for anchor_density.md/.csv (default SCENE/reports)."""
+    prior: Optional[str] = None
+    """Which SCENE/priors/NAME."""
+    space: Optional[Literal["depth", "disparity"]] = None
+    """Fit space (default from the prior's sense)."""
+    fit: Literal["lsq", "robust"] = "lsq"
+    """Fit."""
+    seeds: Tuple[int, ...] = (0, 1, 2)
+    """Anchor subsampling seeds."""
+
+    def main(self) -> None:
+        from reliable_depth.alignment import anchor_density
+        from reliable_depth.report import anchor_density_report
+
+        rows = anchor_density(self.data, self.prior, self.space, self.fit, seeds=self.seeds)
+        print(anchor_density_report(rows, self.output or self.data / "reports"))
+
+
+@dataclass
+class PriorReport:
+    """Aligned-prior quality vs LiDAR (all and held-out anchors), scatter plot and depth panels as PNG."""
+
+    data: Path
+    """Scene folder."""
+    output: Optional[Path] = None
+    """Report folder (default SCENE/reports)."""
+    prior: Optional[str] = None
+    """Which SCENE/priors/NAME."""
+    space: Optional[Literal["depth", "disparity"]] = None
+    """Fit space (default from the prior's sense)."""
+    fit: Literal["lsq", "robust"] = "lsq"
+    """Fit."""
+    holdout: float = 0.2
+    """Share of anchors held out of the fit and scored separately."""
+
+    def main(self) -> None:
+        from reliable_depth.report import prior_report
+
+        out = prior_report(
+            self.data, self.output or self.data / "reports", self.prior, self.space, self.fit, self.holdout
+        )
+        print(out["markdown"])
+
+
+Commands = Union[
+    Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
+    Annotated[Prior, tyro.conf.subcommand("prior")],
+    Annotated[Align, tyro.conf.subcommand("align")],
+    Annotated[AnchorDensity, tyro.conf.subcommand("anchor-density")],
+    Annotated[PriorReport, tyro.conf.subcommand("prior-report")],
+]
 
 
 def entrypoint() -> None:

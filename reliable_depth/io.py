@@ -36,9 +36,24 @@ def atomic_path(path: Path) -> Iterator[Path]:
             os.unlink(tmp)
 
 
+def _json_safe(data: Any) -> Any:
+    """NaN and inf become null (JSON has neither); numpy scalars become Python numbers."""
+    if isinstance(data, dict):
+        return {str(k): _json_safe(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_json_safe(v) for v in data]
+    if isinstance(data, np.generic):
+        data = data.item()
+    if isinstance(data, float) and not np.isfinite(data):
+        return None
+    if isinstance(data, Path):
+        return str(data)
+    return data
+
+
 def write_json(path: Path, data: Any) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+        tmp.write_text(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: Path) -> Any:

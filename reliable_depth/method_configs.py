@@ -14,8 +14,8 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
 from reliable_depth.data.datamanagers import ReliableDepthFullImageDatamanagerConfig
+from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
 from reliable_depth.models.evaluation import ReliableDepthPipelineConfig
 from reliable_depth.models.splatfacto_masked import SplatfactoMaskedModelConfig
 

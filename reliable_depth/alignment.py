@@ -1,0 +1,379 @@
+"""Step 1b of the method: per-image scale and shift of a relative map against sparse metric anchors.
+
+depth space (the paper's eq. 1):      d = s * r + t
+disparity space (right for DA-V2):    1 / d = s * r + t, then d = 1 / (s * r + t)
+
+The least-squares fit is closed-form and vectorised over all frames at once (sums per frame via bincount).
+The robust fit starts from a median/MAD match and refines with iteratively reweighted least squares (Tukey
+biweight). Aligned maps are clipped to (0, max_depth] and written as float32 metres, 0 where the fit is undefined
+(non-positive depth, or non-positive disparity after inversion, e.g. sky).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Literal, Optional, Tuple
+
+import numpy as np
+
+from reliable_depth.io import DataError, read_depth, write_json, write_npy
+from reliable_depth.prior import PRIORS_DIR, load_prior_record, scene_images
+
+Space = Literal["depth", "disparity"]
+Fit = Literal["lsq", "robust"]
+ALIGNED_DIR = "depth_prior"
+LIDAR_DIR = "lidar_depth"
+
+
+@dataclass
+class FrameFit:
+    scale: float
+    shift: float
+    status: str
+
+
+def _to_target(depth: np.ndarray, space: Space) -> np.ndarray:
+    return depth if space == "depth" else 1.0 / depth
+
+
+def expected_sign(sense: str, space: Space) -> int:
+    """Sign the scale must have: a disparity-like map fitted in depth space (or vice versa) falls as it rises."""
+    return 1 if (sense == "disparity") == (space == "disparity") else -1
+
+
+def lsq_fit_frames(x: np.ndarray, y: np.ndarray, frame: np.ndarray, n_frames: int, w: Optional[np.ndarray] = None):
+    """Weighted least-squares (s, t) of y ~ s x + t for every frame at once.
+
+    x, y, frame, w: flat arrays over all anchors of all frames (`frame` is each anchor's frame index).
+    Returns scale [F], shift [F], anchor count [F], and the weighted variance of x per frame [F].
+    """
+    w = np.ones_like(x) if w is None else w
+    sw = np.bincount(frame, w, n_frames)
+    sx = np.bincount(frame, w * x, n_frames)
+    sy = np.bincount(frame, w * y, n_frames)
+    sxx = np.bincount(frame, w * x * x, n_frames)
+    sxy = np.bincount(frame, w * x * y, n_frames)
+    n = np.bincount(frame, minlength=n_frames)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mx, my = sx / sw, sy / sw
+        var = sxx / sw - mx * mx
+        scale = (sxy / sw - mx * my) / var
+        shift = my - scale * mx
+    return scale, shift, n, var
+
+
+def robust_fit_frames(x, y, frame, n_frames, iterations: int = 10, c: float = 4.685):
+    """Outlier-resistant (s, t) per frame: median/MAD start, then Tukey-biweight IRLS.
+
+    The start does not need a clean least-squares solution, so it holds up when a large share of anchors are
+    wrong (e.g. a moving object or a LiDAR-camera occlusion edge covering much of the frame).
+    """
+    order = np.argsort(frame, kind="stable")
+    bounds = np.searchsorted(frame[order], np.arange(n_frames + 1))
+    scale = np.full(n_frames, np.nan)
+    shift = np.full(n_frames, np.nan)
+    for f in range(n_frames):  # one median per frame; the anchors themselves are handled as arrays
+        idx = order[bounds[f] : bounds[f + 1]]
+        if len(idx) < 2:
+            continue
+        xf, yf = x[idx], y[idx]
+        mad_x = np.median(np.abs(xf - np.median(xf)))
+        mad_y = np.median(np.abs(yf - np.median(yf)))
+        if mad_x <= 0:
+            continue
+        rho = np.corrcoef(xf, yf)[0, 1] if len(idx) > 2 else 1.0
+        s0 = np.sign(rho if np.isfinite(rho) and rho != 0 else 1.0) * mad_y / mad_x
+        scale[f], shift[f] = s0, np.median(yf - s0 * xf)
+    for _ in range(iterations):
+        res = y - (scale[frame] * x + shift[frame])
+        abs_res = np.abs(res)
+        sigma = np.full(n_frames, np.nan)
+        for f in range(n_frames):
+            r = abs_res[order[bounds[f] : bounds[f + 1]]]
+            if len(r):
+                sigma[f] = 1.4826 * np.median(r)
+        u = res / (c * np.maximum(sigma[frame], 1e-12))
+        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        w = np.nan_to_num(w)
+        new_scale, new_shift, _, _ = lsq_fit_frames(x, y, frame, n_frames, w)
+        ok = np.isfinite(new_scale)
+        scale[ok], shift[ok] = new_scale[ok], new_shift[ok]
+    return scale, shift
+
+
+def fit_frames(
+    preds: List[np.ndarray],
+    anchors: List[np.ndarray],
+    space: Space,
+    fit: Fit,
+    sense: str,
+    anchor_masks: Optional[List[np.ndarray]] = None,
+) -> List[FrameFit]:
+    """(s, t) per frame of relative maps `preds` against anchor depth maps (metres, 0 = none)."""
+    n = len(preds)
+    masks = [a > 0 for a in anchors] if anchor_masks is None else anchor_masks
+    xs = [p[m] for p, m in zip(preds, masks)]
+    ys = [_to_target(a[m].astype(np.float64), space) for a, m in zip(anchors, masks)]
+    frame = np.repeat(np.arange(n), [len(v) for v in xs])
+    x = np.concatenate(xs).astype(np.float64) if n else np.zeros(0)
+    y = np.concatenate(ys) if n else np.zeros(0)
+    scale, shift, counts, var = lsq_fit_frames(x, y, frame, n)
+    if fit == "robust":
+        scale, shift = robust_fit_frames(x, y, frame, n)
+    sign = expected_sign(sense, space)
+    fits = []
+    for f in range(n):
+        spread = np.sqrt(max(var[f], 0.0)) if counts[f] else 0.0
+        level = np.abs(x[frame == f]).mean() if counts[f] else 0.0
+        if counts[f] < 2:
+            status = f"fewer than 2 anchors ({counts[f]})"
+        elif not np.isfinite(var[f]) or spread <= 1e-7 * max(level, 1e-12):
+            status = "constant prediction over the anchors"
+        elif not np.isfinite(scale[f]):
+            status = "fit did not converge"
+        elif np.sign(scale[f]) != sign:
+            status = f"fit of the wrong sign (scale {scale[f]:.4g}, expected {'positive' if sign > 0 else 'negative'})"
+        else:
+            status = "ok"
+        fits.append(FrameFit(float(scale[f]), float(shift[f]), status))
+    return fits
+
+
+def apply_fit(pred: np.ndarray, fit: FrameFit, space: Space, max_depth: float) -> np.ndarray:
+    """Metric z-depth from a relative map; 0 where undefined, clipped to max_depth."""
+    if fit.status != "ok":
+        return np.zeros_like(pred, dtype=np.float32)
+    q = fit.scale * pred.astype(np.float64) + fit.shift
+    if space == "depth":
+        depth = np.where(q > 0, q, 0.0)
+    else:
+        with np.errstate(divide="ignore"):
+            depth = np.where(q > 0, 1.0 / np.where(q > 0, q, 1.0), 0.0)
+    return np.minimum(depth, max_depth).astype(np.float32)
+
+
+def error_stats(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> Dict[str, float]:
+    """MAE, AbsRel, RMSE (m) over `mask` pixels where the prediction is defined; counts too."""
+    m = mask & (pred > 0)
+    if not m.any():
+        return {"mae": float("nan"), "abs_rel": float("nan"), "rmse": float("nan"), "n": 0}
+    err = pred[m].astype(np.float64) - gt[m]
+    return {
+        "mae": float(np.abs(err).mean()),
+        "abs_rel": float((np.abs(err) / gt[m]).mean()),
+        "rmse": float(np.sqrt((err**2).mean())),
+        "n": int(m.sum()),
+    }
+
+
+def pooled(stats: List[Dict[str, float]]) -> Dict[str, float]:
+    """Pixel-weighted overall MAE / AbsRel / RMSE from per-frame stats."""
+    n = np.array([s["n"] for s in stats], float)
+    if n.sum() == 0:
+        return {"mae": float("nan"), "abs_rel": float("nan"), "rmse": float("nan"), "n": 0}
+    w = n / n.sum()
+    ok = n > 0
+    mae = float(sum(s["mae"] * wi for s, wi, o in zip(stats, w, ok) if o))
+    rel = float(sum(s["abs_rel"] * wi for s, wi, o in zip(stats, w, ok) if o))
+    rmse = float(np.sqrt(sum(s["rmse"] ** 2 * wi for s, wi, o in zip(stats, w, ok) if o)))
+    return {"mae": mae, "abs_rel": rel, "rmse": rmse, "n": int(n.sum())}
+
+
+def subsample_anchors(anchor: np.ndarray, count: Optional[int], rng: np.random.Generator) -> np.ndarray:
+    """Boolean mask of `count` random valid anchor pixels (all of them when count is None or larger)."""
+    valid = anchor > 0
+    if count is None or valid.sum() <= count:
+        return valid
+    idx = np.flatnonzero(valid)
+    keep = np.zeros(valid.size, bool)
+    keep[rng.choice(idx, count, replace=False)] = True
+    return keep.reshape(valid.shape)
+
+
+def load_anchors(scene: Path, stems: List[str], source: str = LIDAR_DIR) -> List[np.ndarray]:
+    folder = Path(scene) / source
+    if not folder.is_dir():
+        raise DataError(f"{folder}: anchor depth folder not found (prepare-kitti writes lidar_depth/)")
+    return [read_depth(folder / f"{s}.npy") for s in stems]
+
+
+def load_prior_maps(scene: Path, prior: Optional[str]) -> Tuple[str, Dict, List[str], List[np.ndarray]]:
+    """The raw maps of a prior run (the only one when `prior` is None), in the scene's image order."""
+    root = Path(scene) / PRIORS_DIR
+    names = sorted(p.name for p in root.glob("*") if (p / "prior.json").exists()) if root.is_dir() else []
+    if prior is None:
+        if not names:
+            raise DataError(f"{root}: no prior runs; run `reliable-depth prior` first")
+        if len(names) > 1:
+            raise DataError(f"{root}: several prior runs {names}; pass --prior NAME")
+        prior = names[0]
+    folder = root / prior
+    record = load_prior_record(folder)
+    stems = [p.stem for p in scene_images(scene)]
+    maps = []
+    for s in stems:
+        path = folder / f"{s}.npy"
+        if not path.exists():
+            raise DataError(f"{path}: raw prior map missing; rerun `reliable-depth prior`")
+        maps.append(np.load(path))
+    return prior, record, stems, maps
+
+
+def align_scene(
+    scene: Path,
+    prior: Optional[str] = None,
+    space: Optional[Space] = None,
+    fit: Fit = "lsq",
+    max_depth: float = 80.0,
+    num_anchors: Optional[int] = None,
+    seed: int = 0,
+    output: str = ALIGNED_DIR,
+    anchors_dir: str = LIDAR_DIR,
+) -> Dict:
+    """Align every raw map of a scene and write SCENE/OUTPUT/<stem>.npy plus alignment.json; returns the record.
+
+    With `num_anchors`, each frame is fitted on that many random anchors and also scored on the held-out rest.
+    """
+    t0 = time.perf_counter()
+    scene = Path(scene)
+    name, record, stems, maps = load_prior_maps(scene, prior)
+    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
+    anchors = load_anchors(scene, stems, anchors_dir)
+    for s, m, a in zip(stems, maps, anchors):
+        if m.shape != a.shape:
+            raise DataError(f"{scene / anchors_dir / (s + '.npy')}: anchors {a.shape[::-1]} vs prior {m.shape[::-1]}")
+    rng = np.random.default_rng(seed)
+    fit_masks = [subsample_anchors(a, num_anchors, rng) for a in anchors]
+    fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
+    frames, fit_stats, held_stats = {}, [], []
+    for s, m, a, fm, ff in zip(stems, maps, anchors, fit_masks, fits):
+        aligned = apply_fit(m, ff, space, max_depth)
+        write_npy(scene / output / f"{s}.npy", aligned)
+        st = error_stats(aligned, a, fm) if ff.status == "ok" else error_stats(aligned, a, np.zeros_like(fm))
+        entry = {"scale": ff.scale, "shift": ff.shift, "space": space, "fit": fit, "n_anchors": int(fm.sum())}
+        entry.update({k: st[k] for k in ("mae", "abs_rel", "rmse")})
+        entry["status"] = ff.status
+        if num_anchors is not None:
+            held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st
+            entry.update({f"heldout_{k}": held[k] for k in ("mae", "abs_rel", "rmse")})
+            held_stats.append(held)
+        frames[s] = entry
+        fit_stats.append(st)
+    ok = [f for f in frames.values() if f["status"] == "ok"]
+    overall = {
+        "prior": name,
+        "backend": record["backend"],
+        "sense": record["sense"],
+        "space": space,
+        "fit": fit,
+        "max_depth": max_depth,
+        "num_anchors": num_anchors,
+        "seed": seed,
+        "frames_ok": len(ok),
+        "frames_failed": len(frames) - len(ok),
+        **{k: v for k, v in pooled(fit_stats).items()},
+    }
+    if num_anchors is not None:
+        overall.update({f"heldout_{k}": v for k, v in pooled(held_stats).items()})
+    overall["seconds"] = time.perf_counter() - t0
+    result = {"frames": frames, "overall": overall}
+    write_json(scene / output / "alignment.json", result)
+    return result
+
+
+DENSITY_COUNTS: Tuple[Optional[int], ...] = (None, 5000, 500, 100, 50, 20)
+
+
+def anchor_density(
+    scene: Path,
+    prior: Optional[str] = None,
+    space: Optional[Space] = None,
+    fit: Fit = "lsq",
+    counts: Tuple[Optional[int], ...] = DENSITY_COUNTS,
+    seeds: Tuple[int, ...] = (0, 1, 2),
+    max_depth: float = 80.0,
+    anchors_dir: str = LIDAR_DIR,
+) -> List[Dict]:
+    """The paper's anchor-density table: fit on N random anchors per frame, score MAE on all valid LiDAR pixels."""
+    _, record, stems, maps = load_prior_maps(scene, prior)
+    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
+    anchors = load_anchors(scene, stems, anchors_dir)
+    rows = []
+    for count in counts:
+        per_seed = []
+        for seed in seeds if count is not None else seeds[:1]:
+            rng = np.random.default_rng(seed)
+            masks = [subsample_anchors(a, count, rng) for a in anchors]
+            fits = fit_frames(maps, anchors, space, fit, record["sense"], masks)
+            stats = [error_stats(apply_fit(m, f, space, max_depth), a, a > 0) for m, f, a in zip(maps, fits, anchors)]
+            ok = [s for s, f in zip(stats, fits) if f.status == "ok"]
+            per_seed.append((pooled(ok)["mae"], sum(f.status != "ok" for f in fits)))
+        anchors_per_frame = np.mean(
+            [a.astype(bool).sum() if count is None else min(count, (a > 0).sum()) for a in anchors]
+        )
+        maes = np.array([p[0] for p in per_seed])
+        rows.append(
+            {
+                "anchors": "all" if count is None else count,
+                "mean_anchors_per_frame": float(anchors_per_frame),
+                "mae": float(maes.mean()),
+                "mae_std": float(maes.std()) if len(maes) > 1 else 0.0,
+                "seeds": len(per_seed),
+                "failed_frames": int(max(p[1] for p in per_seed)),
+            }
+        )
+    return rows
+
+
+def prior_quality(
+    scene: Path,
+    prior: Optional[str] = None,
+    space: Optional[Space] = None,
+    fit: Fit = "lsq",
+    holdout: float = 0.2,
+    seed: int = 0,
+    max_depth: float = 80.0,
+    anchors_dir: str = LIDAR_DIR,
+) -> Dict:
+    """Aligned-prior error vs LiDAR per frame: fitted on all anchors (scored on them), and fitted on a random
+    (1 - holdout) share and scored on the held-out rest, so scoring on fitted pixels cannot flatter it.
+
+    Returns {"frames": [...], "overall": {...}, "maps": [...], "anchors": [...], "stems": [...]}.
+    """
+    name, record, stems, maps = load_prior_maps(scene, prior)
+    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
+    anchors = load_anchors(scene, stems, anchors_dir)
+    rng = np.random.default_rng(seed)
+    fit_masks = [(a > 0) & (rng.random(a.shape) >= holdout) for a in anchors]
+    fits_all = fit_frames(maps, anchors, space, fit, record["sense"])
+    fits_held = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
+    rows, all_stats, held_stats, aligned_maps = [], [], [], []
+    for s, m, a, fm, fa, fh in zip(stems, maps, anchors, fit_masks, fits_all, fits_held):
+        aligned = apply_fit(m, fa, space, max_depth)
+        st = error_stats(aligned, a, a > 0) if fa.status == "ok" else error_stats(aligned, a, a < 0)
+        ht = error_stats(apply_fit(m, fh, space, max_depth), a, (a > 0) & ~fm)
+        rows.append(
+            {
+                "frame": s,
+                "status": fa.status,
+                "n_anchors": int((a > 0).sum()),
+                **st,
+                **{f"heldout_{k}": v for k, v in ht.items()},
+            }
+        )
+        all_stats.append(st)
+        held_stats.append(ht)
+        aligned_maps.append(aligned)
+    overall = {
+        "prior": name,
+        "backend": record["backend"],
+        "sense": record["sense"],
+        "space": space,
+        "fit": fit,
+        "holdout": holdout,
+        **pooled(all_stats),
+        **{f"heldout_{k}": v for k, v in pooled(held_stats).items()},
+    }
+    return {"frames": rows, "overall": overall, "maps": aligned_maps, "anchors": anchors, "stems": stems}
