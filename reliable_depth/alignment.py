@@ -64,42 +64,58 @@ def lsq_fit_frames(x: np.ndarray, y: np.ndarray, frame: np.ndarray, n_frames: in
     return scale, shift, n, var
 
 
-def robust_fit_frames(x, y, frame, n_frames, iterations: int = 10, c: float = 4.685):
-    """Outlier-resistant (s, t) per frame: median/MAD start, then Tukey-biweight IRLS.
+def robust_fit_frames(
+    x,
+    y,
+    frame,
+    n_frames,
+    iterations: int = 10,
+    c: float = 4.685,
+    candidates: int = 256,
+    sample: int = 4000,
+    seed: int = 0,
+):
+    """Outlier-resistant (s, t) per frame: a least-median-of-squares start, then Tukey-biweight IRLS.
 
-    The start does not need a clean least-squares solution, so it holds up when a large share of anchors are
-    wrong (e.g. a moving object or a LiDAR-camera occlusion edge covering much of the frame).
+    The start is the best of `candidates` lines through random anchor pairs, judged by the median absolute
+    residual on a random `sample` of anchors (vectorised), so it holds up when a large share of anchors are wrong
+    (moving objects, LiDAR-camera occlusion edges); least squares from there would not.
     """
+    rng = np.random.default_rng(seed)
     order = np.argsort(frame, kind="stable")
     bounds = np.searchsorted(frame[order], np.arange(n_frames + 1))
     scale = np.full(n_frames, np.nan)
     shift = np.full(n_frames, np.nan)
-    for f in range(n_frames):  # one median per frame; the anchors themselves are handled as arrays
+    sigma = np.full(n_frames, np.nan)
+    for f in range(n_frames):  # a few array operations per frame; anchors are never looped over
         idx = order[bounds[f] : bounds[f + 1]]
         if len(idx) < 2:
             continue
-        xf, yf = x[idx], y[idx]
-        mad_x = np.median(np.abs(xf - np.median(xf)))
-        mad_y = np.median(np.abs(yf - np.median(yf)))
-        if mad_x <= 0:
+        xs, ys = x[idx], y[idx]
+        pairs = rng.integers(0, len(idx), size=(candidates, 2))
+        dx = xs[pairs[:, 0]] - xs[pairs[:, 1]]
+        good = np.abs(dx) > 0
+        if not good.any():
             continue
-        rho = np.corrcoef(xf, yf)[0, 1] if len(idx) > 2 else 1.0
-        s0 = np.sign(rho if np.isfinite(rho) and rho != 0 else 1.0) * mad_y / mad_x
-        scale[f], shift[f] = s0, np.median(yf - s0 * xf)
+        s_c = (ys[pairs[good, 0]] - ys[pairs[good, 1]]) / dx[good]
+        t_c = ys[pairs[good, 0]] - s_c * xs[pairs[good, 0]]
+        sub = rng.choice(len(idx), min(sample, len(idx)), replace=False)
+        med = np.median(np.abs(ys[sub][None, :] - (s_c[:, None] * xs[sub][None, :] + t_c[:, None])), axis=1)
+        best = int(np.argmin(med))
+        scale[f], shift[f], sigma[f] = s_c[best], t_c[best], 1.4826 * med[best]
     for _ in range(iterations):
         res = y - (scale[frame] * x + shift[frame])
-        abs_res = np.abs(res)
-        sigma = np.full(n_frames, np.nan)
-        for f in range(n_frames):
-            r = abs_res[order[bounds[f] : bounds[f + 1]]]
-            if len(r):
-                sigma[f] = 1.4826 * np.median(r)
         u = res / (c * np.maximum(sigma[frame], 1e-12))
-        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
-        w = np.nan_to_num(w)
+        w = np.nan_to_num(np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0))
         new_scale, new_shift, _, _ = lsq_fit_frames(x, y, frame, n_frames, w)
         ok = np.isfinite(new_scale)
         scale[ok], shift[ok] = new_scale[ok], new_shift[ok]
+        abs_res = np.abs(y - (scale[frame] * x + shift[frame]))
+        inlier = w > 0
+        # Residual scale from the current inliers (a weighted MAD would need a per-frame sort).
+        cnt = np.bincount(frame, inlier, n_frames)
+        mean_abs = np.bincount(frame, abs_res * inlier, n_frames) / np.maximum(cnt, 1)
+        sigma = np.where(cnt > 1, 1.2533 * mean_abs, sigma)  # mean |e| of a Gaussian is sigma * sqrt(2 / pi)
     return scale, shift
 
 

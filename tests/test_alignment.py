@@ -1,0 +1,156 @@
+"""Scale-shift alignment: exact recovery, mis-specification, robustness, degenerate frames, vectorisation."""
+
+from __future__ import annotations
+
+import inspect
+import json
+
+import numpy as np
+import pytest
+
+from reliable_depth import alignment
+from reliable_depth.alignment import align_scene, apply_fit, fit_frames
+from reliable_depth.io import write_json, write_npy
+from reliable_depth.prior import PRIORS_DIR
+
+
+def synthetic(n_frames=4, shape=(40, 60), seed=0):
+    rng = np.random.default_rng(seed)
+    depths, anchors = [], []
+    for _ in range(n_frames):
+        d = rng.uniform(3, 60, shape)
+        a = np.where(rng.random(shape) < 0.3, d, 0.0)
+        depths.append(d)
+        anchors.append(a)
+    return depths, anchors
+
+
+@pytest.mark.parametrize("space", ["depth", "disparity"])
+def test_exact_recovery_of_known_scale_and_shift(space):
+    depths, anchors = synthetic()
+    truth = [(0.8, 1.5), (2.0, -0.4), (0.05, 3.0), (1.3, 0.0)]
+    if space == "depth":  # r = (d - t) / s
+        preds = [(d - t) / s for d, (s, t) in zip(depths, truth)]
+        sense = "depth"
+    else:  # 1/d = s r + t  ->  r = (1/d - t) / s
+        truth = [(0.02, 0.01), (0.5, -0.001), (0.1, 0.002), (0.03, 0.0)]
+        preds = [(1 / d - t) / s for d, (s, t) in zip(depths, truth)]
+        sense = "disparity"
+    fits = fit_frames(preds, anchors, space, "lsq", sense)
+    for f, (s, t), p, d in zip(fits, truth, preds, depths):
+        assert f.status == "ok"
+        assert f.scale == pytest.approx(s, rel=1e-9) and f.shift == pytest.approx(t, rel=1e-6, abs=1e-12)
+        assert np.allclose(apply_fit(p, f, space, 1e9), d, rtol=1e-5)
+
+
+def test_disparity_data_fitted_in_depth_space_is_measurably_worse():
+    depths, anchors = synthetic()
+    preds = [0.7 / d + 0.01 for d in depths]  # what DA-V2 relative outputs: affine disparity
+    errs = {}
+    for space in ("disparity", "depth"):
+        fits = fit_frames(preds, anchors, space, "lsq", "disparity")
+        aligned = [apply_fit(p, f, space, 80.0) for p, f in zip(preds, fits)]
+        errs[space] = np.mean([np.abs(a[an > 0] - an[an > 0]).mean() for a, an in zip(aligned, anchors)])
+    assert errs["disparity"] < 1e-6
+    assert errs["depth"] > 3.0  # metres: a linear fit to a hyperbola bends near and far structure
+
+
+def test_robust_fit_survives_outliers_that_break_least_squares():
+    depths, anchors = synthetic(n_frames=2, seed=1)
+    rng = np.random.default_rng(3)
+    preds = [(d - 2.0) / 1.5 for d in depths]
+    corrupted = []
+    for a in anchors:
+        a = a.copy()
+        idx = np.flatnonzero(a > 0)
+        bad = rng.choice(idx, int(0.4 * len(idx)), replace=False)  # 40 % of anchors wrong
+        a.flat[bad] = rng.uniform(0.5, 5.0, len(bad))  # e.g. a near occluder the camera does not see
+        corrupted.append(a)
+    lsq = fit_frames(preds, corrupted, "depth", "lsq", "depth")
+    robust = fit_frames(preds, corrupted, "depth", "robust", "depth")
+    for f_lsq, f_rob in zip(lsq, robust):
+        assert abs(f_lsq.scale - 1.5) > 0.3  # plain least squares is pulled far off
+        assert f_rob.scale == pytest.approx(1.5, rel=0.01) and f_rob.shift == pytest.approx(2.0, abs=0.1)
+
+
+def test_degenerate_frames_are_flagged():
+    depths, anchors = synthetic(n_frames=4)
+    preds = [(d - 1.0) / 2.0 for d in depths]
+    anchors[0] = np.zeros_like(anchors[0])
+    anchors[0][5, 5] = 10.0  # a single anchor
+    preds[1] = np.full_like(preds[1], 0.3)  # constant prediction
+    preds[2] = -preds[2]  # a depth-like map that falls with depth: wrong sign
+    fits = fit_frames(preds, anchors, "depth", "lsq", "depth")
+    assert fits[0].status.startswith("fewer than 2 anchors")
+    assert fits[1].status.startswith("constant prediction")
+    assert fits[2].status.startswith("fit of the wrong sign")
+    assert fits[3].status == "ok"
+    for p, f in zip(preds[:3], fits[:3]):
+        out = apply_fit(p, f, "depth", 80.0)
+        assert np.isfinite(out).all() and not out.any()  # an all-invalid map, never NaN
+
+
+def test_alignment_of_all_frames_is_vectorised():
+    """No Python loop over pixels: the least-squares path runs on flat arrays with one bincount per sum."""
+    source = inspect.getsource(alignment.lsq_fit_frames) + inspect.getsource(alignment.fit_frames)
+    assert "bincount" in source
+    assert "for u" not in source and "for px" not in source and "range(len(x))" not in source
+    depths, anchors = synthetic(n_frames=60, shape=(100, 300))
+    preds = [d * 0.5 for d in depths]
+    import time
+
+    t = time.perf_counter()
+    fits = fit_frames(preds, anchors, "depth", "lsq", "depth")
+    assert all(f.status == "ok" for f in fits)
+    assert time.perf_counter() - t < 2.0  # 540k anchors; a per-pixel loop takes minutes
+
+
+def make_scene_with_prior(tmp_path, preds, anchors, sense="depth"):
+    scene = tmp_path / "scene"
+    frames = []
+    for i, (p, a) in enumerate(zip(preds, anchors)):
+        stem = f"{i:06d}"
+        write_npy(scene / PRIORS_DIR / "synthetic" / f"{stem}.npy", p.astype(np.float32))
+        write_npy(scene / "lidar_depth" / f"{stem}.npy", a.astype(np.float32))
+        frames.append({"file_path": f"images/{stem}.png"})
+    write_json(scene / "transforms.json", {"frames": frames})
+    write_json(
+        scene / PRIORS_DIR / "synthetic" / "prior.json",
+        {"backend": "precomputed", "checkpoint": "", "input_size": [], "sense": sense, "status": "complete"},
+    )
+    return scene
+
+
+def test_align_writes_maps_and_record(tmp_path):
+    depths, anchors = synthetic(n_frames=3)
+    preds = [(d - 1.0) / 2.0 for d in depths]
+    preds[1] = np.full_like(preds[1], 0.5)
+    scene = make_scene_with_prior(tmp_path, preds, anchors)
+    rec = align_scene(scene)
+    saved = json.loads((scene / "depth_prior" / "alignment.json").read_text())
+    assert saved["frames"]["000001"]["status"].startswith("constant prediction")
+    ok = saved["frames"]["000000"]
+    assert set(ok) >= {"scale", "shift", "space", "fit", "n_anchors", "mae", "abs_rel", "rmse", "status"}
+    assert ok["scale"] == pytest.approx(2.0) and ok["mae"] < 1e-4 and ok["space"] == "depth"
+    assert saved["overall"]["frames_ok"] == 2 and rec["overall"]["frames_failed"] == 1
+    aligned = np.load(scene / "depth_prior" / "000000.npy")
+    assert aligned.dtype == np.float32 and aligned.max() <= 80.0
+    assert np.allclose(aligned[depths[0] < 80], depths[0][depths[0] < 80], rtol=1e-5)
+    assert not np.load(scene / "depth_prior" / "000001.npy").any()
+
+
+def test_heldout_scoring_with_subsampled_anchors(tmp_path):
+    depths, anchors = synthetic(n_frames=2)
+    scene = make_scene_with_prior(tmp_path, [d / 3.0 for d in depths], anchors)
+    rec = align_scene(scene, num_anchors=50, seed=1)
+    f = rec["frames"]["000000"]
+    assert f["n_anchors"] == 50 and f["heldout_mae"] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_sky_after_inversion_is_marked_invalid():
+    from reliable_depth.alignment import FrameFit
+
+    pred = np.array([[0.0, 1.0, 2.0]])
+    out = apply_fit(pred, FrameFit(0.1, -0.05, "ok"), "disparity", 80.0)  # 1/d = 0.1 r - 0.05
+    assert out[0, 0] == 0.0  # non-positive disparity: undefined, not a huge depth
+    assert out[0, 1] == pytest.approx(20.0) and out[0, 2] == pytest.approx(1 / 0.15)
