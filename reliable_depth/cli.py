@@ -204,12 +204,75 @@ class PriorReport:
         print(out["markdown"])
 
 
+@dataclass
+class BuildMask:
+    """Render the training views of an RGB-only run and write a fixed reliability mask set into its scene."""
+
+    load_config: Path
+    """config.yml of the RGB-only run (either method)."""
+    tau: float = 0.18
+    """Photometric error threshold; tau = 1 keeps every pixel (global supervision)."""
+    name: Optional[str] = None
+    """Mask set name under SCENE/masks/ (default: KIND_tauTAU, plus _seedS for random)."""
+    kind: Literal["low", "high", "random", "dim"] = "low"
+    """low: e < tau; high / random: the same pixel count per frame from the highest errors / at random;
+    dim: static depth-inconsistency proxy (see docs/masks.md) at --target-fraction."""
+    seed: int = 0
+    """Seed of --kind random."""
+    target_fraction: Optional[float] = None
+    """Pixel fraction of --kind dim (default: the low mask's fraction at tau)."""
+    prior_dir: str = "depth_prior"
+    """Aligned prior folder (for --kind dim)."""
+
+    def main(self) -> None:
+        from reliable_depth.masks import build_mask
+
+        name = self.name or default_mask_name(self.kind, self.tau, self.seed)
+        meta = build_mask(self.load_config, self.tau, name, self.kind, self.seed, self.target_fraction, self.prior_dir)
+        extra = f", epsilon {meta['epsilon_m']:.2f} m" if self.kind == "dim" else ""
+        print(f"mask {name}: {meta['overall_fraction']:.1%} of {meta['n_pixels']} training pixels{extra}")
+
+
+def default_mask_name(kind: str, tau: float, seed: int = 0) -> str:
+    return f"{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
+
+
+@dataclass
+class ValidateMask:
+    """Aligned-prior error vs LiDAR inside vs outside the photometric mask, with significance tests, per tau."""
+
+    data: Path
+    """Scene folder."""
+    mask: str
+    """A mask set built by build-mask: its RGB-only model's renders are thresholded at each tau."""
+    split: Literal["train", "test"] = "train"
+    """Views to validate on (test views are rendered on demand)."""
+    taus: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+    """Thresholds."""
+    output: Optional[Path] = None
+    """Folder for the tables (default SCENE/reports/validate_MASK_SPLIT)."""
+    prior_dir: str = "depth_prior"
+    """Aligned prior folder."""
+
+    def main(self) -> None:
+        from reliable_depth.io import write_json
+        from reliable_depth.masks import validate_masks
+        from reliable_depth.report import mask_validation_tables
+
+        out = self.output or self.data / "reports" / f"validate_{self.mask}_{self.split}"
+        result = validate_masks(self.data, self.mask, self.split, self.taus, self.prior_dir)
+        write_json(out / "validation.json", result)
+        print(mask_validation_tables(result, out))
+
+
 Commands = Union[
     Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
     Annotated[Prior, tyro.conf.subcommand("prior")],
     Annotated[Align, tyro.conf.subcommand("align")],
     Annotated[AnchorDensity, tyro.conf.subcommand("anchor-density")],
     Annotated[PriorReport, tyro.conf.subcommand("prior-report")],
+    Annotated[BuildMask, tyro.conf.subcommand("build-mask")],
+    Annotated[ValidateMask, tyro.conf.subcommand("validate-mask")],
 ]
 
 

@@ -14,12 +14,14 @@ from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
 from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from reliable_depth.data.datamanagers import ReliableDepthFullImageDatamanagerConfig
+from reliable_depth.data.datamanagers import ReliableDepthFullImageDatamanagerConfig, ReliableDepthRayDataManagerConfig
 from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
 from reliable_depth.models.evaluation import ReliableDepthPipelineConfig
+from reliable_depth.models.mipnerf360_masked import MipNerf360MaskedModelConfig
 from reliable_depth.models.splatfacto_masked import SplatfactoMaskedModelConfig
 
 SPLATFACTO_ITERATIONS = 30000
+MIPNERF360_ITERATIONS = 50000
 
 
 def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> TrainerConfig:
@@ -82,4 +84,43 @@ def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> Trainer
 splatfacto_masked = MethodSpecification(
     config=splatfacto_masked_config(),
     description="Splatfacto + aligned monocular depth prior, supervised only where a fixed reliability mask allows",
+)
+
+
+def mipnerf360_masked_config(iterations: int = MIPNERF360_ITERATIONS) -> TrainerConfig:
+    """Mip-NeRF-360 with the shared data path (ray batches), Adam 2e-3 -> 2e-5 over `iterations` (the paper's
+    log-linear decay with a 512-step warm-up)."""
+    return TrainerConfig(
+        method_name="mipnerf360-masked",
+        steps_per_eval_batch=500,
+        steps_per_eval_image=500,
+        steps_per_save=2000,
+        steps_per_eval_all_images=iterations,
+        max_num_iterations=iterations,
+        mixed_precision=True,
+        pipeline=ReliableDepthPipelineConfig(
+            datamanager=ReliableDepthRayDataManagerConfig(
+                dataparser=ReliableDepthDataParserConfig(load_3D_points=False),
+                train_num_rays_per_batch=4096,
+                eval_num_rays_per_batch=4096,
+            ),
+            model=MipNerf360MaskedModelConfig(eval_num_rays_per_chunk=1 << 13),
+        ),
+        optimizers={
+            group: {
+                "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+                "scheduler": ExponentialDecaySchedulerConfig(
+                    lr_final=2e-5, max_steps=iterations, warmup_steps=min(512, iterations // 10), lr_pre_warmup=2e-5
+                ),
+            }
+            for group in ("proposal_networks", "fields")
+        },
+        viewer=ViewerConfig(num_rays_per_chunk=1 << 13),
+        vis="viewer",
+    )
+
+
+mipnerf360_masked = MethodSpecification(
+    config=mipnerf360_masked_config(),
+    description="Mip-NeRF-360 (contraction, IPE, proposal sampling, distortion loss) + masked depth prior",
 )

@@ -20,6 +20,8 @@ def fmt(value, digits: int = 3) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "n/a"
     if isinstance(value, float):
+        if value != 0 and abs(value) < 0.5 * 10**-digits:  # e.g. p-values: keep the magnitude visible
+            return f"{value:.1e}"
         return f"{value:.{digits}f}"
     return str(value)
 
@@ -181,3 +183,95 @@ def anchor_density_report(rows: List[Dict], output: Path) -> str:
         headers=["anchors/frame", "mean used", "MAE (m)", "std over seeds", "seeds", "failed frames"],
         digits={"mean_anchors_per_frame": 0, "mae": 2, "mae_std": 2},
     )
+
+
+def _pct(v):
+    return None if v is None or not math.isfinite(v) else 100.0 * v
+
+
+def mask_validation_tables(result: Dict, output: Path) -> str:
+    """The paper's mask-validation, mask-significance, mask-validity and DIM-comparison tables."""
+    output = Path(output)
+    rows = [
+        dict(
+            r,
+            mae_io=f"{fmt(r['mae_in'], 2)} / {fmt(r['mae_out'], 2)}",
+            absrel_io=f"{fmt(r['abs_rel_in'])} / {fmt(r['abs_rel_out'])}",
+            mask_pct=_pct(r["mask_fraction"]),
+        )
+        for r in result["taus"]
+    ]
+    parts = [f"Split: {result['split']} ({result['frames']} frames), mask set {result['mask']}\n"]
+    parts.append("Mask validation (aligned prior vs LiDAR inside / outside the mask)\n")
+    parts.append(
+        write_table(
+            rows,
+            ["tau", "mae_io", "absrel_io", "ratio"],
+            output / "mask_validation",
+            headers=["tau", "MAE in / out (m)", "AbsRel in / out", "ratio"],
+            digits={"tau": 2, "ratio": 2},
+        )
+    )
+    parts.append("\nMask significance\n")
+    parts.append(
+        write_table(
+            rows,
+            [
+                "tau",
+                "mask_pct",
+                "n_inside",
+                "n_outside",
+                "cohens_d",
+                "mann_whitney_p",
+                "welch_p",
+                "wilcoxon_p",
+                "paired_t_p",
+            ],
+            output / "mask_significance",
+            headers=[
+                "tau",
+                "mask %",
+                "n inside",
+                "n outside",
+                "Cohen's d",
+                "Mann-Whitney p",
+                "Welch p",
+                "Wilcoxon p (frame)",
+                "paired t p (frame)",
+            ],
+            digits={
+                "tau": 2,
+                "mask_pct": 1,
+                "cohens_d": 2,
+                "mann_whitney_p": 3,
+                "welch_p": 3,
+                "wilcoxon_p": 3,
+                "paired_t_p": 3,
+            },
+        )
+    )
+    parts.append("\nMask validity (RMSE inside vs outside)\n")
+    parts.append(
+        write_table(
+            rows,
+            ["tau", "rmse_in", "rmse_out"],
+            output / "mask_validity",
+            headers=["tau", "inside RMSE (m)", "outside RMSE (m)"],
+            digits={"tau": 2, "rmse_in": 2, "rmse_out": 2},
+        )
+    )
+    cmp_rows = [
+        dict(r, frac_pct=_pct(r["fraction"]), mae_io=f"{fmt(r['mae_in'], 2)} / {fmt(r['mae_out'], 2)}")
+        for r in result["dim_comparison"]
+    ]
+    parts.append("\nPhotometric mask vs static DIM proxy at matched pixel fraction\n")
+    parts.append(
+        write_table(
+            cmp_rows,
+            ["mask", "threshold", "frac_pct", "mae_io", "ratio", "paired_t_p"],
+            output / "dim_comparison",
+            headers=["mask", "threshold", "frac. %", "MAE in / out (m)", "ratio", "p (frame)"],
+            digits={"frac_pct": 1, "ratio": 2, "paired_t_p": 3},
+        )
+    )
+    return "".join(parts)

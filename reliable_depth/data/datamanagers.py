@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Type
 
+from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManager, VanillaDataManagerConfig
 from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
-from nerfstudio.data.datamanagers.parallel_datamanager import ParallelDataManager, ParallelDataManagerConfig
 
 from reliable_depth.data.dataset import ReliableDepthDataset
 
@@ -20,10 +20,10 @@ class ReliableDepthFullImageDatamanagerConfig(FullImageDatamanagerConfig):
     _target: Type = field(default_factory=lambda: ReliableDepthFullImageDatamanager)
 
 
-class ReliableDepthParallelDataManager(ParallelDataManager[ReliableDepthDataset]):
-    """Ray batches (NeRF methods) with per-ray depth targets and reliability masks."""
+class ReliableDepthRayDataManager(VanillaDataManager[ReliableDepthDataset]):
+    """Ray batches (NeRF methods): every per-pixel key becomes per-ray [N, 1] through the pixel sampler."""
 
 
 @dataclass
-class ReliableDepthParallelDataManagerConfig(ParallelDataManagerConfig):
-    _target: Type = field(default_factory=lambda: ReliableDepthParallelDataManager)
+class ReliableDepthRayDataManagerConfig(VanillaDataManagerConfig):
+    _target: Type = field(default_factory=lambda: ReliableDepthRayDataManager)
