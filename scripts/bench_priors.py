@@ -38,8 +38,11 @@ def main() -> None:
     networks = {"pydnet_kitti": None}
     if args.wild is not None:
         networks["pydnet_wild"] = args.wild
-    results = {"machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
-               "scene": str(scene), "networks": {}}
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores",
+        "scene": str(scene),
+        "networks": {},
+    }
     rows = []
     for name, ckpt in networks.items():
         backend = PyDNetBackend(ckpt)
@@ -54,21 +57,43 @@ def main() -> None:
                 seconds = time.perf_counter() - t
                 q = prior_quality(scene, prior=name, space=space, fit=fit, holdout=0.2)["overall"]
                 o = rec["overall"]
-                entry["fits"][f"{space}/{fit}"] = {**{k: o[k] for k in ("mae", "abs_rel", "rmse", "frames_ok")},
-                                                   "heldout": {k: q[f"heldout_{k}"] for k in ("mae", "abs_rel", "rmse")},
-                                                   "align_seconds": seconds}
-                rows.append({"network": name, "space": space, "fit": fit, "mae": o["mae"], "abs_rel": o["abs_rel"],
-                             "rmse": o["rmse"], "heldout_mae": q["heldout_mae"], "seconds": seconds})
+                entry["fits"][f"{space}/{fit}"] = {
+                    **{k: o[k] for k in ("mae", "abs_rel", "rmse", "frames_ok")},
+                    "heldout": {k: q[f"heldout_{k}"] for k in ("mae", "abs_rel", "rmse")},
+                    "align_seconds": seconds,
+                }
+                rows.append(
+                    {
+                        "network": name,
+                        "space": space,
+                        "fit": fit,
+                        "mae": o["mae"],
+                        "abs_rel": o["abs_rel"],
+                        "rmse": o["rmse"],
+                        "heldout_mae": q["heldout_mae"],
+                        "seconds": seconds,
+                    }
+                )
         entry["anchor_density"] = anchor_density(scene, prior=name)
         results["networks"][name] = entry
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "priors.json", results)
-    print(markdown_table(rows, ["network", "space", "fit", "mae", "abs_rel", "rmse", "heldout_mae", "seconds"],
-                         digits={"mae": 2, "rmse": 2, "heldout_mae": 2, "seconds": 2}))
+    print(
+        markdown_table(
+            rows,
+            ["network", "space", "fit", "mae", "abs_rel", "rmse", "heldout_mae", "seconds"],
+            digits={"mae": 2, "rmse": 2, "heldout_mae": 2, "seconds": 2},
+        )
+    )
     for name, entry in results["networks"].items():
         print(name, "anchor density:")
-        print(markdown_table(entry["anchor_density"], ["anchors", "mean_anchors_per_frame", "mae", "mae_std"],
-                             digits={"mae": 2, "mae_std": 2, "mean_anchors_per_frame": 0}))
+        print(
+            markdown_table(
+                entry["anchor_density"],
+                ["anchors", "mean_anchors_per_frame", "mae", "mae_std"],
+                digits={"mae": 2, "mae_std": 2, "mean_anchors_per_frame": 0},
+            )
+        )
     print(json.dumps({k: v["seconds_per_frame"] for k, v in results["networks"].items()}))
 
 
