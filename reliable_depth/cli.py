@@ -265,6 +265,71 @@ class ValidateMask:
         print(mask_validation_tables(result, out))
 
 
+@dataclass
+class Pipeline:
+    """The whole protocol on one scene: prior -> alignment -> RGB-only model -> mask at tau -> masked model from a
+    fresh initialisation -> evaluation of both -> mask validation. Resumable: finished stages are skipped."""
+
+    data: Path
+    """Scene folder (prepare-kitti output or any nerfstudio scene with anchors)."""
+    output: Path
+    """Run folder (manifest.json, rgb/, masked/, validation/, summary.json)."""
+    method: Literal["splatfacto-masked", "mipnerf360-masked"] = "splatfacto-masked"
+    """Backbone."""
+    tau: str = "0.18"
+    """Mask threshold in (0, 1] (1 = global supervision), or 'auto' (see docs/pipeline.md)."""
+    lam: float = 0.1
+    """Depth loss weight of the masked model."""
+    iters: int = 30000
+    """Iterations of each training stage; Splatfacto's schedules follow (the paper: 50000)."""
+    seed: int = 0
+    """Training seed."""
+    prior_backend: Literal["pydnet", "depth-anything-v2"] = "pydnet"
+    """Monocular network for the prior stage (skipped when SCENE/priors/NAME is complete)."""
+    prior_checkpoint: Optional[Path] = None
+    """Weights for the prior backend."""
+    space: Optional[Literal["depth", "disparity"]] = None
+    """Alignment space (default from the prior's sense)."""
+    fit: Literal["lsq", "robust"] = "lsq"
+    """Alignment fit."""
+    mask_kind: Literal["low", "high", "random", "dim"] = "low"
+    """Mask kind for the masked model."""
+    device: Optional[str] = None
+    """cuda or cpu (default: cuda when available)."""
+
+    def main(self) -> None:
+        from reliable_depth.pipeline import PipelineSettings, run_pipeline
+
+        tau = self.tau if self.tau == "auto" else float(self.tau)
+        p = PipelineSettings(
+            data=self.data,
+            method=self.method,
+            tau=tau,
+            lam=self.lam,
+            iters=self.iters,
+            seed=self.seed,
+            output=self.output,
+            prior_backend=self.prior_backend,
+            prior_checkpoint=self.prior_checkpoint,
+            space=self.space,
+            fit=self.fit,
+            mask_kind=self.mask_kind,
+            device=self.device,
+        )
+        summary = run_pipeline(p)
+        keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
+        rows = [
+            {"run": "RGB-only", **{k: summary["rgb_only"].get(k) for k in keys}},
+            {
+                "run": f"masked (tau {summary['tau']:g}, lambda {self.lam:g})",
+                **{k: summary["masked"].get(k) for k in keys},
+            },
+        ]
+        from reliable_depth.report import markdown_table
+
+        print(markdown_table(rows, ["run", *keys], headers=["run", "PSNR", "SSIM", "LPIPS", "AbsRel", "RMSE (m)"]))
+
+
 Commands = Union[
     Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
     Annotated[Prior, tyro.conf.subcommand("prior")],
@@ -273,6 +338,7 @@ Commands = Union[
     Annotated[PriorReport, tyro.conf.subcommand("prior-report")],
     Annotated[BuildMask, tyro.conf.subcommand("build-mask")],
     Annotated[ValidateMask, tyro.conf.subcommand("validate-mask")],
+    Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
 ]
 
 
