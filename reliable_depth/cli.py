@@ -330,6 +330,55 @@ class Pipeline:
         print(markdown_table(rows, ["run", *keys], headers=["run", "PSNR", "SSIM", "LPIPS", "AbsRel", "RMSE (m)"]))
 
 
+@dataclass
+class Sweep:
+    """Run a sweep config (grid over tau x lambda x seeds x scenes x methods, plus the matched-ratio ablation)."""
+
+    config: Path
+    """YAML sweep config (see configs/)."""
+
+    def main(self) -> None:
+        from reliable_depth.sweep import run_sweep
+
+        run_sweep(self.config)
+
+
+@dataclass
+class Report:
+    """Tables (Markdown + CSV) and figures (PNG) in the layout of the paper from a folder of runs."""
+
+    runs: Path
+    """Folder searched for result.json files (a sweep's runs/ or a pipeline's output)."""
+    output: Path
+    """Report folder."""
+    ablation_tau: float = 0.18
+    """tau of the matched-ratio ablation table."""
+    ablation_lambda: Optional[float] = None
+    """lambda of the ablation and multi-sequence tables (default: the ablation runs' lambda)."""
+
+    def main(self) -> None:
+        from reliable_depth.report import experiment_report
+
+        tables = experiment_report(self.runs, self.output, self.ablation_tau, self.ablation_lambda)
+        for name, md in tables.items():
+            print(f"## {name}\n{md}")
+
+
+@dataclass
+class Demo:
+    """The protocol on the bundled real KITTI frames, then the report (CPU: about 10 min on 2 cores)."""
+
+    output: Path = Path("demo_out")
+    """Output folder (scene, runs, report)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """auto uses a GPU (gsplat CUDA, larger settings) when one is visible."""
+
+    def main(self) -> None:
+        from reliable_depth.demo import run_demo
+
+        print(run_demo(self.output, self.device))
+
+
 Commands = Union[
     Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
     Annotated[Prior, tyro.conf.subcommand("prior")],
@@ -339,6 +388,9 @@ Commands = Union[
     Annotated[BuildMask, tyro.conf.subcommand("build-mask")],
     Annotated[ValidateMask, tyro.conf.subcommand("validate-mask")],
     Annotated[Pipeline, tyro.conf.subcommand("pipeline")],
+    Annotated[Sweep, tyro.conf.subcommand("sweep")],
+    Annotated[Report, tyro.conf.subcommand("report")],
+    Annotated[Demo, tyro.conf.subcommand("demo")],
 ]
 
 

@@ -196,6 +196,8 @@ class PipelineSettings:
     prior_name: Optional[str] = None
     space: Optional[str] = None
     fit: str = "lsq"
+    max_depth: float = 80.0
+    anchors: str = "lidar_depth"
     mask_kind: str = "low"
     mask_seed: int = 0
     overrides: Dict[str, object] = field(default_factory=dict)
@@ -247,7 +249,7 @@ def ensure_prior(scene: Path, manifest: Manifest, p: PipelineSettings, log=print
     )
 
     def align_stage():
-        rec = align_scene(scene, prior=name, space=p.space, fit=p.fit)
+        rec = align_scene(scene, prior=name, space=p.space, fit=p.fit, max_depth=p.max_depth, anchors_dir=p.anchors)
         o = rec["overall"]
         log(f"       alignment ({o['space']} space, {o['fit']}): MAE {o['mae']:.2f} m over {o['frames_ok']} frames")
         return {
@@ -255,7 +257,13 @@ def ensure_prior(scene: Path, manifest: Manifest, p: PipelineSettings, log=print
             "paths": [scene / ALIGNED_DIR / "alignment.json"],
         }
 
-    align = run_stage(manifest, "align", {"prior": prior, "space": p.space, "fit": p.fit}, align_stage, log)
+    align = run_stage(
+        manifest,
+        "align",
+        {"prior": prior, "space": p.space, "fit": p.fit, "max_depth": p.max_depth, "anchors": p.anchors},
+        align_stage,
+        log,
+    )
     return {"prior": prior, "align": align}
 
 
@@ -397,6 +405,7 @@ def run_pipeline(p: PipelineSettings, log=print) -> Dict:
             res["results"],
             mask.get("fraction") if name == "masked" else None,
             out / name,
+            mask["name"] if name == "masked" else None,
         )
     return summary
 
@@ -414,6 +423,7 @@ def write_result(
     metrics: Dict,
     mask_fraction,
     run_folder: Path,
+    mask_name: Optional[str] = None,
 ) -> None:
     """The record the report reads: one trained model's settings and test metrics."""
     meta = read_json(Path(scene) / "transforms.json")
@@ -430,6 +440,7 @@ def write_result(
             "mask_seed": mask_seed if kind == "random" else None,
             "iters": iters,
             "mask_fraction": mask_fraction,
+            "mask_name": mask_name,
             "metrics": metrics,
             "run": str(run_folder),
         },

@@ -275,3 +275,309 @@ def mask_validation_tables(result: Dict, output: Path) -> str:
         )
     )
     return "".join(parts)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Experiment reports: tables and figures over a folder of runs (each run folder holds a result.json).
+
+METRICS = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
+METRIC_HEADERS = ("PSNR", "SSIM", "LPIPS", "AbsRel", "RMSE (m)")
+BEST = {"psnr": "max", "ssim": "max", "lpips": "min", "depth_abs_rel": "min", "depth_rmse": "min"}
+
+
+def collect_results(runs: Path) -> List[Dict]:
+    from reliable_depth.io import read_json
+
+    return [read_json(p) for p in sorted(Path(runs).rglob("result.json"))]
+
+
+def _mean_std(values: List[Optional[float]]):
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    if not vals:
+        return None, None
+    return float(np.mean(vals)), (float(np.std(vals)) if len(vals) > 1 else None)
+
+
+def aggregate(results: List[Dict], **match) -> Optional[Dict]:
+    """Mean (and std over seeds) of the runs whose fields equal `match`; None when there are none."""
+    sel = [r for r in results if all(_same(r.get(k), v) for k, v in match.items())]
+    if not sel:
+        return None
+    row = {"n_seeds": len(sel)}
+    for m in METRICS:
+        row[m], row[f"{m}_std"] = _mean_std([r["metrics"].get(m) for r in sel])
+    return row
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+    return a == b
+
+
+def compact_rows(results: List[Dict], scene: str, method: str) -> List[Dict]:
+    """RGB-only, then per tau the lambda with the best PSNR (the paper's compact summary), global (tau 1) last."""
+    rs = [r for r in results if r["scene"] == scene and r["method"] == method]
+    rows = []
+    rgb = aggregate(rs, mask_kind=None)
+    if rgb:
+        rows.append({"tau": "RGB-only", "lambda": 0.0, **rgb})
+    taus = sorted({r["tau"] for r in rs if r.get("mask_kind") == "low" and r["tau"] is not None})
+    for tau in [t for t in taus if t < 1] + [t for t in taus if t >= 1]:
+        cands = [
+            aggregate(rs, mask_kind="low", tau=tau, **{"lambda": lam})
+            for lam in sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and _same(r["tau"], tau)})
+        ]
+        lams = sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and _same(r["tau"], tau)})
+        best = max(zip(lams, cands), key=lambda lc: -math.inf if lc[1]["psnr"] is None else lc[1]["psnr"])
+        label = f"{tau:.2f}" + (" (global)" if tau >= 1 else "")
+        rows.append({"tau": label, "lambda": best[0], **best[1]})
+    return rows
+
+
+def metric_table(rows: List[Dict], first: List[str], headers: List[str], stem: Path) -> str:
+    """Rows with the five metrics (mean ± std when several seeds), the best mean of each metric bold."""
+    best = {}
+    for m, how in BEST.items():
+        vals = [r[m] for r in rows if r.get(m) is not None]
+        best[m] = (max if how == "max" else min)(vals) if vals else None
+    lines = ["| " + " | ".join([*headers, *METRIC_HEADERS]) + " |", "|" + "---|" * (len(first) + len(METRICS))]
+    for r in rows:
+        cells = [fmt(r.get(k), 2) if isinstance(r.get(k), float) else fmt(r.get(k)) for k in first]
+        for m in METRICS:
+            text = fmt(r.get(m))
+            if r.get(f"{m}_std") is not None:
+                text += f" ± {fmt(r[f'{m}_std'])}"
+            cells.append(f"**{text}**" if r.get(m) is not None and r.get(m) == best[m] else text)
+        lines.append("| " + " | ".join(cells) + " |")
+    md = "\n".join(lines) + "\n"
+    with atomic_path(Path(stem).with_suffix(".md")) as tmp:
+        tmp.write_text(md)
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow([*first, *METRICS, *[f"{m}_std" for m in METRICS], "n_seeds"])
+    for r in rows:
+        writer.writerow(
+            [r.get(k) for k in first]
+            + [r.get(m) for m in METRICS]
+            + [r.get(f"{m}_std") for m in METRICS]
+            + [r.get("n_seeds")]
+        )
+    with atomic_path(Path(stem).with_suffix(".csv")) as tmp:
+        tmp.write_text(buf.getvalue())
+    return md
+
+
+def ablation_rows(results: List[Dict], scene: str, method: str, tau: float, lam: float) -> List[Dict]:
+    rs = [
+        r
+        for r in results
+        if r["scene"] == scene
+        and r["method"] == method
+        and r["tau"] is not None
+        and _same(r["tau"], tau)
+        and _same(r["lambda"], lam)
+    ]
+    rows = []
+    for kind, label in (("high", "High-error"), ("random", "Random"), ("low", "Low-error (ours)")):
+        agg = aggregate(rs, mask_kind=kind)
+        if agg:
+            rows.append({"mask": label, **agg})
+    return rows
+
+
+def experiment_report(
+    runs: Path,
+    output: Path,
+    ablation_tau: float = 0.18,
+    ablation_lambda: Optional[float] = None,
+    masked_tau: float = 0.18,
+) -> Dict[str, str]:
+    """Every table and figure for the runs under `runs`; returns the Markdown of each table by name."""
+    output = Path(output)
+    results = collect_results(runs)
+    if not results:
+        raise ValueError(f"{runs}: no result.json found")
+    tables: Dict[str, str] = {}
+    pairs = sorted({(r["scene"], r["method"]) for r in results})
+    lam_default = ablation_lambda
+    if lam_default is None:
+        masked = [r["lambda"] for r in results if r.get("mask_kind") in ("high", "random")]
+        lam_default = masked[0] if masked else 0.1
+    for scene, method in pairs:
+        tag = f"{scene}_{method}"
+        rows = compact_rows(results, scene, method)
+        if rows:
+            tables[f"compact_{tag}"] = metric_table(
+                rows, ["tau", "lambda"], ["tau", "lambda"], output / f"compact_{tag}"
+            )
+        ab = ablation_rows(results, scene, method, ablation_tau, lam_default)
+        if len(ab) > 1:
+            tables[f"ablation_{tag}"] = metric_table(ab, ["mask"], ["Mask"], output / f"ablation_{tag}")
+        psnr_vs_lambda(results, scene, method, output / f"psnr_vs_lambda_{tag}.png")
+        psnr_heatmap(results, scene, method, output / f"psnr_heatmap_{tag}.png")
+        qualitative_grid(results, scene, method, output / f"qualitative_{tag}.png")
+    for method in sorted({m for _, m in pairs}):
+        multi = []
+        for scene in sorted({s for s, m in pairs if m == method}):
+            rs = [r for r in results if r["scene"] == scene and r["method"] == method]
+            for label, match in (
+                ("RGB-only", {"mask_kind": None}),
+                ("Global (tau=1.0)", {"mask_kind": "low", "tau": 1.0, "lambda": lam_default}),
+                (f"Masked (tau={masked_tau:g})", {"mask_kind": "low", "tau": masked_tau, "lambda": lam_default}),
+            ):
+                agg = aggregate(rs, **match)
+                if agg:
+                    multi.append({"seq": scene, "run": label, **agg})
+        if multi:
+            tables[f"multi_sequence_{method}"] = metric_table(
+                multi, ["seq", "run"], ["Seq", "Method"], output / f"multi_sequence_{method}"
+            )
+    for path in sorted(Path(runs).rglob("validation/mask_validation.md")):
+        tables[f"mask_validation:{path.parent.parent.name}"] = path.read_text()
+    for path in sorted(Path(runs).rglob("anchor_density.md")):
+        tables[f"anchor_density:{path.parent.parent.name}"] = path.read_text()
+    mask_overlays(results, output / "mask_overlays.png")
+    with atomic_path(output / "report.md") as tmp:
+        tmp.write_text("# reliable-depth report\n\n" + "\n".join(f"## {k}\n\n{v}" for k, v in tables.items()))
+    return tables
+
+
+def _grid(results, scene, method):
+    rs = [r for r in results if r["scene"] == scene and r["method"] == method and r.get("mask_kind") == "low"]
+    taus = sorted({r["tau"] for r in rs})
+    lams = sorted({r["lambda"] for r in rs})
+    return rs, taus, lams
+
+
+def psnr_vs_lambda(results, scene, method, path: Path) -> None:
+    rs, taus, lams = _grid(results, scene, method)
+    if not rs:
+        return
+    plt = _pyplot()
+    rgb = aggregate([r for r in results if r["scene"] == scene and r["method"] == method], mask_kind=None)
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for tau in taus:
+        pts = [(lam, aggregate(rs, tau=tau, **{"lambda": lam})) for lam in lams]
+        pts = [(0.0, rgb)] * (rgb is not None) + [(lam, a) for lam, a in pts if a and a["psnr"] is not None]
+        if pts:
+            ax.plot(
+                [p[0] for p in pts], [p[1]["psnr"] for p in pts], "o-", label="global" if tau >= 1 else f"tau={tau:g}"
+            )
+    ax.set_xlabel("depth loss weight lambda")
+    ax.set_ylabel("test PSNR (dB)")
+    ax.set_title(f"{scene} / {method}", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
+
+
+def psnr_heatmap(results, scene, method, path: Path) -> None:
+    rs, taus, lams = _grid(results, scene, method)
+    if not rs:
+        return
+    plt = _pyplot()
+    grid = np.full((len(lams), len(taus)), np.nan)
+    for i, lam in enumerate(lams):
+        for j, tau in enumerate(taus):
+            a = aggregate(rs, tau=tau, **{"lambda": lam})
+            if a and a["psnr"] is not None:
+                grid[i, j] = a["psnr"]
+    fig, ax = plt.subplots(figsize=(1.2 * len(taus) + 2, 0.8 * len(lams) + 1.5))
+    im = ax.imshow(grid, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(taus)), ["global" if t >= 1 else f"{t:g}" for t in taus])
+    ax.set_yticks(range(len(lams)), [f"{lam:g}" for lam in lams])
+    ax.set_xlabel("tau")
+    ax.set_ylabel("lambda")
+    for i in range(len(lams)):
+        for j in range(len(taus)):
+            ax.text(
+                j,
+                i,
+                fmt(grid[i, j] if np.isfinite(grid[i, j]) else None, 2),
+                ha="center",
+                va="center",
+                color="w",
+                fontsize=8,
+            )
+    fig.colorbar(im, ax=ax, label="PSNR (dB)")
+    ax.set_title(f"{scene} / {method}", fontsize=9)
+    save_figure(fig, path)
+
+
+def _eval_image(run: Path, view: int = 0) -> Optional[np.ndarray]:
+    """ns-eval's eval_img_XXXX.png is ground truth | render side by side."""
+    import cv2
+
+    path = Path(run) / "eval_images" / f"eval_img_{view:04d}.png"
+    img = cv2.imread(str(path))
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def qualitative_grid(results, scene, method, path: Path, view: int = 0) -> None:
+    """Renders of one test view over (lambda rows) x (tau columns), next to RGB-only and ground truth."""
+    rs, taus, lams = _grid(results, scene, method)
+    rgb_runs = [r for r in results if r["scene"] == scene and r["method"] == method and r.get("mask_kind") is None]
+    if not rs or not rgb_runs:
+        return
+    base = _eval_image(Path(rgb_runs[0]["run"]), view)
+    if base is None:
+        return
+    w = base.shape[1] // 2
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        len(lams) + 1, len(taus), figsize=(2.6 * len(taus), 0.9 * (len(lams) + 1) + 0.6), squeeze=False
+    )
+    for i, lam in enumerate(lams):
+        for j, tau in enumerate(taus):
+            ax = axes[i, j]
+            run = next((r for r in rs if _same(r["tau"], tau) and _same(r["lambda"], lam)), None)
+            img = _eval_image(Path(run["run"]), view) if run else None
+            if img is not None:
+                ax.imshow(img[:, w:])
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0:
+                ax.set_title("global" if tau >= 1 else f"tau={tau:g}", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(f"lambda={lam:g}", fontsize=8)
+    for j, ax in enumerate(axes[-1]):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if j == 0:
+            ax.imshow(base[:, w:])
+            ax.set_title("RGB-only (lambda=0)", fontsize=8)
+        elif j == 1:
+            ax.imshow(base[:, :w])
+            ax.set_title("ground truth", fontsize=8)
+        else:
+            ax.axis("off")
+    save_figure(fig, path)
+
+
+def mask_overlays(results, path: Path, frames: int = 3) -> None:
+    """Training images with the unreliable pixels (outside the low-error mask) tinted red, one row per tau."""
+    from reliable_depth.io import read_image, read_mask
+
+    masks = []
+    for r in results:
+        if r.get("mask_kind") == "low" and r.get("mask_name"):
+            masks.append((r["tau"], Path(r["scene_path"]) / "masks" / r["mask_name"]))
+    masks = sorted({(t, str(p)) for t, p in masks})
+    if not masks:
+        return
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(masks), frames, figsize=(4 * frames, 1.4 * len(masks) + 0.5), squeeze=False)
+    for i, (tau, folder) in enumerate(masks):
+        stems = sorted(p.stem for p in Path(folder).glob("*.png"))[:frames]
+        scene = Path(folder).parent.parent
+        for j, stem in enumerate(stems):
+            img = read_image(scene / "images" / f"{stem}.png").astype(np.float32) / 255
+            m = read_mask(Path(folder) / f"{stem}.png")
+            tint = img.copy()
+            tint[~m] = 0.4 * tint[~m] + 0.6 * np.array([1.0, 0.0, 0.0])
+            axes[i, j].imshow(np.clip(tint, 0, 1))
+            axes[i, j].set_xticks([])
+            axes[i, j].set_yticks([])
+            axes[i, j].set_title(f"tau={tau:g} {stem}: {m.mean():.0%} kept", fontsize=8)
+    save_figure(fig, path)
