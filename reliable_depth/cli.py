@@ -296,6 +296,8 @@ class Pipeline:
     """Mask kind for the masked model."""
     device: Optional[str] = None
     """cuda or cpu (default: cuda when available)."""
+    save_every: int = 2000
+    """Checkpoint interval of the training stages (a killed training resumes from its last checkpoint)."""
 
     def main(self) -> None:
         from reliable_depth.pipeline import PipelineSettings, run_pipeline
@@ -315,6 +317,7 @@ class Pipeline:
             fit=self.fit,
             mask_kind=self.mask_kind,
             device=self.device,
+            save_every=self.save_every,
         )
         summary = run_pipeline(p)
         keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
@@ -379,8 +382,27 @@ class Demo:
         print(run_demo(self.output, self.device))
 
 
+@dataclass
+class ColmapAnchors:
+    """Sparse anchor depth maps from a COLMAP model (each image's observed 3-D points), for COLMAP scenes."""
+
+    data: Path
+    """Scene folder (e.g. from ns-process-data; transforms.json and colmap/sparse/0)."""
+    colmap_dir: Optional[Path] = None
+    """COLMAP model folder (default: SCENE/colmap/sparse/0 or SCENE/sparse/0)."""
+    output: str = "colmap_depth"
+    """Anchor folder to write; pass it to `align --anchors`."""
+
+    def main(self) -> None:
+        from reliable_depth.data.colmap import colmap_anchor_maps
+
+        summary = colmap_anchor_maps(self.data, self.colmap_dir, self.output)
+        print(f"{self.data / self.output}: {summary['mean']:.0f} anchors per image from {summary['model']}")
+
+
 Commands = Union[
     Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
+    Annotated[ColmapAnchors, tyro.conf.subcommand("colmap-anchors")],
     Annotated[Prior, tyro.conf.subcommand("prior")],
     Annotated[Align, tyro.conf.subcommand("align")],
     Annotated[AnchorDensity, tyro.conf.subcommand("anchor-density")],

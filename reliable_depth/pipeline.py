@@ -194,6 +194,7 @@ class PipelineSettings:
     prior_backend: str = "pydnet"
     prior_checkpoint: Optional[Path] = None
     prior_name: Optional[str] = None
+    prior_model: str = "small"
     space: Optional[str] = None
     fit: str = "lsq"
     max_depth: float = 80.0
@@ -202,6 +203,7 @@ class PipelineSettings:
     mask_seed: int = 0
     overrides: Dict[str, object] = field(default_factory=dict)
     device: Optional[str] = None
+    save_every: int = 2000
     validate_split: str = "test"
     taus_for_validation: tuple = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
 
@@ -231,7 +233,7 @@ def ensure_prior(scene: Path, manifest: Manifest, p: PipelineSettings, log=print
         elif p.prior_backend == "depth-anything-v2":
             from reliable_depth.prior import DepthAnythingV2Backend
 
-            backend = DepthAnythingV2Backend(p.prior_checkpoint)
+            backend = DepthAnythingV2Backend(p.prior_checkpoint, p.prior_model)
         else:
             raise DataError(
                 f"prior_backend: {p.prior_backend!r} cannot run inside the pipeline; run `reliable-depth "
@@ -349,7 +351,8 @@ def run_pipeline(p: PipelineSettings, log=print) -> Dict:
     manifest = Manifest(out / "manifest.json")
     scene = Path(p.data)
     upstream = ensure_prior(scene, manifest, p, log)
-    base = dict(method=p.method, scene=scene, iters=p.iters, seed=p.seed, overrides=p.overrides, device=p.device)
+    base = dict(method=p.method, scene=scene, iters=p.iters, seed=p.seed, overrides=p.overrides, device=p.device,
+                save_every=p.save_every)
     rgb_settings = TrainSettings(depth_lambda=0.0, mask_name=None, **base)
     rgb = train_stage(manifest, "train_rgb", rgb_settings, out / "rgb", upstream, log)
     tau = p.tau

@@ -16,11 +16,12 @@ import numpy as np
 from reliable_depth.io import atomic_path
 
 
-def fmt(value, digits: int = 3) -> str:
+def fmt(value, digits: int = 3, sci: bool = False) -> str:
+    """A table cell: n/a for missing values; `sci` keeps tiny values (p-values) readable as 3.6e-51."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "n/a"
     if isinstance(value, float):
-        if value != 0 and abs(value) < 0.5 * 10**-digits:  # e.g. p-values: keep the magnitude visible
+        if sci and value != 0 and abs(value) < 0.5 * 10**-digits:
             return f"{value:.1e}"
         return f"{value:.{digits}f}"
     return str(value)
@@ -32,6 +33,7 @@ def markdown_table(
     headers: Optional[Sequence[str]] = None,
     digits: Optional[Dict[str, int]] = None,
     bold_best: Optional[Dict[str, str]] = None,
+    sci: Sequence[str] = (),
 ) -> str:
     """A Markdown table; `bold_best` maps a column to "max" or "min" to bold its best value."""
     digits = digits or {}
@@ -44,8 +46,8 @@ def markdown_table(
     for r in rows:
         cells = []
         for c in columns:
-            text = fmt(r.get(c), digits.get(c, 3))
-            if c in best and r.get(c) == best[c]:
+            text = fmt(r.get(c), digits.get(c, 3), sci=c in sci)
+            if c in best and isinstance(r.get(c), (int, float)) and math.isclose(r[c], best[c], rel_tol=1e-9):
                 text = f"**{text}**"
             cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")
@@ -248,6 +250,7 @@ def mask_validation_tables(result: Dict, output: Path) -> str:
                 "wilcoxon_p": 3,
                 "paired_t_p": 3,
             },
+            sci=("mann_whitney_p", "welch_p", "wilcoxon_p", "paired_t_p"),
         )
     )
     parts.append("\nMask validity (RMSE inside vs outside)\n")
@@ -348,7 +351,8 @@ def metric_table(rows: List[Dict], first: List[str], headers: List[str], stem: P
             text = fmt(r.get(m))
             if r.get(f"{m}_std") is not None:
                 text += f" ± {fmt(r[f'{m}_std'])}"
-            cells.append(f"**{text}**" if r.get(m) is not None and r.get(m) == best[m] else text)
+            is_best = r.get(m) is not None and math.isclose(r[m], best[m], rel_tol=1e-9)
+            cells.append(f"**{text}**" if is_best else text)
         lines.append("| " + " | ".join(cells) + " |")
     md = "\n".join(lines) + "\n"
     with atomic_path(Path(stem).with_suffix(".md")) as tmp:

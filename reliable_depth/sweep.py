@@ -70,6 +70,8 @@ class PriorSpec:
     """pydnet or depth-anything-v2 (or a name of maps already under SCENE/priors/ with backend: existing)."""
     checkpoint: Optional[str] = None
     """Weights for the backend."""
+    model: str = "small"
+    """Depth Anything V2 variant when no checkpoint is given (small, base, large, metric-outdoor-*)."""
     name: Optional[str] = None
     """Name under SCENE/priors/ (default: the backend)."""
     space: Optional[str] = None
@@ -299,6 +301,7 @@ def pipeline_settings(cfg: SweepConfig, job: Job) -> PipelineSettings:
         prior_backend=cfg.prior.backend,
         prior_checkpoint=Path(cfg.prior.checkpoint) if cfg.prior.checkpoint else None,
         prior_name=cfg.prior.name,
+        prior_model=cfg.prior.model,
         space=cfg.prior.space,
         fit=cfg.prior.fit,
         max_depth=cfg.prior.max_depth,

@@ -1,0 +1,103 @@
+"""The three-stage pipeline: resume after a kill between stages and mid-stage; nothing finished is redone."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from reliable_depth.pipeline import PipelineSettings, run_pipeline
+from reliable_depth.io import DataError
+
+BIN = Path(sys.executable).parent
+
+
+def start(scene, out, iters=40, save_every=10):
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", PYTHONUNBUFFERED="1")
+    cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out), "--iters", str(iters),
+           "--save-every", str(save_every), "--device", "cpu", "--lam", "0.05"]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def wait_for(pred, proc, timeout=400):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if pred():
+            return
+        assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
+        time.sleep(0.2)
+    raise TimeoutError
+
+
+def stages(out):
+    path = out / "manifest.json"
+    return json.loads(path.read_text())["stages"] if path.exists() else {}
+
+
+def kill(proc):
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def test_resume_after_kills(scene, tmp_path):
+    out = tmp_path / "run"
+    # 1. Killed between stages: right after the RGB-only model finished.
+    proc = start(scene, out)
+    wait_for(lambda: "train_rgb" in stages(out), proc)
+    kill(proc)
+    done_before = stages(out)
+    rgb_ckpt = Path(done_before["train_rgb"]["outputs"]["checkpoint"])
+    rgb_mtime = rgb_ckpt.stat().st_mtime_ns
+    # 2. Killed mid-stage: once the masked model has written a checkpoint but not finished.
+    proc = start(scene, out)
+    masked_ckpts = out / "masked" / "splatfacto-masked" / "run" / "nerfstudio_models"
+    wait_for(lambda: masked_ckpts.is_dir() and any(masked_ckpts.glob("step-*.ckpt")), proc)
+    kill(proc)
+    assert "train_masked" not in stages(out)
+    partial = sorted(masked_ckpts.glob("step-*.ckpt"))[-1]
+    assert int(partial.stem[5:]) < 39
+    # 3. The rerun finishes and redoes nothing already complete.
+    logs = []
+    summary = run_pipeline(
+        PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05), log=logs.append
+    )
+    text = "\n".join(logs)
+    for stage in ("prior", "align", "train_rgb", "mask"):
+        assert f"[skip] {stage}:" in text
+    assert "[run ] train_masked" in text and "[run ] eval_masked" in text
+    final = stages(out)
+    for stage in ("prior", "align", "train_rgb", "mask"):
+        assert final[stage] == done_before.get(stage, final[stage])
+    assert rgb_ckpt.stat().st_mtime_ns == rgb_mtime  # the finished model was not retrained
+    assert (masked_ckpts / "step-000000039.ckpt").exists()
+    assert summary["masked"]["psnr"] > 5 and (out / "validation" / "mask_validation.md").exists()
+    # A second rerun does nothing at all.
+    logs.clear()
+    run_pipeline(PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05),
+                 log=logs.append)
+    assert all(line.startswith("[skip]") for line in logs if line.startswith("["))
+
+
+def test_changed_settings_rerun_only_what_depends_on_them(scene, tmp_path):
+    out = tmp_path / "run"
+    run_pipeline(PipelineSettings(data=scene, output=out, iters=20, device="cpu", lam=0.05), log=lambda *_: None)
+    logs = []
+    run_pipeline(PipelineSettings(data=scene, output=out, iters=20, device="cpu", lam=0.1), log=logs.append)
+    text = "\n".join(logs)
+    assert "[skip] train_rgb" in text and "[skip] mask" in text and "[run ] train_masked" in text
+
+
+@pytest.mark.parametrize("field,value,message", [("tau", 1.5, "tau: must be in"), ("lam", -1.0, "lam: must be"),
+                                                 ("iters", 0, "iters: must be"), ("method", "nerfacto", "unknown method")])
+def test_impossible_settings_stop_before_training(scene, tmp_path, field, value, message):
+    settings = PipelineSettings(data=scene, output=tmp_path / "run", iters=20, device="cpu")
+    setattr(settings, field, value)
+    with pytest.raises(DataError, match=message):
+        run_pipeline(settings)
+    assert not (tmp_path / "run").exists()
