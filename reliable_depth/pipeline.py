@@ -228,6 +228,14 @@ def ensure_prior(scene: Path, manifest: Manifest, p: PipelineSettings, log=print
     name = p.prior_name or p.prior_backend
 
     def prior_stage():
+        record_path = scene / "priors" / name / "prior.json"
+        if record_path.exists():  # a finished prior run is reused without loading its network
+            record = read_json(record_path)
+            if record.get("status") == "complete" and record.get("backend") == p.prior_backend:
+                return {
+                    "outputs": {"folder": str(record_path.parent), "sense": record["sense"]},
+                    "paths": [record_path],
+                }
         if p.prior_backend == "pydnet":
             backend = PyDNetBackend(p.prior_checkpoint)
         elif p.prior_backend == "depth-anything-v2":
@@ -351,8 +359,15 @@ def run_pipeline(p: PipelineSettings, log=print) -> Dict:
     manifest = Manifest(out / "manifest.json")
     scene = Path(p.data)
     upstream = ensure_prior(scene, manifest, p, log)
-    base = dict(method=p.method, scene=scene, iters=p.iters, seed=p.seed, overrides=p.overrides, device=p.device,
-                save_every=p.save_every)
+    base = dict(
+        method=p.method,
+        scene=scene,
+        iters=p.iters,
+        seed=p.seed,
+        overrides=p.overrides,
+        device=p.device,
+        save_every=p.save_every,
+    )
     rgb_settings = TrainSettings(depth_lambda=0.0, mask_name=None, **base)
     rgb = train_stage(manifest, "train_rgb", rgb_settings, out / "rgb", upstream, log)
     tau = p.tau

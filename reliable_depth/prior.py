@@ -81,18 +81,22 @@ class PyDNetBackend(PriorBackend):
             raise DataError(f"{path}: unexpected PyDNet input shape {shape}")
         self.checkpoint = str(path)
 
-    def predict(self, images: List[np.ndarray]) -> List[np.ndarray]:
-        maps = []
+    def raw_output(self, image: np.ndarray) -> np.ndarray:
+        """The network's map at its own output resolution, with the sense normalised (see the class doc)."""
         h_in, w_in = self.input_size
-        for image in images:
-            x = cv2.resize(image, (w_in, h_in), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-            x = x.transpose(2, 0, 1)[None] if self.layout == "nchw" else x[None]
-            self.interpreter.set_tensor(self.input["index"], np.ascontiguousarray(x))
-            self.interpreter.invoke()
-            out = np.squeeze(self.interpreter.get_tensor(self.output["index"])).astype(np.float32)
-            out = -out if self.negate else out
-            maps.append(cv2.resize(out, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR))
-        return maps
+        x = cv2.resize(image, (w_in, h_in), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+        x = x.transpose(2, 0, 1)[None] if self.layout == "nchw" else x[None]
+        self.interpreter.set_tensor(self.input["index"], np.ascontiguousarray(x))
+        self.interpreter.invoke()
+        out = np.squeeze(self.interpreter.get_tensor(self.output["index"])).astype(np.float32)
+        return -out if self.negate else out
+
+    @staticmethod
+    def upsample(raw: np.ndarray, height: int, width: int) -> np.ndarray:
+        return cv2.resize(raw, (width, height), interpolation=cv2.INTER_LINEAR)
+
+    def predict(self, images: List[np.ndarray]) -> List[np.ndarray]:
+        return [self.upsample(self.raw_output(im), *im.shape[:2]) for im in images]
 
 
 DA_V2_MODELS = {

@@ -14,12 +14,14 @@ tiles are processed in chunks of similar depth complexity so memory stays bounde
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Dict, Optional, Tuple
 
 import torch
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
 from torch import Tensor
+from torch.utils.checkpoint import checkpoint
 
 ALPHA_THRESHOLD = 1.0 / 255.0
 MAX_ALPHA = 0.999
@@ -287,11 +289,16 @@ def composite_tiles(
             valid = slot[None, :] < counts[active][:, None]  # [A, B]
             idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
             g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
-            w, log_t_after = _composite_block(
-                means2d, conics, opacities, g, valid, pix[active], log_t[active], absgrad_out
-            )
-            acc_colors = acc_colors.index_add(0, active, torch.einsum("apb,abd->apd", w, colors[g] * valid[..., None]))
-            acc_alpha = acc_alpha.index_add(0, active, w.sum(-1, keepdim=True))
+            block = functools.partial(_composite_block, absgrad_out=absgrad_out)  # not a saved input: hooks add to it
+            block_args = (means2d, conics, opacities, colors, g, valid, pix[active], log_t[active])
+            if torch.is_grad_enabled():
+                # Recompute the block in backward instead of keeping its [A, P, B] intermediates: memory stays
+                # bounded by one block however many blocks a frame needs.
+                block_colors, block_alpha, log_t_after = checkpoint(block, *block_args, use_reentrant=False)
+            else:
+                block_colors, block_alpha, log_t_after = block(*block_args)
+            acc_colors = acc_colors.index_add(0, active, block_colors)
+            acc_alpha = acc_alpha.index_add(0, active, block_alpha)
             log_t = log_t.index_put((active,), log_t_after)
             alive = (log_t_after > _LOG_T_EPS).any(-1) & (counts[active] > k0 + depth_block)
             active = active[alive]
@@ -332,13 +339,14 @@ def _composite_block(
     means2d: Tensor,
     conics: Tensor,
     opacities: Tensor,
+    colors: Tensor,
     g: Tensor,  # [A, B] Gaussian ids of a block, depth-sorted
     valid: Tensor,  # [A, B]
     pix: Tensor,  # [A, P, 2] pixel centres
     log_t: Tensor,  # [A, P] log transmittance in front of the block
-    absgrad_out: Optional[Tensor],
-) -> Tuple[Tensor, Tensor]:
-    """Blending weights [A, P, B] of one depth block and the log transmittance behind it."""
+    absgrad_out: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Colours [A, P, D] and alpha [A, P, 1] one depth block adds, and the log transmittance behind it."""
     delta = means2d[g][:, None, :, :] - pix[:, :, None, :]  # [A, P, B, 2], mean - pixel as in gsplat
     if absgrad_out is not None and delta.requires_grad:
         delta.register_hook(_absgrad_hook(absgrad_out, g, valid))
@@ -354,7 +362,8 @@ def _composite_block(
     # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
     alive = log_t_incl > _LOG_T_EPS
     weights = torch.where(alive, alpha * torch.exp(log_t_incl - log_1ma), torch.zeros_like(alpha))
-    return weights, log_t_incl[..., -1]
+    block_colors = torch.einsum("apb,abd->apd", weights, colors[g] * valid[..., None])
+    return block_colors, weights.sum(-1, keepdim=True), log_t_incl[..., -1]
 
 
 def _absgrad_hook(absgrad_out: Tensor, g: Tensor, valid: Tensor):

@@ -126,3 +126,12 @@ def test_bad_depth_values_and_sizes(scene, tmp_path):
 def test_missing_depth_folder_names_the_fix(scene):
     with pytest.raises(DataError, match="depth_prior: depth target folder not found. Run `reliable-depth prior`"):
         ReliableDepthDataParserConfig(data=scene).setup().get_dataparser_outputs("train")
+
+
+def test_seed_points_match_nerfstudios_open3d_loader(scene):
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    ours = parse(scene).metadata
+    stock = NerfstudioDataParserConfig(data=scene, load_3D_points=True).setup().get_dataparser_outputs("train").metadata
+    assert torch.allclose(ours["points3D_xyz"], stock["points3D_xyz"])
+    assert torch.equal(ours["points3D_rgb"], stock["points3D_rgb"])

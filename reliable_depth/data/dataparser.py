@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Optional, Type
 
+import numpy as np
 import torch
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, NerfstudioDataParserConfig
@@ -92,6 +93,22 @@ class ReliableDepthDataParser(Nerfstudio):
             }
         )
         return outputs
+
+    def _load_3D_points(self, ply_file_path: Path, transform_matrix: torch.Tensor, scale_factor: float):
+        """nerfstudio's seed-point loading, read with plyfile instead of open3d (no 900 MB dependency to read a PLY)."""
+        from plyfile import PlyData
+
+        vertex = PlyData.read(str(ply_file_path))["vertex"]
+        if vertex.count == 0:
+            return None
+        xyz = torch.from_numpy(np.stack([vertex["x"], vertex["y"], vertex["z"]], -1).astype(np.float32))
+        xyz = torch.cat([xyz, torch.ones_like(xyz[..., :1])], -1) @ transform_matrix.T * scale_factor
+        names = vertex.data.dtype.names
+        if {"red", "green", "blue"} <= set(names):
+            rgb = np.stack([vertex["red"], vertex["green"], vertex["blue"]], -1).astype(np.uint8)
+        else:
+            rgb = np.full((vertex.count, 3), 128, np.uint8)
+        return {"points3D_xyz": xyz, "points3D_rgb": torch.from_numpy(rgb)}
 
     @staticmethod
     def _files_for(folder: Path, stems: List[str], suffix: str, what: str) -> List[Path]:

@@ -1,0 +1,83 @@
+"""Pack what scripts/gpu_bench.sh needs on the GPU machine into .gpu/ (an ignored folder carried by the device call).
+
+The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carries at most 64 MiB, so:
+- the cp312 wheels and the prebuilt gsplat kernel from ../shared/device (without lxml and rawpy, which training
+  never imports);
+- the full-resolution scene of ../shared/data/kitti_odom_sfnd under the paper's sparse split (every 2nd frame, 15
+  frames, 3 test) with its LiDAR depth stored sparsely;
+- PyDNet-KITTI's raw output at network resolution, computed here on the CPU (TFLite is a CPU runtime); the bench
+  upsamples it exactly as the pydnet backend does.
+    python scripts/pack_gpu_inputs.py --shared ../shared
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+from reliable_depth.io import read_image
+from reliable_depth.prior import PyDNetBackend, scene_images
+
+SKIP_WHEELS = ("lxml-", "rawpy-")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--shared", type=Path, default=Path("../shared"))
+    parser.add_argument("--out", type=Path, default=Path(".gpu"))
+    args = parser.parse_args()
+    out = args.out
+    shutil.rmtree(out, ignore_errors=True)
+    (out / "wheels").mkdir(parents=True)
+    for whl in sorted((args.shared / "device" / "wheels-cp312").glob("*.whl")):
+        if not whl.name.startswith(SKIP_WHEELS):
+            shutil.copy(whl, out / "wheels" / whl.name)
+    shutil.copy(next((args.shared / "device").glob("gsplat_cuda-*.so")), out / "gsplat_cuda.so")
+    scene = out / "scene"
+    prepare_kitti(
+        args.shared / "data" / "kitti_odom_sfnd",
+        "2011_09_26_sfnd",
+        scene,
+        SplitSpec(subsample=2, test_every=5),
+        max_points=150_000,
+    )
+    stems, rows, cols, vals, counts = [], [], [], [], []
+    for npy in sorted((scene / "lidar_depth").glob("*.npy")):
+        d = np.load(npy)
+        r, c = np.nonzero(d)
+        stems.append(npy.stem)
+        rows.append(r.astype(np.uint16))
+        cols.append(c.astype(np.uint16))
+        vals.append(d[r, c])
+        counts.append(len(r))
+    np.savez_compressed(
+        scene / "lidar_sparse.npz",
+        stems=np.array(stems),
+        shape=np.array(d.shape),
+        counts=np.array(counts),
+        rows=np.concatenate(rows),
+        cols=np.concatenate(cols),
+        vals=np.concatenate(vals),
+    )
+    shutil.rmtree(scene / "lidar_depth")
+    backend = PyDNetBackend()
+    raw, times = {}, []
+    for path in scene_images(scene):
+        image = read_image(path)
+        t = time.perf_counter()
+        raw[path.stem] = backend.raw_output(image)
+        times.append(time.perf_counter() - t)
+    np.savez_compressed(
+        scene / "pydnet_raw.npz", seconds_per_frame=np.median(times), record=str(backend.record()), **raw
+    )
+    total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"{out}: {total / 2**20:.1f} MiB")
+
+
+if __name__ == "__main__":
+    main()
