@@ -231,7 +231,7 @@ def main() -> None:
     results["align"] = {k: align["overall"][k] for k in ("space", "mae", "abs_rel", "rmse", "frames_ok")}
     results["prior_seconds_per_frame_cpu_2core"] = float(np.load(scene / "pydnet_raw.npz")["seconds_per_frame"])
 
-    iters, warmup = (8, 2) if smoke else (1500, 300)
+    iters, warmup = (8, 2) if smoke else (1000, 200)
 
     def masked(lam, mask=None):
         cfg = splatfacto_masked_config(30000)
@@ -278,7 +278,7 @@ def main() -> None:
 
     # 4. A short three-stage pipeline at full resolution.
     from reliable_depth.masks import build_mask, validate_masks
-    from reliable_depth.pipeline import PipelineSettings, run_pipeline
+    from reliable_depth.pipeline import PipelineSettings, run_pipeline  # noqa: I001
 
     p_iters = 10 if smoke else 3000
     pipe = {}
@@ -295,18 +295,25 @@ def main() -> None:
     rgb_config = Path(manifest["stages"]["train_rgb"]["outputs"]["config"])
     pipe["rgb_only"] = summary["rgb_only"]
     pipe["masked_tau0.18"] = summary["masked"]
-    glob_out = run_pipeline(
-        PipelineSettings(
-            data=scene,
-            output=args.work / "pipeline_global",
+    # Global supervision (tau = 1): the same RGB-only stage is not needed, only the masked-stage training.
+    from reliable_depth.pipeline import TrainSettings, evaluate, train
+
+    t = time.perf_counter()
+    glob_config = train(
+        TrainSettings(
+            method="splatfacto-masked",
+            scene=scene,
             iters=p_iters,
-            lam=0.1,
-            tau=1.0,
+            depth_lambda=0.1,
+            mask_name=None,
+            seed=0,
             device=device,
             save_every=10**9,
         ),
-        log=print,
+        args.work / "global",
     )
+    glob_out = {"masked": evaluate(glob_config, args.work / "global" / "eval.json")["results"]}
+    pipe["global_seconds"] = time.perf_counter() - t
     pipe["global_tau1"] = glob_out["masked"]
     mask_name = summary["mask"]["name"]
     t = time.perf_counter()
@@ -329,53 +336,71 @@ def main() -> None:
     one_training = pipe["stage_seconds"]["train_rgb"]
     pipe["end_to_end_over_one_training"] = pipe["end_to_end_seconds"] / one_training
 
+    save(args.out, results)
+
     # 5. Parity on a trained checkpoint: the RGB-only model's Gaussians on a test view.
     if device == "cuda":
-        from nerfstudio.utils.eval_utils import eval_setup
-
-        _, pipeline, _, _ = eval_setup(rgb_config, test_mode="test")
-        model = pipeline.model
-        cam = pipeline.datamanager.eval_dataset.cameras[0:1].to(model.device)
-        from nerfstudio.models.splatfacto import get_viewmat
-
-        viewmat = get_viewmat(cam.camera_to_worlds)
-        K = cam.get_intrinsics_matrices().to(model.device)
-        W, H = int(cam.width.item()), int(cam.height.item())
-        colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
-        args_r = (
-            model.means,
-            model.quats,
-            torch.exp(model.scales),
-            torch.sigmoid(model.opacities).squeeze(-1),
-            colors,
-            viewmat,
-            K,
-            W,
-            H,
-        )
-        kw = dict(sh_degree=3, render_mode="RGB+ED", packed=False)
-        with torch.no_grad():
-            a_c, a_a, _ = orig_gs(*args_r, **kw)
-            b_c, b_a, _ = orig_torch(*args_r, **kw)
-        seen = a_a > 0.05
-        results["parity_checkpoint"] = {
-            "gaussians": int(model.num_points),
-            "size": f"{W}x{H}",
-            "rgb": {
-                "max_abs": (a_c[..., :3] - b_c[..., :3]).abs().max().item(),
-                "mean_abs": (a_c[..., :3] - b_c[..., :3]).abs().mean().item(),
-            },
-            "alpha": {"max_abs": (a_a - b_a).abs().max().item(), "mean_abs": (a_a - b_a).abs().mean().item()},
-            "depth": {
-                "max_abs": (a_c[..., 3:] - b_c[..., 3:]).abs()[seen].max().item(),
-                "mean_abs": (a_c[..., 3:] - b_c[..., 3:]).abs()[seen].mean().item(),
-            },
-        }
+        try:
+            results["parity_checkpoint"] = checkpoint_parity(rgb_config, orig_gs, orig_torch)
+        except Exception as err:  # keep every number measured so far
+            results["parity_checkpoint"] = {"error": repr(err)}
     results["rasterizer_calls_total"] = calls
     results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "gpu_bench.json").write_text(json.dumps(results, indent=2, default=str))
+    save(args.out, results)
+    print_table(results)
 
+
+def save(out: Path, results: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gpu_bench.json").write_text(json.dumps(results, indent=2, default=str))
+
+
+def checkpoint_parity(rgb_config, gsplat_fn, torch_fn) -> dict:
+    """gsplat vs the torch rasterizer on a trained model's Gaussians, one test view."""
+    import torch
+    from nerfstudio.models.splatfacto import get_viewmat
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(rgb_config, test_mode="test")
+    model = pipeline.model
+    cam = pipeline.datamanager.eval_dataset.cameras[0:1].to(model.device)
+    viewmat = get_viewmat(cam.camera_to_worlds)
+    K = cam.get_intrinsics_matrices().to(model.device)
+    W, H = int(cam.width.item()), int(cam.height.item())
+    colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
+    args_r = (
+        model.means,
+        model.quats,
+        torch.exp(model.scales),
+        torch.sigmoid(model.opacities).squeeze(-1),
+        colors,
+        viewmat,
+        K,
+        W,
+        H,
+    )
+    kw = dict(sh_degree=3, render_mode="RGB+ED", packed=False)
+    with torch.no_grad():
+        a_c, a_a, _ = gsplat_fn(*args_r, **kw)
+        b_c, b_a, _ = torch_fn(*args_r, **kw)
+    seen = a_a > 0.05
+
+    def err(x, y, sel=None):
+        d = (x - y).abs() if sel is None else (x - y).abs()[sel]
+        return {"max_abs": d.max().item(), "mean_abs": d.mean().item()}
+
+    return {
+        "gaussians": int(model.num_points),
+        "size": f"{W}x{H}",
+        "rgb": err(a_c[..., :3], b_c[..., :3]),
+        "alpha": err(a_a, b_a),
+        "depth": err(a_c[..., 3:], b_c[..., 3:], seen),
+    }
+
+
+def print_table(results: dict) -> None:
+    timing, pipe = results["timing"], results["pipeline"]
+    one_training = pipe["stage_seconds"]["train_rgb"]
     # Short table, printed last.
     print(f"\n== {results['machine']['device']} ==")
     base = timing.get("splatfacto (stock)", {}).get("median_ms")

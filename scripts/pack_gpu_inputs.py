@@ -30,6 +30,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--shared", type=Path, default=Path("../shared"))
     parser.add_argument("--out", type=Path, default=Path(".gpu"))
+    parser.add_argument("--downscale", type=int, default=1, help="smaller scene, for a --smoke run on the CPU")
     args = parser.parse_args()
     out = args.out
     shutil.rmtree(out, ignore_errors=True)
@@ -44,7 +45,8 @@ def main() -> None:
         "2011_09_26_sfnd",
         scene,
         SplitSpec(subsample=2, test_every=5),
-        max_points=150_000,
+        downscale=args.downscale,
+        max_points=150_000 // args.downscale**2,
     )
     stems, rows, cols, vals, counts = [], [], [], [], []
     for npy in sorted((scene / "lidar_depth").glob("*.npy")):
