@@ -129,8 +129,11 @@ def timed_training(config, iters, warmup, device):
     from nerfstudio.scripts.train import _set_random_seed
 
     _set_random_seed(0)
+    from reliable_depth.models.evaluation import offline_lpips
+
     trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
+    with offline_lpips():  # stock splatfacto would download LPIPS's backbone; timing does not need LPIPS
+        trainer.setup()
     if device == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()

@@ -23,7 +23,7 @@ from reliable_depth.data.kitti import SplitSpec, prepare_kitti
 from reliable_depth.io import read_image
 from reliable_depth.prior import PyDNetBackend, scene_images
 
-SKIP_WHEELS = ("lxml-", "rawpy-")
+SKIP_WHEELS = ("lxml-",)
 
 
 def main() -> None:

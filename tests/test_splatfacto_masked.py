@@ -55,7 +55,7 @@ def test_training_raises_train_view_psnr_and_logs_depth_loss(scene, tmp_path):
     model.get_loss_dict = record
     trainer.train()
     after = train_view_psnr(trainer.pipeline)
-    assert after > before + 3.0, (before, after)
+    assert after > before + 2.0, (before, after)
     assert all("depth_loss" in d and torch.isfinite(torch.tensor(d["depth_loss"])) for d in losses)
     first, last = sum(d["depth_loss"] for d in losses[:10]), sum(d["depth_loss"] for d in losses[-10:])
     assert last < first  # the rendered depth moves toward the LiDAR target

@@ -126,10 +126,20 @@ class SplatfactoMaskedModel(SplatfactoModel):
         return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
 
     def depth_supervision(self, batch: Dict) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Depth target and M_eff at the current training resolution (on the model's device)."""
-        target = batch["depth_image"].to(self.device)
-        m_eff = batch["reliability_mask"].to(self.device) & valid_depth(target)
-        return downscale_depth_and_mask(target, m_eff, self._get_downscale_factor())
+        """Depth target and M_eff at the current training resolution, on the model's device.
+
+        The datamanager leaves these on the host; copying them every step would synchronise host and device each
+        iteration, so each image's pair is moved once per resolution level and kept (targets and masks are fixed).
+        """
+        factor = self._get_downscale_factor()
+        # The datamanager hands out the same cached tensors every epoch; other tensors make a new entry.
+        key = (int(batch["image_idx"]), factor, batch["depth_image"].data_ptr(), batch["reliability_mask"].data_ptr())
+        cache = self.__dict__.setdefault("_depth_cache", {})
+        if key not in cache:
+            target = batch["depth_image"].to(self.device)
+            m_eff = batch["reliability_mask"].to(self.device) & valid_depth(target)
+            cache[key] = downscale_depth_and_mask(target, m_eff, factor)
+        return cache[key]
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
