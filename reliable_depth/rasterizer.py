@@ -240,6 +240,7 @@ def composite_tiles(
     absgrad_out: Optional[Tensor] = None,  # [N, 2], accumulated during backward
     max_chunk_elements: int = 1 << 22,
     depth_block: int = 64,
+    recompute_above: int = 1 << 25,
 ) -> Tuple[Tensor, Tensor]:
     """Front-to-back alpha compositing of one camera's projected Gaussians, tile by tile.
 
@@ -266,6 +267,8 @@ def composite_tiles(
 
     out_colors = means2d.new_zeros(n_tiles, P, D) + colors.sum() * 0.0  # graph stays connected if nothing is hit
     out_alpha = means2d.new_zeros(n_tiles, P, 1)
+    # Small frames keep their intermediates for backward (fastest); large ones recompute them block by block.
+    recompute = torch.is_grad_enabled() and len(gauss_ids) * P > recompute_above
     busy = torch.nonzero(tile_counts).squeeze(-1)
     busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
     busy_counts = tile_counts[busy].tolist()
@@ -291,7 +294,7 @@ def composite_tiles(
             g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
             block = functools.partial(_composite_block, absgrad_out=absgrad_out)  # not a saved input: hooks add to it
             block_args = (means2d, conics, opacities, colors, g, valid, pix[active], log_t[active])
-            if torch.is_grad_enabled():
+            if recompute:
                 # Recompute the block in backward instead of keeping its [A, P, B] intermediates: memory stays
                 # bounded by one block however many blocks a frame needs.
                 block_colors, block_alpha, log_t_after = checkpoint(block, *block_args, use_reentrant=False)

@@ -12,16 +12,30 @@ from pathlib import Path
 
 import pytest
 
-from reliable_depth.pipeline import PipelineSettings, run_pipeline
 from reliable_depth.io import DataError
+from reliable_depth.pipeline import PipelineSettings, run_pipeline
 
 BIN = Path(sys.executable).parent
 
 
 def start(scene, out, iters=40, save_every=10):
     env = dict(os.environ, TORCHDYNAMO_DISABLE="1", PYTHONUNBUFFERED="1")
-    cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out), "--iters", str(iters),
-           "--save-every", str(save_every), "--device", "cpu", "--lam", "0.05"]
+    cmd = [
+        str(BIN / "reliable-depth"),
+        "pipeline",
+        "--data",
+        str(scene),
+        "--output",
+        str(out),
+        "--iters",
+        str(iters),
+        "--save-every",
+        str(save_every),
+        "--device",
+        "cpu",
+        "--lam",
+        "0.05",
+    ]
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -79,8 +93,9 @@ def test_resume_after_kills(scene, tmp_path):
     assert summary["masked"]["psnr"] > 5 and (out / "validation" / "mask_validation.md").exists()
     # A second rerun does nothing at all.
     logs.clear()
-    run_pipeline(PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05),
-                 log=logs.append)
+    run_pipeline(
+        PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05), log=logs.append
+    )
     assert all(line.startswith("[skip]") for line in logs if line.startswith("["))
 
 
@@ -93,8 +108,15 @@ def test_changed_settings_rerun_only_what_depends_on_them(scene, tmp_path):
     assert "[skip] train_rgb" in text and "[skip] mask" in text and "[run ] train_masked" in text
 
 
-@pytest.mark.parametrize("field,value,message", [("tau", 1.5, "tau: must be in"), ("lam", -1.0, "lam: must be"),
-                                                 ("iters", 0, "iters: must be"), ("method", "nerfacto", "unknown method")])
+@pytest.mark.parametrize(
+    "field,value,message",
+    [
+        ("tau", 1.5, "tau: must be in"),
+        ("lam", -1.0, "lam: must be"),
+        ("iters", 0, "iters: must be"),
+        ("method", "nerfacto", "unknown method"),
+    ],
+)
 def test_impossible_settings_stop_before_training(scene, tmp_path, field, value, message):
     settings = PipelineSettings(data=scene, output=tmp_path / "run", iters=20, device="cpu")
     setattr(settings, field, value)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -95,13 +96,14 @@ def test_compositing_matches_per_pixel_reference(width, height, n):
     assert torch.allclose(out_a, ref_a, atol=1e-10)
 
 
-def test_gradients_match_reference():
+@pytest.mark.parametrize("recompute_above", [0, 1 << 40], ids=["recomputed-blocks", "kept-intermediates"])
+def test_gradients_match_reference(recompute_above):
     W, H, n = 36, 28, 60
     means, quats, scales, opacities, _, viewmats, Ks = random_scene(n, W, H, seed=3)
     radii, means2d, depths, conics, _ = project(means, quats, scales, viewmats, Ks, W, H)
     colors = torch.rand(n, 3, dtype=means.dtype)
     grads = []
-    for fn in (reference_composite, composite_tiles):
+    for fn in (reference_composite, functools.partial(composite_tiles, recompute_above=recompute_above)):
         m2d = means2d[0].detach().requires_grad_()
         con = conics[0].detach().requires_grad_()
         col = colors.clone().requires_grad_()
@@ -114,14 +116,26 @@ def test_gradients_match_reference():
         assert torch.allclose(g_out, g_ref, atol=1e-9, rtol=1e-7)
 
 
-def test_absgrad_is_sum_of_per_pixel_absolute_gradients():
+@pytest.mark.parametrize("recompute_above", [0, 1 << 40], ids=["recomputed-blocks", "kept-intermediates"])
+def test_absgrad_is_sum_of_per_pixel_absolute_gradients(recompute_above):
     W, H, n = 32, 32, 20
     means, quats, scales, opacities, _, viewmats, Ks = random_scene(n, W, H, seed=5)
     radii, means2d, depths, conics, _ = project(means, quats, scales, viewmats, Ks, W, H)
     colors = torch.rand(n, 3, dtype=means.dtype)
     m2d = means2d[0].detach().requires_grad_()
     absgrad = torch.zeros_like(m2d)
-    c, _ = composite_tiles(m2d, conics[0], colors, opacities, radii[0], depths[0], W, H, absgrad_out=absgrad)
+    c, _ = composite_tiles(
+        m2d,
+        conics[0],
+        colors,
+        opacities,
+        radii[0],
+        depths[0],
+        W,
+        H,
+        absgrad_out=absgrad,
+        recompute_above=recompute_above,
+    )
     c.sum().backward()
     # Per-pixel gradients, one pixel at a time, with the reference.
     expected = torch.zeros_like(m2d)

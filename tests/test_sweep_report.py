@@ -60,12 +60,24 @@ def test_bad_configs_stop_before_any_training(tmp_path, scene, edit, message):
 
 def result(tmp, scene, tau, lam, kind, psnr, ssim, lpips, absrel, rmse, seed=0, mask_seed=None):
     folder = tmp / f"{scene}-{kind}-{tau}-{lam}-{seed}-{mask_seed}"
-    write_json(folder / "result.json", {
-        "scene": scene, "scene_path": str(tmp), "method": "splatfacto-masked", "seed": seed, "tau": tau,
-        "lambda": lam, "mask_kind": kind, "mask_seed": mask_seed, "iters": 10, "mask_fraction": None,
-        "mask_name": None, "run": str(folder),
-        "metrics": {"psnr": psnr, "ssim": ssim, "lpips": lpips, "depth_abs_rel": absrel, "depth_rmse": rmse},
-    })
+    write_json(
+        folder / "result.json",
+        {
+            "scene": scene,
+            "scene_path": str(tmp),
+            "method": "splatfacto-masked",
+            "seed": seed,
+            "tau": tau,
+            "lambda": lam,
+            "mask_kind": kind,
+            "mask_seed": mask_seed,
+            "iters": 10,
+            "mask_fraction": None,
+            "mask_name": None,
+            "run": str(folder),
+            "metrics": {"psnr": psnr, "ssim": ssim, "lpips": lpips, "depth_abs_rel": absrel, "depth_rmse": rmse},
+        },
+    )
 
 
 def test_report_reproduces_hand_checked_tables(tmp_path):
@@ -107,9 +119,12 @@ def test_sweep_with_submitit_local_executor_reuses_the_baseline(tmp_path, scene)
     assert [j.kind for j in jobs] == ["baseline", "masked", "masked"]
     results = sorted((tmp_path / "out" / "runs").rglob("result.json"))
     assert len(results) == 3
-    rgb_configs = {json.loads((Path(r).parent / "manifest.json").read_text())["stages"]["train_rgb"]["outputs"]["config"]
-                   for r in results if (Path(r).parent / "manifest.json").exists()
-                   and "train_rgb" in json.loads((Path(r).parent / "manifest.json").read_text())["stages"]}
+    rgb_configs = {
+        json.loads((Path(r).parent / "manifest.json").read_text())["stages"]["train_rgb"]["outputs"]["config"]
+        for r in results
+        if (Path(r).parent / "manifest.json").exists()
+        and "train_rgb" in json.loads((Path(r).parent / "manifest.json").read_text())["stages"]
+    }
     assert len(rgb_configs) == 1  # one RGB-only model, reused by every tau
     table = (tmp_path / "out" / "results.md").read_text()
     assert table.count("\n") == 2 + 3 and "RGB-only" in table
