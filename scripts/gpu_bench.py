@@ -167,6 +167,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdbench"))
     parser.add_argument("--out", type=Path, default=Path("/tmp/rdbench_out"))
     parser.add_argument("--smoke", action="store_true", help="tiny settings, to check the script")
+    parser.add_argument(
+        "--controlled-timing",
+        action="store_true",
+        help="only the A/B timing with densification off (same Gaussians in every variant)",
+    )
     args = parser.parse_args()
 
     import torch
@@ -265,6 +270,10 @@ def main() -> None:
             cfg.pipeline.model.use_absgrad = cfg.pipeline.model.use_absgrad and cfg.method_name != "splatfacto"
         return cfg
 
+    if args.controlled_timing:
+        controlled_timing(args, scene, device, smoke, stock, masked, prep, calls, results)
+        return
+
     # The tau 0.18 mask needs an RGB-only model: the pipeline below makes one; time the masked run after it.
     timing = {}
     for name, cfg in (
@@ -351,6 +360,58 @@ def main() -> None:
     results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     save(args.out, results)
     print_table(results)
+
+
+def controlled_timing(args, scene, device, smoke, stock, masked, prep, calls, results) -> None:
+    """Per-iteration cost with densification off, so every variant renders the same seed Gaussians; variants are
+    interleaved (A B C D A B C D) so drift of the machine affects them alike."""
+    from reliable_depth.masks import build_mask
+    from reliable_depth.pipeline import TrainSettings, train
+
+    rgb = train(
+        TrainSettings(
+            method="splatfacto-masked",
+            scene=scene,
+            iters=20 if smoke else 500,
+            depth_lambda=0.0,
+            mask_name=None,
+            seed=0,
+            device=device,
+            save_every=10**9,
+        ),
+        args.work / "rgb_for_mask",
+    )
+    mask = build_mask(rgb, 0.18, "timing_tau0.18")
+    variants = {
+        "splatfacto (stock)": stock,
+        "splatfacto-masked lambda=0": lambda: masked(0.0),
+        "splatfacto-masked lambda=0.1 global": lambda: masked(0.1),
+        "splatfacto-masked lambda=0.1 tau=0.18 mask": lambda: masked(0.1, "timing_tau0.18"),
+    }
+    iters, warmup = (8, 2) if smoke else (600, 100)
+    timing = {name: [] for name in variants}
+    for rep in range(2):
+        for name, make in variants.items():
+            if device == "cpu" and "stock" in name:
+                continue
+            cfg = prep(make(), f"ab_{rep}_" + name.replace(" ", "_").replace("=", ""))
+            cfg.pipeline.model.warmup_length = 10**9  # no refinement: identical Gaussian sets
+            before = dict(calls)
+            run = timed_training(cfg, iters, warmup, device)
+            run["rasterizer_calls"] = {k: calls[k] - before[k] for k in calls}
+            timing[name].append(run)
+            print(name, rep, json.dumps(run))
+    results["controlled_timing"] = {"mask_fraction": mask["overall_fraction"], "runs": timing}
+    save(args.out, results)
+    base = [r["median_ms"] for r in timing["splatfacto (stock)"]]
+    print(f"\n== {results['machine']['device']} (densification off, {iters} iterations, 2 interleaved repeats) ==")
+    for name, runs in timing.items():
+        med = [r["median_ms"] for r in runs]
+        over = f"{100 * (sum(med) / sum(base) - 1):+.1f}%" if base and med else "n/a"
+        print(
+            f"{name:45s} {' / '.join(f'{m:.2f}' for m in med)} ms/it ({over} vs stock)  "
+            f"{runs[0]['gaussians'] if runs else 0} Gaussians  peak {runs[0]['peak_mem_mib'] if runs else None} MiB"
+        )
 
 
 def save(out: Path, results: dict) -> None:
