@@ -40,11 +40,14 @@ def demo_config(output: Path, gpu: bool) -> SweepConfig:
         ],
         methods=["splatfacto-masked"],
         taus=[0.18, 1.0],
-        lambdas=[0.1],
+        # The paper's lambda = 0.1 is in its scenes' units (175-frame fragments auto-scaled into the unit box); this
+        # 30-frame scene is ~17x smaller, so the same squared depth error weighs ~300x more. 0.01 keeps the term
+        # from swamping the RGB loss (docs/benchmarks.md shows 0.003 to 0.1).
+        lambdas=[0.01],
         seeds=[0],
         iters=3000 if gpu else 300,
         prior=PriorSpec(backend="pydnet"),
-        ablation=AblationSpec(tau=0.18, lam=0.1, kinds=["high", "random"], mask_seeds=[0, 1, 2] if gpu else [0]),
+        ablation=AblationSpec(tau=0.18, lam=0.01, kinds=["high", "random"], mask_seeds=[0, 1, 2] if gpu else [0]),
         executor="sequential",
     )
 
