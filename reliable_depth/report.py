@@ -441,6 +441,9 @@ def experiment_report(
         tables[f"mask_validation:{path.parent.parent.name}"] = path.read_text()
     for path in sorted(Path(runs).rglob("anchor_density.md")):
         tables[f"anchor_density:{path.parent.parent.name}"] = path.read_text()
+    auto = auto_tau_table(Path(runs), results, output)
+    if auto:
+        tables["auto_tau"] = auto
     mask_overlays(results, output / "mask_overlays.png")
     with atomic_path(output / "report.md") as tmp:
         tmp.write_text("# reliable-depth report\n\n" + "\n".join(f"## {k}\n\n{v}" for k, v in tables.items()))
@@ -585,3 +588,40 @@ def mask_overlays(results, path: Path, frames: int = 3) -> None:
             axes[i, j].set_yticks([])
             axes[i, j].set_title(f"tau={tau:g} {stem}: {m.mean():.0%} kept", fontsize=8)
     save_figure(fig, path)
+
+
+def auto_tau_table(runs: Path, results: List[Dict], output: Path) -> str:
+    """For pipeline runs with --tau auto: the criterion over the tau grid, the chosen tau, and the tau that the
+    grid search over trained models found best by PSNR (when the runs hold that grid)."""
+    from reliable_depth.io import read_json
+
+    parts = []
+    for path in sorted(Path(runs).rglob("summary.json")):
+        summary = read_json(path)
+        auto = summary.get("auto_tau")
+        if not auto:
+            continue
+        rows = [{**r, "chosen": "<- auto" if _same(r["tau"], auto["tau"]) else ""} for r in auto["grid"]]
+        md = markdown_table(
+            rows,
+            ["tau", "mask_fraction", "mae_in", "mae_out", "ratio", "chosen"],
+            headers=["tau", "coverage", "MAE in (m)", "MAE out (m)", "ratio", ""],
+            digits={"tau": 2, "mae_in": 2, "mae_out": 2, "ratio": 3},
+        )
+        settings = summary["settings"]
+        meta_scene = [r["scene"] for r in results if r.get("scene_path") == settings["data"]]
+        grid = compact_rows(results, meta_scene[0], settings["method"]) if meta_scene else []
+        scored = [r for r in grid if r["tau"] != "RGB-only" and r.get("psnr") is not None]
+        best = max(scored, key=lambda r: r["psnr"]) if scored else None
+        note = (
+            f"auto tau = {auto['tau']:g} ({auto['criterion']}); grid search over trained models: best PSNR at tau "
+            f"{best['tau']} ({fmt(best['psnr'])} dB)"
+            if best
+            else f"auto tau = {auto['tau']:g} ({auto['criterion']}); no tau grid of trained models in these runs"
+        )
+        parts.append(f"{path.parent.name}: {note}\n\n{md}")
+    text = "\n".join(parts)
+    if text:
+        with atomic_path(Path(output) / "auto_tau.md") as tmp:
+            tmp.write_text(text)
+    return text
