@@ -129,8 +129,9 @@ def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path):
     from reliable_depth.report import experiment_report
 
     out = tmp_path / "auto"
-    summary = run_pipeline(PipelineSettings(data=scene, output=out, iters=20, device="cpu", tau="auto", lam=0.05),
-                           log=lambda *_: None)
+    summary = run_pipeline(
+        PipelineSettings(data=scene, output=out, iters=20, device="cpu", tau="auto", lam=0.05), log=lambda *_: None
+    )
     grid = summary["auto_tau"]["grid"]
     eligible = [r for r in grid if r["mask_fraction"] >= 0.9 and r["ratio"] is not None and r["ratio"] > 1]
     expected = max(eligible, key=lambda r: r["ratio"])["tau"] if eligible else 1.0
