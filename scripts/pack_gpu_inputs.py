@@ -1,8 +1,8 @@
 """Pack what scripts/gpu_bench.sh needs on the GPU machine into .gpu/ (an ignored folder carried by the device call).
 
 The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carries at most 64 MiB, so:
-- the cp312 wheels and the prebuilt gsplat kernel from ../shared/device (without lxml and rawpy, which training
-  never imports);
+- the cp312 wheels and the prebuilt gsplat kernel from ../shared/device (without lxml, which training never
+  imports; rawpy is imported by nerfstudio's dataparser configs and stays);
 - the full-resolution scene of ../shared/data/kitti_odom_sfnd under the paper's sparse split (every 2nd frame, 15
   frames, 3 test) with its LiDAR depth stored sparsely;
 - PyDNet-KITTI's raw output at network resolution, computed here on the CPU (TFLite is a CPU runtime); the bench
