@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from reliable_depth.data.dataparser import MASKS_DIR
-from reliable_depth.io import DataError, read_depth, read_json, write_json, write_mask, write_npy
+from reliable_depth.io import DataError, atomic_path, read_depth, read_json, write_json, write_mask, write_npy
 
 MaskKind = Literal["low", "high", "random", "dim"]
 RENDERS_DIR = "renders"
@@ -81,7 +81,7 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
             )
         error = (rgb - image[..., :3]).abs().mean(-1).numpy().astype(np.float32)
         z = model_z_depth(out).cpu().numpy()[..., 0] / record["scale"]  # metres
-        with _atomic_npz(folder / split / f"{stems[i]}.npz") as tmp:
+        with atomic_path(folder / split / f"{stems[i]}.npz") as tmp:
             np.savez(tmp, error=error, depth=z.astype(np.float32))
     write_json(folder / "render.json", record)
     return folder, record
@@ -93,12 +93,6 @@ def model_z_depth(outputs: Dict[str, torch.Tensor]) -> torch.Tensor:
     if "directions_norm" in outputs:
         return depth / outputs["directions_norm"]
     return depth
-
-
-def _atomic_npz(path: Path):
-    from reliable_depth.io import atomic_path
-
-    return atomic_path(path)
 
 
 def load_renders(folder: Path, split: str, stems: List[str]) -> Tuple[List[np.ndarray], List[np.ndarray]]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -463,8 +462,3 @@ def write_result(
             "run": str(run_folder),
         },
     )
-
-
-def clean_incomplete(out: Path) -> None:
-    """Remove a run folder's unfinished training outputs (used by `--restart`)."""
-    shutil.rmtree(out, ignore_errors=True)
