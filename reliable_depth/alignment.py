@@ -237,6 +237,22 @@ def load_prior_maps(scene: Path, prior: Optional[str]) -> Tuple[str, Dict, List[
     return prior, record, stems, maps
 
 
+def load_inputs(scene: Path, prior: Optional[str], space: Optional[Space], anchors_dir: str):
+    """Raw maps, their record, the fit space (default from the prior's sense) and same-sized anchor maps.
+
+    Returns (prior name, record, space, stems, maps, anchors).
+    """
+    name, record, stems, maps = load_prior_maps(scene, prior)
+    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
+    anchors = load_anchors(scene, stems, anchors_dir)
+    for s, m, a in zip(stems, maps, anchors):
+        if m.shape != a.shape:
+            raise DataError(
+                f"{Path(scene) / anchors_dir / (s + '.npy')}: anchors {a.shape[::-1]} vs prior {m.shape[::-1]}"
+            )
+    return name, record, space, stems, maps, anchors
+
+
 def align_scene(
     scene: Path,
     prior: Optional[str] = None,
@@ -254,12 +270,7 @@ def align_scene(
     """
     t0 = time.perf_counter()
     scene = Path(scene)
-    name, record, stems, maps = load_prior_maps(scene, prior)
-    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
-    anchors = load_anchors(scene, stems, anchors_dir)
-    for s, m, a in zip(stems, maps, anchors):
-        if m.shape != a.shape:
-            raise DataError(f"{scene / anchors_dir / (s + '.npy')}: anchors {a.shape[::-1]} vs prior {m.shape[::-1]}")
+    name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
     rng = np.random.default_rng(seed)
     fit_masks = [subsample_anchors(a, num_anchors, rng) for a in anchors]
     fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
@@ -313,9 +324,7 @@ def anchor_density(
     anchors_dir: str = LIDAR_DIR,
 ) -> List[Dict]:
     """The paper's anchor-density table: fit on N random anchors per frame, score MAE on all valid LiDAR pixels."""
-    _, record, stems, maps = load_prior_maps(scene, prior)
-    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
-    anchors = load_anchors(scene, stems, anchors_dir)
+    _, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
     rows = []
     for count in counts:
         per_seed = []
@@ -358,9 +367,7 @@ def prior_quality(
 
     Returns {"frames": [...], "overall": {...}, "maps": [...], "anchors": [...], "stems": [...]}.
     """
-    name, record, stems, maps = load_prior_maps(scene, prior)
-    space = space or ("disparity" if record["sense"] == "disparity" else "depth")
-    anchors = load_anchors(scene, stems, anchors_dir)
+    name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
     rng = np.random.default_rng(seed)
     fit_masks = [(a > 0) & (rng.random(a.shape) >= holdout) for a in anchors]
     fits_all = fit_frames(maps, anchors, space, fit, record["sense"])
