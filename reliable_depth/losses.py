@@ -1,6 +1,10 @@
 """The masked depth objective and the resolution-schedule downscaling that keeps it exact.
 
 L_depth = mean over M_eff of (d_hat - d)^2 with M_eff = reliability mask AND valid depth (the paper's eq. 6).
+
+Training evaluates it as sum(w * (d_hat - d)^2) with per-pixel weights w = M_eff / |M_eff| (lambda folded in), which
+are fixed per image: the weights and a sanitised target are built once (`depth_loss_weights`), and each step costs
+three kernels forward and two backward (`weighted_squared_error`).
 """
 
 from __future__ import annotations
@@ -12,31 +16,70 @@ import torch.nn.functional as F
 from jaxtyping import Bool, Float
 from torch import Tensor
 
+Normalization = Literal["masked", "all"]
+
 
 def valid_depth(depth: Float[Tensor, "*bs 1"]) -> Bool[Tensor, "*bs 1"]:
     """Pixels with a usable depth target: finite and positive (0 marks 'no depth')."""
     return torch.isfinite(depth) & (depth > 0)
 
 
+def depth_loss_weights(
+    target: Float[Tensor, "*bs 1"], mask: Bool[Tensor, "*bs 1"], normalization: Normalization = "masked", scale=1.0
+) -> Tuple[Float[Tensor, "*bs 1"], Float[Tensor, "*bs 1"]]:
+    """Target with unsupervised pixels zeroed (NaN or inf there would leak through a 0 weight) and the weights.
+
+    Args:
+        target: depth target; only read where `mask` is set.
+        mask: effective supervision mask M_eff (reliability AND depth validity).
+        normalization: "masked" divides by the number of supervised pixels (mean over M_eff); "all" by the number
+            of pixels, so that supervising fewer pixels also weakens the term.
+        scale: folded into the weights (the loss weight lambda).
+    """
+    count = mask.sum() if normalization == "masked" else torch.tensor(mask.numel(), device=mask.device)
+    weights = mask.to(target.dtype) * (scale / count.clamp(min=1).to(target.dtype))
+    return torch.where(mask, target, torch.zeros_like(target)), weights
+
+
+class _WeightedSquaredError(torch.autograd.Function):
+    """sum(w * (pred - target)^2) with its gradient 2 w (pred - target) kept from forward: no autograd graph of
+    elementwise ops, so the term adds three kernels to forward and two to backward."""
+
+    @staticmethod
+    def forward(ctx, pred: Tensor, target: Tensor, weights: Tensor) -> Tensor:
+        diff = pred - target
+        weighted = diff * weights
+        ctx.save_for_backward(weighted)
+        return torch.dot(weighted.reshape(-1), diff.reshape(-1))
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (weighted,) = ctx.saved_tensors
+        return weighted * (2 * grad), None, None
+
+
+def weighted_squared_error(pred: Tensor, target: Tensor, weights: Tensor) -> Tensor:
+    """sum(weights * (pred - target)^2); gradients reach `pred` only. Shapes must match."""
+    if pred.shape != target.shape or pred.shape != weights.shape:
+        raise ValueError(
+            f"shapes differ: pred {tuple(pred.shape)}, target {tuple(target.shape)}, weights {tuple(weights.shape)}"
+        )
+    return _WeightedSquaredError.apply(pred, target, weights)
+
+
 def masked_depth_mse(
     pred: Float[Tensor, "*bs 1"],
     target: Float[Tensor, "*bs 1"],
     mask: Bool[Tensor, "*bs 1"],
-    normalization: Literal["masked", "all"] = "masked",
+    normalization: Normalization = "masked",
 ) -> Float[Tensor, ""]:
     """Mean squared depth error over the pixels of `mask` (M_eff); 0, not NaN, when the mask is empty.
 
-    Args:
-        pred: rendered depth.
-        target: depth target; only read where `mask` is set.
-        mask: effective supervision mask (reliability AND depth validity).
-        normalization: "masked" divides by the number of supervised pixels (mean over M_eff); "all" by the number
-            of pixels, so that supervising fewer pixels also weakens the term.
+    See `depth_loss_weights` for the arguments; this builds the weights on every call (for per-ray batches whose
+    pixels change every step).
     """
-    mask = mask.to(pred.device)
-    sq = torch.where(mask, (pred - target.to(pred.device)) ** 2, torch.zeros_like(pred))
-    count = mask.sum() if normalization == "masked" else torch.tensor(mask.numel(), device=pred.device)
-    return sq.sum() / count.clamp(min=1)
+    target, weights = depth_loss_weights(target.to(pred.device), mask.to(pred.device), normalization)
+    return weighted_squared_error(pred, target, weights)
 
 
 def downscale_depth_and_mask(
@@ -50,7 +93,7 @@ def downscale_depth_and_mask(
     if factor == 1:
         return depth, mask
     w = mask.to(depth.dtype)
-    summed = F.avg_pool2d((depth * w).permute(2, 0, 1), factor) * factor * factor
+    summed = F.avg_pool2d((torch.where(mask, depth, torch.zeros_like(depth))).permute(2, 0, 1), factor) * factor**2
     counts = F.avg_pool2d(w.permute(2, 0, 1), factor) * factor * factor
     coarse_mask = counts > 0.5
     coarse_depth = torch.where(coarse_mask, summed / counts.clamp(min=1), torch.zeros_like(summed))

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from reliable_depth.losses import downscale_depth_and_mask, masked_depth_mse, valid_depth
+from reliable_depth.losses import (
+    depth_loss_weights,
+    downscale_depth_and_mask,
+    masked_depth_mse,
+    valid_depth,
+    weighted_squared_error,
+)
 
 
 def test_masked_mse_hand_computed():
@@ -43,3 +50,33 @@ def test_downscale_never_averages_invalid_zeros():
     assert m.all()
     empty_d, empty_m = downscale_depth_and_mask(torch.zeros(4, 4, 1), torch.zeros(4, 4, 1, dtype=torch.bool), 2)
     assert not empty_m.any() and torch.equal(empty_d, torch.zeros(2, 2, 1))
+
+
+def test_weighted_squared_error_gradient_matches_autograd_of_the_formula():
+    pred = torch.randn(7, 5, 1, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(7, 5, 1, dtype=torch.float64)
+    mask = torch.rand(7, 5, 1) > 0.4
+    target_z, weights = depth_loss_weights(target, mask, scale=0.3)
+    assert torch.autograd.gradcheck(lambda p: weighted_squared_error(p, target_z, weights), (pred,))
+    loss = masked_depth_mse(pred, target, mask)
+    (grad,) = torch.autograd.grad(loss, pred)
+    ref = pred.detach().clone().requires_grad_(True)
+    ((ref - target)[mask] ** 2).mean().backward()
+    assert torch.allclose(grad, ref.grad) and torch.isclose(loss, ((pred - target)[mask] ** 2).mean())
+
+
+def test_unsupervised_nan_and_inf_targets_do_not_leak():
+    pred = torch.ones(4, 4, 1, requires_grad=True)
+    target = torch.full((4, 4, 1), 2.0)
+    target[0, 0], target[1, 1] = float("nan"), float("inf")
+    mask = valid_depth(target)
+    loss = masked_depth_mse(pred, target, mask)
+    loss.backward()
+    assert loss.item() == 1.0 and torch.isfinite(pred.grad).all() and pred.grad[0, 0].item() == 0.0
+    d, m = downscale_depth_and_mask(target, mask, 2)
+    assert torch.isfinite(d).all() and d[0, 0, 0].item() == 2.0 and m.all()
+
+
+def test_shape_mismatch_is_an_error_not_a_broadcast():
+    with pytest.raises(ValueError, match="shapes differ"):
+        weighted_squared_error(torch.zeros(4, 4, 1), torch.zeros(4, 4), torch.zeros(4, 4, 1))

@@ -66,8 +66,13 @@ def test_zero_lambda_adds_no_depth_term(scene, tmp_path):
     camera, batch = trainer.pipeline.datamanager.next_train(0)
     model = trainer.pipeline.model
     model.step_cb(trainer.optimizers, 0)
-    loss_dict = model.get_loss_dict(model(camera), batch)
+    outputs = model(camera)
+    assert outputs["depth"] is None  # trains on an RGB render, like stock Splatfacto
+    loss_dict = model.get_loss_dict(outputs, batch)
     assert set(loss_dict) == {"main_loss", "scale_reg"}  # exactly stock Splatfacto's terms
+    model.eval()
+    with torch.no_grad():
+        assert model.get_outputs_for_camera(camera)["depth"].shape[-1] == 1  # evaluation still renders depth
 
 
 def test_mask_gates_the_depth_loss(scene, tmp_path):

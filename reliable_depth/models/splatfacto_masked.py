@@ -1,7 +1,8 @@
 """Splatfacto with a reliability-masked depth prior loss (the paper's Splatfacto backbone).
 
 L = L_rgb + depth_lambda * mean over M_eff of (d_hat - d)^2, M_eff = reliability mask AND valid depth target,
-where d_hat is the expected z-depth gsplat renders as the fourth channel (RGB+ED) and d the aligned prior.
+where d_hat is the expected z-depth gsplat renders as the fourth channel (RGB+ED) and d the aligned prior. With
+depth_lambda = 0 training renders RGB only, like stock Splatfacto.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 
-from reliable_depth.losses import downscale_depth_and_mask, masked_depth_mse, valid_depth
+from reliable_depth.losses import depth_loss_weights, downscale_depth_and_mask, valid_depth, weighted_squared_error
 from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, depth_eval_images, depth_metrics, offline_lpips
 from reliable_depth.rasterizer import rasterization
 
@@ -27,8 +28,8 @@ class SplatfactoMaskedModelConfig(SplatfactoModelConfig):
     """Weight of the masked depth loss (the paper's lambda; 0 trains RGB only)."""
     depth_loss_normalization: Literal["masked", "all"] = "masked"
     """'masked': mean over the supervised pixels M_eff; 'all': sum over M_eff divided by all pixels."""
-    output_depth_during_training: bool = True
-    """Render RGB+ED during training; the depth loss needs it."""
+    output_depth_during_training: bool = False
+    """Render depth during training also when depth_lambda = 0 (with depth_lambda > 0 it is always rendered)."""
     max_eval_depth: float = MAX_EVAL_DEPTH
     """Ground-truth depths beyond this many metres are left out of the depth metrics (KITTI's 80 m)."""
 
@@ -39,8 +40,6 @@ class SplatfactoMaskedModel(SplatfactoModel):
     config: SplatfactoMaskedModelConfig
 
     def populate_modules(self):
-        if self.config.depth_lambda > 0 and not self.config.output_depth_during_training:
-            raise ValueError("depth_lambda > 0 needs output_depth_during_training=True (the loss reads the depth)")
         seed = self.seed_points
         has_colors = seed is not None and not self.config.random_init and seed[1].shape[0] > 0
         if has_colors:
@@ -83,7 +82,8 @@ class SplatfactoMaskedModel(SplatfactoModel):
         self.last_size = (H, W)
         camera.rescale_output_resolution(scale)
 
-        render_mode = "RGB+ED" if self.config.output_depth_during_training or not self.training else "RGB"
+        depth_needed = self.config.depth_lambda > 0 or self.config.output_depth_during_training
+        render_mode = "RGB+ED" if depth_needed or not self.training else "RGB"
         if self.config.sh_degree > 0:
             sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
         else:
@@ -120,16 +120,22 @@ class SplatfactoMaskedModel(SplatfactoModel):
         depth = None
         if render_mode == "RGB+ED":
             depth = render[..., 3:4]
-            depth = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)
+            if not self.training or self.config.output_depth_during_training:
+                # Empty pixels shown at the far end, as Splatfacto does; the loss does not need it (no Gaussian
+                # there to receive a gradient), so plain training skips the extra reduction.
+                depth = torch.where(alpha > 0, depth, depth.detach().max())
+            depth = depth.squeeze(0)
         if background.shape[0] == 3 and not self.training:
             background = background.expand(H, W, 3)
         return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
 
     def depth_supervision(self, batch: Dict) -> Tuple[torch.Tensor, torch.Tensor]:
-        """Depth target and M_eff at the current training resolution, on the model's device.
+        """Depth target and loss weights (depth_lambda and the normalisation over M_eff folded in) at the current
+        training resolution, on the model's device.
 
-        The datamanager leaves these on the host; copying them every step would synchronise host and device each
-        iteration, so each image's pair is moved once per resolution level and kept (targets and masks are fixed).
+        The datamanager leaves target and mask on the host; copying them every step would synchronise host and device
+        each iteration, so each image's pair is moved and turned into weights once per resolution level and kept
+        (targets and masks are fixed).
         """
         factor = self._get_downscale_factor()
         # The datamanager hands out the same cached tensors every epoch; other tensors make a new entry.
@@ -138,15 +144,16 @@ class SplatfactoMaskedModel(SplatfactoModel):
         if key not in cache:
             target = batch["depth_image"].to(self.device)
             m_eff = batch["reliability_mask"].to(self.device) & valid_depth(target)
-            cache[key] = downscale_depth_and_mask(target, m_eff, factor)
+            target, m_eff = downscale_depth_and_mask(target, m_eff, factor)
+            cfg = self.config
+            cache[key] = depth_loss_weights(target, m_eff, cfg.depth_loss_normalization, cfg.depth_lambda)
         return cache[key]
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.training and self.config.depth_lambda > 0:
-            target, m_eff = self.depth_supervision(batch)
-            loss = masked_depth_mse(outputs["depth"], target, m_eff, self.config.depth_loss_normalization)
-            loss_dict["depth_loss"] = self.config.depth_lambda * loss
+            target, weights = self.depth_supervision(batch)
+            loss_dict["depth_loss"] = weighted_squared_error(outputs["depth"], target, weights)
         return loss_dict
 
     @torch.no_grad()
