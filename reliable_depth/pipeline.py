@@ -165,15 +165,16 @@ def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = Non
     """ns-eval's computation for a run: mean and std of the test-view metrics, plus the eval images."""
     from nerfstudio.utils.eval_utils import eval_setup
 
+    t0 = time.perf_counter()
     config, pipeline, checkpoint, _ = eval_setup(Path(config_path), test_mode="test")
-    if images_dir is not None:
-        Path(images_dir).mkdir(parents=True, exist_ok=True)
+    t1 = time.perf_counter()
     metrics = pipeline.get_average_eval_image_metrics(output_path=images_dir, get_std=True)
     record = {
         "experiment_name": config.experiment_name,
         "method_name": config.method_name,
         "checkpoint": str(checkpoint),
         "results": metrics,
+        "seconds": {"load": t1 - t0, "metrics_and_images": time.perf_counter() - t1},
     }
     write_json(out_json, record)
     return record

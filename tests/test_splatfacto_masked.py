@@ -93,3 +93,20 @@ def test_mask_gates_the_depth_loss(scene, tmp_path):
     assert torch.isclose(gated, expected) and not torch.isclose(gated, full)
     none = dict(batch, reliability_mask=torch.zeros_like(half))
     assert model.get_loss_dict(outputs, none)["depth_loss"].item() == 0.0
+
+
+def test_eval_images_are_nerfstudios_pixels_and_names(scene, tmp_path):
+    from nerfstudio.pipelines.base_pipeline import VanillaPipeline
+
+    from reliable_depth.io import read_image
+
+    pipeline = make_trainer(scene, tmp_path, 3, depth_lambda=0.1).pipeline
+    ours, stock = tmp_path / "ours", tmp_path / "stock"
+    m_ours = pipeline.get_average_eval_image_metrics(output_path=ours, get_std=True)
+    m_stock = VanillaPipeline.get_average_eval_image_metrics(pipeline, output_path=stock, get_std=True)
+    names = sorted(p.name for p in stock.glob("*.png"))
+    assert names and names == sorted(p.name for p in ours.glob("*.png"))
+    assert any("depth_prior_vs_render" in n for n in names) and any("reliability_mask" in n for n in names)
+    for name in names:  # same pixels as torchvision's save_image
+        assert (read_image(ours / name) == read_image(stock / name)).all(), name
+    assert m_ours["psnr"] == m_stock["psnr"] and m_ours["lpips"] is None

@@ -5,7 +5,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
+import os
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -15,6 +17,8 @@ import torch
 from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineConfig
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
+
+from reliable_depth.io import write_image
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"
@@ -126,10 +130,49 @@ class ReliableDepthPipeline(VanillaPipeline):
     """
 
     def get_average_image_metrics(self, data_loader, image_prefix, step=None, output_path=None, get_std=False):
-        metrics = super().get_average_image_metrics(data_loader, image_prefix, step, output_path, get_std)
+        if output_path is None:
+            metrics = super().get_average_image_metrics(data_loader, image_prefix, step, None, get_std)
+        else:
+            metrics = self._metrics_then_images(data_loader, image_prefix, step, Path(output_path), get_std)
         if not get_std:
             return metrics
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}
+
+    def _metrics_then_images(self, data_loader, image_prefix, step, output_path: Path, get_std):
+        """nerfstudio's loop without its image writing, then the same PNGs written in parallel.
+
+        nerfstudio encodes each eval image with PIL inside its timed loop (so fps measured PNG encoding) and one
+        after another; at 1242x375 that took most of an evaluation. The model's images are collected instead and
+        written afterwards, same names and pixels, on a thread pool.
+        """
+        images = []
+        get_images = self.model.get_image_metrics_and_images
+
+        def collect(outputs, batch):
+            metrics, image_dict = get_images(outputs, batch)
+            images.append(image_dict)
+            return metrics, image_dict
+
+        self.model.get_image_metrics_and_images = collect  # an instance attribute over the method, removed below
+        try:
+            metrics = super().get_average_image_metrics(data_loader, image_prefix, step, None, get_std)
+        finally:
+            del self.model.get_image_metrics_and_images
+        output_path.mkdir(parents=True, exist_ok=True)
+        jobs = [
+            (output_path / f"{image_prefix}_{key}_{idx:04d}.png", image)
+            for idx, image_dict in enumerate(images)
+            for key, image in image_dict.items()
+        ]
+        with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+            list(pool.map(lambda job: write_image(job[0], to_uint8(job[1])), jobs))
+        return metrics
+
+
+def to_uint8(image: Tensor):
+    """[H, W, C] float in [0, 1] to uint8 as torchvision's save_image rounds it; one channel becomes grey RGB."""
+    array = image.detach().mul(255).add_(0.5).clamp_(0, 255).to("cpu", torch.uint8).numpy()
+    return array.repeat(3, axis=-1) if array.shape[-1] == 1 else array
 
 
 @dataclass
