@@ -53,7 +53,7 @@ def raster_once() -> dict:
 
 def train_once(iters: int) -> dict:
     import torch
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+    from bench_common import run_iteration
 
     from reliable_depth.alignment import align_scene
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
@@ -81,11 +81,7 @@ def train_once(iters: int) -> dict:
     times = []
     for step in range(iters):
         t = time.perf_counter()
-        for cb in trainer.callbacks:
-            cb.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
-        trainer.train_iteration(step)
-        for cb in trainer.callbacks:
-            cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+        run_iteration(trainer, step)
         times.append(time.perf_counter() - t)
     return {
         "median_ms": 1000 * statistics.median(times[10:]),

@@ -82,83 +82,273 @@ def random_scene(n, width, height, device, seed=0):
     sh = torch.randn(n, 16, 3, generator=g) * 0.3
     f = 0.8 * width
     Ks = torch.tensor([[[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]]])
-    tensors = [t.to(device) for t in (means, quats, scales, opac, sh, torch.eye(4)[None], Ks)]
-    return tensors
+    return [t.to(device) for t in (means, quats, scales, opac, sh, torch.eye(4)[None], Ks)]
 
 
-def parity(width, height, n, seed, device):
-    """gsplat CUDA vs the torch rasterizer on the same inputs: outputs and gradients, max and mean abs error."""
+def compare_renders(params, width, height, fn_a, fn_b, sh_degree=3):
+    """Render one camera with both rasterizers (no grad): error summaries and the per-pixel account of colours."""
     import torch
-    from gsplat.rendering import rasterization as gsplat_rasterization
+    from parity import error_summary, explain_pixels
 
-    from reliable_depth.rasterizer import rasterization_torch
+    with torch.no_grad():
+        a_c, a_a, a_m = fn_a(*params, width, height, sh_degree=sh_degree, render_mode="RGB+ED", packed=False)
+        b_c, b_a, b_m = fn_b(*params, width, height, sh_degree=sh_degree, render_mode="RGB+ED", packed=False)
+    seen = (a_a > 0.05).expand_as(a_c[..., 3:])
+    t = time.perf_counter()
+    account = explain_pixels(
+        params, width, height, sh_degree, a_c[0, ..., :3], a_a[0], a_m, b_c[0, ..., :3], b_a[0], b_m
+    )
+    return {
+        "rgb": error_summary(a_c[..., :3], b_c[..., :3]),
+        "alpha": error_summary(a_a, b_a),
+        "depth_where_alpha_over_0.05": {
+            "max_abs": (a_c[..., 3:] - b_c[..., 3:]).abs()[seen].max().item(),
+            "mean_abs": (a_c[..., 3:] - b_c[..., 3:]).abs()[seen].mean().item(),
+        },
+        "rgb_over_1e-3_explained": account,
+        "explain_seconds": time.perf_counter() - t,
+    }
 
-    outs = {}
-    for name, fn in (("gsplat", gsplat_rasterization), ("torch", rasterization_torch)):
-        means, quats, scales, opac, sh, viewmats, Ks = [t.clone() for t in random_scene(n, width, height, device, seed)]
-        params = [means, quats, scales, opac, sh]
-        for p in params:
-            p.requires_grad_(True)
-        colors, alphas, meta = fn(
-            means, quats, scales, opac, sh, viewmats, Ks, width, height, sh_degree=3, render_mode="RGB+ED", packed=False
-        )
+
+def parity(width, height, n, seed, device, fn_a, fn_b):
+    """Rasterizer A (gsplat CUDA) vs B (torch) on one random scene: outputs, per-pixel account, gradients."""
+    import torch
+
+    scene = random_scene(n, width, height, device, seed)
+    res = compare_renders(scene, width, height, fn_a, fn_b)
+    grads = {}
+    for name, fn in (("a", fn_a), ("b", fn_b)):
+        params = [t.clone().requires_grad_(True) for t in scene[:5]]
+        colors, alphas, _ = fn(*params, *scene[5:], width, height, sh_degree=3, render_mode="RGB+ED", packed=False)
         w = torch.linspace(0, 1, colors.numel(), device=device).reshape(colors.shape)
         ((colors * w).sum() + alphas.sum()).backward()
-        outs[name] = {
-            "rgb": colors[..., :3].detach(),
-            "depth": colors[..., 3:].detach(),
-            "alpha": alphas.detach(),
-            **{f"grad_{k}": p.grad.detach() for k, p in zip(("means", "quats", "scales", "opacities", "sh"), params)},
+        grads[name] = [p.grad for p in params]
+    for key, ga, gb in zip(("means", "quats", "scales", "opacities", "sh"), grads["a"], grads["b"]):
+        res[f"grad_{key}"] = {
+            "max_abs": (ga - gb).abs().max().item(),
+            "mean_abs": (ga - gb).abs().mean().item(),
+            "ref_max_abs": ga.abs().max().item(),
         }
-    res = {}
-    for key in outs["gsplat"]:
-        a, b = outs["gsplat"][key], outs["torch"][key]
-        diff = (a - b).abs()
-        if key == "depth":  # expected depth is only defined where something was rendered
-            seen = outs["gsplat"]["alpha"] > 0.05
-            diff = diff[seen]
-        scale = a.abs().max().item()
-        res[key] = {"max_abs": diff.max().item(), "mean_abs": diff.mean().item(), "ref_max_abs": scale}
     return res
 
 
-def timed_training(config, iters, warmup, device):
-    """Run `iters` training iterations; median per-iteration time after `warmup`, peak memory, Gaussian count."""
+def checkpoint_parity(config_path, fn_a, fn_b) -> dict:
+    """gsplat vs the torch rasterizer on a trained model's Gaussians, every test view."""
     import torch
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+    from nerfstudio.models.splatfacto import get_viewmat
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    model = pipeline.model
+    cams = pipeline.datamanager.eval_dataset.cameras
+    shs = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach()
+    views = []
+    for i in range(len(cams)):
+        cam = cams[i : i + 1].to(model.device)
+        params = [
+            model.means.detach(),
+            model.quats.detach(),
+            torch.exp(model.scales).detach(),
+            torch.sigmoid(model.opacities).squeeze(-1).detach(),
+            shs,
+            get_viewmat(cam.camera_to_worlds),
+            cam.get_intrinsics_matrices().to(model.device),
+        ]
+        views.append(compare_renders(params, int(cam.width.item()), int(cam.height.item()), fn_a, fn_b))
+    return {"gaussians": int(model.num_points), "size": f"{int(cams.width[0])}x{int(cams.height[0])}", "views": views}
+
+
+def paired_stats(times: list, base: list) -> dict:
+    """Median of per-step differences to the baseline (same step, same image), with a bootstrap 95 % interval."""
+    diffs = np.asarray(times) - np.asarray(base)
+    rng = np.random.default_rng(0)
+    boot = np.median(rng.choice(diffs, size=(2000, len(diffs))), axis=1)
+    return {
+        "median_diff_ms": 1000 * float(np.median(diffs)),
+        "ci95_ms": [1000 * float(np.quantile(boot, 0.025)), 1000 * float(np.quantile(boot, 0.975))],
+        "overhead_pct": 100 * float(np.median(diffs) / np.median(base)),
+    }
+
+
+def setup_trainer(cfg):
+    import torch
     from nerfstudio.scripts.train import _set_random_seed
 
-    _set_random_seed(0)
     from reliable_depth.models.evaluation import offline_lpips
 
-    trainer = config.setup(local_rank=0, world_size=1)
+    _set_random_seed(0)
+    trainer = cfg.setup(local_rank=0, world_size=1)
     with offline_lpips():  # stock splatfacto would download LPIPS's backbone; timing does not need LPIPS
         trainer.setup()
-    if device == "cuda":
+    if torch.cuda.is_available():
         torch.cuda.synchronize()
-        torch.cuda.reset_peak_memory_stats()
-    times = []
+    return trainer
+
+
+def interleaved_timing(makers: dict, iters: int, warmup: int, device: str, calls: dict):
+    """Every variant in one process, one iteration each in turn (rotating order), each step seeded alike.
+
+    All variants see the same image at each step (nerfstudio's camera order comes from its own seeded generator)
+    and the same random background, and the machine's drift falls on all of them alike; differences are taken
+    step by step. Returns (summary, trainers).
+    """
+    import random
+
+    import torch
+    from bench_common import run_iteration
+
+    trainers = {name: setup_trainer(make()) for name, make in makers.items()}
+    names = list(trainers)
+    times = {n: [] for n in names}
+    gauss = {n: [] for n in names}
+    work_mem = {n: 0.0 for n in names}
+    before = {n: None for n in names}
     for step in range(iters):
-        t = time.perf_counter()
-        for cb in trainer.callbacks:
-            cb.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
-        trainer.train_iteration(step)
-        for cb in trainer.callbacks:
-            cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+        if step == warmup:
+            before = {n: dict(calls) for n in names}
+        k = step % len(names)
+        for name in names[k:] + names[:k]:
+            trainer = trainers[name]
+            random.seed(step)
+            torch.manual_seed(step)
+            if device == "cuda":
+                torch.cuda.synchronize()
+                resident = torch.cuda.memory_allocated()
+                torch.cuda.reset_peak_memory_stats()
+            t = time.perf_counter()
+            run_iteration(trainer, step)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            times[name].append(time.perf_counter() - t)
+            if device == "cuda":
+                work_mem[name] = max(work_mem[name], (torch.cuda.max_memory_allocated() - resident) / 2**20)
+            gauss[name].append(int(trainer.pipeline.model.num_points))
+    base = names[0]
+    summary = {}
+    for name in names:
+        post = times[name][warmup:]
+        params = sum(p.numel() * p.element_size() for p in trainers[name].pipeline.model.parameters())
+        summary[name] = {
+            "median_ms": 1000 * statistics.median(post),
+            "mean_ms": 1000 * statistics.fmean(post),
+            "p10_ms": 1000 * float(np.quantile(post, 0.1)),
+            "p90_ms": 1000 * float(np.quantile(post, 0.9)),
+            "vs_first": paired_stats(post, times[base][warmup:]) if name != base else None,
+            "iteration_working_memory_mib": work_mem[name] if device == "cuda" else None,
+            "model_parameters_mib": params / 2**20,
+            "gaussians_mean": float(np.mean(gauss[name][warmup:])),
+            "gaussians_end": gauss[name][-1],
+            "iters": iters,
+            "warmup": warmup,
+        }
+    # Calls counted over the timed steps of all variants together (each variant's share is the same path).
+    summary["_rasterizer_calls_timed_steps"] = {k: calls[k] - before[base][k] for k in calls}
+    return summary, trainers
+
+
+def profile_iterations(trainers: dict, names, start_step: int, iters: int, device: str) -> dict:
+    """torch.profiler over `iters` iterations per variant: wall time, GPU kernel time and launches per iteration."""
+    import torch
+    from bench_common import run_iteration
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    out = {}
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device == "cuda" else [])
+    for name in names:
+        trainer = trainers[name]
+        for step in range(start_step, start_step + 3):  # warm the profiler's own first-call costs away
+            run_iteration(trainer, step)
         if device == "cuda":
             torch.cuda.synchronize()
-        times.append(time.perf_counter() - t)
-    model = trainer.pipeline.model
-    peak = torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None
-    post = times[warmup:]
-    return {
-        "median_ms": 1000 * statistics.median(post),
-        "mean_ms": 1000 * statistics.fmean(post),
-        "iters": iters,
-        "warmup": warmup,
-        "peak_mem_mib": peak,
-        "gaussians": int(model.num_points),
-    }
+        with profile(activities=activities) as prof:
+            t = time.perf_counter()
+            for step in range(start_step + 3, start_step + 3 + iters):
+                run_iteration(trainer, step)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            wall = time.perf_counter() - t
+        kernels = [e for e in prof.key_averages() if e.device_type == DeviceType.CUDA]
+        busy = sum(e.self_device_time_total for e in kernels) / 1000 / iters
+        top = sorted(kernels, key=lambda e: -e.self_device_time_total)[:15]
+        out[name] = {
+            "wall_ms_per_iter_profiled": 1000 * wall / iters,
+            "gpu_kernel_ms_per_iter": busy,
+            "kernel_launches_per_iter": sum(e.count for e in kernels) / iters,
+            "top_kernels": [
+                {
+                    "name": e.key[:90],
+                    "ms_per_iter": e.self_device_time_total / 1000 / iters,
+                    "per_iter": e.count / iters,
+                }
+                for e in top
+            ],
+        }
+    return out
+
+
+def depth_term_cost(config_path, reps: int, device: str) -> dict:
+    """The depth term alone, on a trained model's Gaussians at full resolution: forward + backward of
+    A: RGB render, L1; B: RGB+ED render, same L1 (the extra channel); C: B + the masked depth loss. Interleaved."""
+    import torch
+    from nerfstudio.models.splatfacto import get_viewmat
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    from reliable_depth.losses import depth_loss_weights, valid_depth, weighted_squared_error
+    from reliable_depth.rasterizer import rasterization
+
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    model, dm = pipeline.model, pipeline.datamanager
+    data = dm.cached_train[0]
+    cam = dm.train_dataset.cameras[0:1].to(model.device)
+    gt = data["image"].to(model.device)[..., :3].float()
+    gt = gt / 255.0 if gt.max() > 1.5 else gt
+    target = data["depth_image"].to(model.device)
+    m_eff = data["reliability_mask"].to(model.device) & valid_depth(target)
+    target, weights = depth_loss_weights(target, m_eff, "masked", 0.1)
+    params = [model.means, model.quats, model.scales, model.opacities, model.features_dc, model.features_rest]
+    viewmat, K = get_viewmat(cam.camera_to_worlds), cam.get_intrinsics_matrices().to(model.device)
+    W, H = int(cam.width.item()), int(cam.height.item())
+
+    def step(mode: str, depth_loss: bool) -> None:
+        colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
+        render, alpha, _ = rasterization(
+            model.means,
+            model.quats,
+            torch.exp(model.scales),
+            torch.sigmoid(model.opacities).squeeze(-1),
+            colors,
+            viewmat,
+            K,
+            W,
+            H,
+            sh_degree=3,
+            render_mode=mode,
+            packed=False,
+        )
+        loss = (render[0, ..., :3] - gt).abs().mean()
+        if depth_loss:
+            loss = loss + weighted_squared_error(render[0, ..., 3:4], target, weights)
+        torch.autograd.grad(loss, params)
+
+    variants = {"rgb": ("RGB", False), "rgb+ed": ("RGB+ED", False), "rgb+ed+depth_loss": ("RGB+ED", True)}
+    times = {k: [] for k in variants}
+    for r in range(reps + 10):
+        for name, (mode, dl) in variants.items():
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            step(mode, dl)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            if r >= 10:
+                times[name].append(time.perf_counter() - t)
+    res = {k: {"median_ms": 1000 * statistics.median(v)} for k, v in times.items()}
+    res["extra_channel"] = paired_stats(times["rgb+ed"], times["rgb"])
+    res["depth_loss"] = paired_stats(times["rgb+ed+depth_loss"], times["rgb+ed"])
+    res["whole_term"] = paired_stats(times["rgb+ed+depth_loss"], times["rgb"])
+    res.update(gaussians=int(model.num_points), size=f"{W}x{H}", reps=reps)
+    return res
 
 
 def main() -> None:
@@ -167,16 +357,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdbench"))
     parser.add_argument("--out", type=Path, default=Path("/tmp/rdbench_out"))
     parser.add_argument("--smoke", action="store_true", help="tiny settings, to check the script")
-    parser.add_argument(
-        "--controlled-timing",
-        action="store_true",
-        help="only the A/B timing with densification off (same Gaussians in every variant)",
-    )
     args = parser.parse_args()
 
     import torch
 
-    results = {"started": time.strftime("%Y-%m-%d %H:%M:%S")}
+    results = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "commit": os.environ.get("RD_COMMIT")}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     kernel = os.environ.get("RD_GSPLAT_SO")
     if device == "cuda" and kernel:
@@ -196,7 +381,7 @@ def main() -> None:
     scene = unpack_scene(args.scene, args.work)
     smoke = args.smoke
 
-    # 1. Which rasterizer runs: count calls of both paths through the dispatcher.
+    # Which rasterizer runs: both entry points of the dispatcher count their calls.
     import gsplat.rendering
 
     import reliable_depth.rasterizer as rast
@@ -214,24 +399,24 @@ def main() -> None:
 
     gsplat.rendering.rasterization = count_gs
     rast.rasterization_torch = count_torch
+    # On the CPU (smoke runs) gsplat's CUDA backend is absent: the torch path stands in for A so the code runs.
+    fn_a = orig_gs if device == "cuda" else orig_torch
 
-    # 2. Parity on random scenes.
+    # 1. Parity on random scenes.
+    sizes = ((64, 48, 300, 0),) if smoke else ((320, 180, 2000, 0), (1242, 375, 20000, 1))
+    results["parity_random"] = {f"{w}x{h}_n{n}": parity(w, h, n, s, device, fn_a, orig_torch) for w, h, n, s in sizes}
     if device == "cuda":
-        rast.rasterization_torch = orig_torch
-        results["parity_random"] = {
-            f"{w}x{h}_n{n}": parity(w, h, n, s, device) for (w, h, n, s) in ((320, 180, 2000, 0), (1242, 375, 20000, 1))
-        }
-        rast.rasterization_torch = count_torch
         from gsplat.cuda import _backend
 
         results["gsplat_backend_loaded"] = _backend._C is not None
+    save(args.out, results)
 
-    # 3. Per-iteration cost, same scene and seed: stock splatfacto vs splatfacto-masked variants.
     from nerfstudio.configs.method_configs import method_configs
 
     from reliable_depth.alignment import align_scene
     from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
     from reliable_depth.method_configs import splatfacto_masked_config
+    from reliable_depth.pipeline import TrainSettings, evaluate, train
 
     t = time.perf_counter()
     align = align_scene(scene, prior="pydnet")
@@ -239,8 +424,81 @@ def main() -> None:
     results["align"] = {k: align["overall"][k] for k in ("space", "mae", "abs_rel", "rmse", "frames_ok")}
     results["prior_seconds_per_frame_cpu_2core"] = float(np.load(scene / "pydnet_raw.npz")["seconds_per_frame"])
 
-    iters, warmup = (8, 2) if smoke else (1000, 200)
+    def settings(iters, lam, mask=None):
+        return TrainSettings(
+            method="splatfacto-masked",
+            scene=scene,
+            iters=iters,
+            depth_lambda=lam,
+            mask_name=mask,
+            seed=0,
+            device=device,
+            save_every=10**9,
+        )
 
+    # 2. Warm-up (kernels loaded, allocator grown) so that the pipeline's first stage is not the one that pays it.
+    t = time.perf_counter()
+    train(settings(10 if smoke else 100, 0.1), args.work / "warmup")
+    results["warmup_seconds"] = time.perf_counter() - t
+
+    # 3. The three-stage pipeline at full resolution, then global supervision (tau = 1) for comparison.
+    from reliable_depth.masks import build_mask, validate_masks
+    from reliable_depth.pipeline import PipelineSettings, run_pipeline
+
+    p_iters = 10 if smoke else 3000
+    pipe = {}
+    t0 = time.perf_counter()
+    summary = run_pipeline(
+        PipelineSettings(
+            data=scene, output=args.work / "pipeline", iters=p_iters, lam=0.1, tau=0.18, device=device, save_every=10**9
+        ),
+        log=print,
+    )
+    pipe["end_to_end_seconds"] = time.perf_counter() - t0
+    manifest = json.loads((args.work / "pipeline" / "manifest.json").read_text())
+    pipe["stage_seconds"] = {k: v["seconds"] for k, v in manifest["stages"].items()}
+    for stage in ("rgb", "masked"):
+        pipe[f"eval_{stage}_breakdown"] = json.loads((args.work / "pipeline" / stage / "eval.json").read_text())[
+            "seconds"
+        ]
+    rgb_config = Path(manifest["stages"]["train_rgb"]["outputs"]["config"])
+    masked_config = Path(manifest["stages"]["train_masked"]["outputs"]["config"])
+    pipe["rgb_only"] = summary["rgb_only"]
+    pipe["masked_tau0.18"] = summary["masked"]
+    t = time.perf_counter()
+    glob_config = train(settings(p_iters, 0.1), args.work / "global")
+    pipe["global_train_seconds"] = time.perf_counter() - t
+    pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
+    pipe["end_to_end_over_rgb_training"] = pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
+    pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
+    mask_name = summary["mask"]["name"]
+    t = time.perf_counter()
+    meta = build_mask(rgb_config, 0.18, "bench_mask_timing")
+    pipe["mask_seconds_per_view_cached_renders"] = (time.perf_counter() - t) / len(meta["frames"])
+    pipe["mask_fraction"] = meta["overall_fraction"]
+    val = validate_masks(scene, mask_name, "test", (0.14, 0.18, 0.22, 1.0))
+    pipe["validation"] = [
+        {k: r[k] for k in ("tau", "mae_in", "mae_out", "ratio", "mask_fraction")} for r in val["taus"]
+    ]
+    results["pipeline"] = pipe
+    save(args.out, results)
+
+    # 4. Parity on the trained RGB-only checkpoint, every test view.
+    try:
+        results["parity_checkpoint"] = checkpoint_parity(rgb_config, fn_a, orig_torch)
+    except Exception as err:  # keep every number measured so far
+        results["parity_checkpoint"] = {"error": repr(err)}
+    save(args.out, results)
+
+    # 5. The depth term alone on the masked model's Gaussians.
+    try:
+        results["depth_term_cost"] = depth_term_cost(masked_config, 5 if smoke else 300, device)
+    except Exception as err:
+        results["depth_term_cost"] = {"error": repr(err)}
+    save(args.out, results)
+
+    # 6. Per-iteration cost, variants interleaved step by step: with densification (the issue's setting; Gaussian
+    # counts drift apart) and without (identical Gaussian sets), then a kernel profile of the latter.
     def masked(lam, mask=None):
         cfg = splatfacto_masked_config(30000)
         cfg.pipeline.datamanager.data = scene
@@ -258,229 +516,123 @@ def main() -> None:
         cfg.pipeline.datamanager.data = scene
         return cfg
 
-    def prep(cfg, name):
-        cfg.machine.device_type = device
-        cfg.vis = "tensorboard"
-        cfg.output_dir = args.work / "timing"
-        cfg.experiment_name = name
-        cfg.timestamp = "run"
-        cfg.steps_per_save = 10**9
-        cfg.steps_per_eval_image = cfg.steps_per_eval_all_images = cfg.steps_per_eval_batch = 10**9
-        if device == "cpu":
-            cfg.pipeline.model.use_absgrad = cfg.pipeline.model.use_absgrad and cfg.method_name != "splatfacto"
-        return cfg
+    def prep(make, name, densify):
+        def build():
+            cfg = make()
+            cfg.machine.device_type = device
+            cfg.vis = "tensorboard"
+            cfg.output_dir = args.work / "timing"
+            cfg.experiment_name = name
+            cfg.timestamp = "densify" if densify else "fixed"
+            cfg.steps_per_save = 10**9
+            cfg.steps_per_eval_image = cfg.steps_per_eval_all_images = cfg.steps_per_eval_batch = 10**9
+            if not densify:
+                cfg.pipeline.model.warmup_length = 10**9  # refinement never starts: identical Gaussian sets
+            return cfg
 
-    if args.controlled_timing:
-        controlled_timing(args, scene, device, smoke, stock, masked, prep, calls, results)
-        return
+        return build
 
-    # The tau 0.18 mask needs an RGB-only model: the pipeline below makes one; time the masked run after it.
+    variants = {
+        "splatfacto (stock)": stock,
+        "splatfacto-masked lambda=0": lambda: masked(0.0),
+        "splatfacto-masked lambda=0.1 global": lambda: masked(0.1),
+        "splatfacto-masked lambda=0.1 tau=0.18 mask": lambda: masked(0.1, mask_name),
+    }
+    if device == "cpu":
+        variants.pop("splatfacto (stock)")  # stock splatfacto calls .cuda()
     timing = {}
-    for name, cfg in (
-        ("splatfacto (stock)", stock()),
-        ("splatfacto-masked lambda=0", masked(0.0)),
-        ("splatfacto-masked lambda=0.1 global", masked(0.1)),
+    for densify, (iters, warmup) in (
+        (True, (8, 2) if smoke else (1000, 200)),
+        (False, (8, 2) if smoke else (600, 100)),
     ):
-        if device == "cpu" and name.startswith("splatfacto (stock)"):
-            continue  # stock splatfacto calls .cuda()
-        before = dict(calls)
-        timing[name] = timed_training(prep(cfg, name.replace(" ", "_")), iters, warmup, device)
-        timing[name]["rasterizer_calls"] = {k: calls[k] - before[k] for k in calls}
-        print(name, json.dumps(timing[name]))
+        key = "densification_on" if densify else "densification_off"
+        makers = {n: prep(m, n.replace(" ", "_").replace("=", ""), densify) for n, m in variants.items()}
+        timing[key], trainers = interleaved_timing(makers, iters, warmup, device, calls)
+        results["timing"] = timing
+        save(args.out, results)
+        print(key, json.dumps(timing[key])[:1500])
+        if not densify:
+            names = [n for n in trainers if "stock" in n or "mask" in n.split()[-1]]
+            try:
+                results["profile"] = profile_iterations(trainers, names, iters, 3 if smoke else 20, device)
+            except Exception as err:  # the profiler is a diagnostic; the timings above stand without it
+                results["profile"] = {"error": repr(err)}
+        del trainers
+        if device == "cuda":
+            torch.cuda.empty_cache()
 
-    # 4. A short three-stage pipeline at full resolution.
-    from reliable_depth.masks import build_mask, validate_masks
-    from reliable_depth.pipeline import PipelineSettings, run_pipeline  # noqa: I001
-
-    p_iters = 10 if smoke else 3000
-    pipe = {}
-    t0 = time.perf_counter()
-    summary = run_pipeline(
-        PipelineSettings(
-            data=scene, output=args.work / "pipeline", iters=p_iters, lam=0.1, tau=0.18, device=device, save_every=10**9
-        ),
-        log=print,
-    )
-    pipe["end_to_end_seconds"] = time.perf_counter() - t0
-    manifest = json.loads((args.work / "pipeline" / "manifest.json").read_text())
-    pipe["stage_seconds"] = {k: v["seconds"] for k, v in manifest["stages"].items()}
-    rgb_config = Path(manifest["stages"]["train_rgb"]["outputs"]["config"])
-    pipe["rgb_only"] = summary["rgb_only"]
-    pipe["masked_tau0.18"] = summary["masked"]
-    # Global supervision (tau = 1): the same RGB-only stage is not needed, only the masked-stage training.
-    from reliable_depth.pipeline import TrainSettings, evaluate, train
-
-    t = time.perf_counter()
-    glob_config = train(
-        TrainSettings(
-            method="splatfacto-masked",
-            scene=scene,
-            iters=p_iters,
-            depth_lambda=0.1,
-            mask_name=None,
-            seed=0,
-            device=device,
-            save_every=10**9,
-        ),
-        args.work / "global",
-    )
-    glob_out = {"masked": evaluate(glob_config, args.work / "global" / "eval.json")["results"]}
-    pipe["global_seconds"] = time.perf_counter() - t
-    pipe["global_tau1"] = glob_out["masked"]
-    mask_name = summary["mask"]["name"]
-    t = time.perf_counter()
-    meta = build_mask(rgb_config, 0.18, "bench_mask_timing")
-    n_views = len(meta["frames"])
-    pipe["mask_seconds_per_view_cached_renders"] = (time.perf_counter() - t) / n_views
-    pipe["mask_fraction"] = meta["overall_fraction"]
-    val = validate_masks(scene, mask_name, "test", (0.14, 0.18, 0.22, 1.0))
-    pipe["validation"] = [
-        {k: r[k] for k in ("tau", "mae_in", "mae_out", "ratio", "mask_fraction")} for r in val["taus"]
-    ]
-    results["pipeline"] = pipe
-
-    # Per-iteration time with the tau 0.18 mask (needs the mask built above).
-    before = dict(calls)
-    name = "splatfacto-masked lambda=0.1 tau=0.18 mask"
-    timing[name] = timed_training(prep(masked(0.1, mask_name), "masked_tau"), iters, warmup, device)
-    timing[name]["rasterizer_calls"] = {k: calls[k] - before[k] for k in calls}
-    results["timing"] = timing
-    one_training = pipe["stage_seconds"]["train_rgb"]
-    pipe["end_to_end_over_one_training"] = pipe["end_to_end_seconds"] / one_training
-
-    save(args.out, results)
-
-    # 5. Parity on a trained checkpoint: the RGB-only model's Gaussians on a test view.
-    if device == "cuda":
-        try:
-            results["parity_checkpoint"] = checkpoint_parity(rgb_config, orig_gs, orig_torch)
-        except Exception as err:  # keep every number measured so far
-            results["parity_checkpoint"] = {"error": repr(err)}
     results["rasterizer_calls_total"] = calls
     results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     save(args.out, results)
     print_table(results)
 
 
-def controlled_timing(args, scene, device, smoke, stock, masked, prep, calls, results) -> None:
-    """Per-iteration cost with densification off, so every variant renders the same seed Gaussians; variants are
-    interleaved (A B C D A B C D) so drift of the machine affects them alike."""
-    from reliable_depth.masks import build_mask
-    from reliable_depth.pipeline import TrainSettings, train
-
-    rgb = train(
-        TrainSettings(
-            method="splatfacto-masked",
-            scene=scene,
-            iters=20 if smoke else 500,
-            depth_lambda=0.0,
-            mask_name=None,
-            seed=0,
-            device=device,
-            save_every=10**9,
-        ),
-        args.work / "rgb_for_mask",
-    )
-    mask = build_mask(rgb, 0.18, "timing_tau0.18")
-    variants = {
-        "splatfacto (stock)": stock,
-        "splatfacto-masked lambda=0": lambda: masked(0.0),
-        "splatfacto-masked lambda=0.1 global": lambda: masked(0.1),
-        "splatfacto-masked lambda=0.1 tau=0.18 mask": lambda: masked(0.1, "timing_tau0.18"),
-    }
-    iters, warmup = (8, 2) if smoke else (600, 100)
-    timing = {name: [] for name in variants}
-    for rep in range(2):
-        for name, make in variants.items():
-            if device == "cpu" and "stock" in name:
-                continue
-            cfg = prep(make(), f"ab_{rep}_" + name.replace(" ", "_").replace("=", ""))
-            cfg.pipeline.model.warmup_length = 10**9  # no refinement: identical Gaussian sets
-            before = dict(calls)
-            run = timed_training(cfg, iters, warmup, device)
-            run["rasterizer_calls"] = {k: calls[k] - before[k] for k in calls}
-            timing[name].append(run)
-            print(name, rep, json.dumps(run))
-    results["controlled_timing"] = {"mask_fraction": mask["overall_fraction"], "runs": timing}
-    save(args.out, results)
-    base = [r["median_ms"] for r in timing["splatfacto (stock)"]]
-    print(f"\n== {results['machine']['device']} (densification off, {iters} iterations, 2 interleaved repeats) ==")
-    for name, runs in timing.items():
-        med = [r["median_ms"] for r in runs]
-        over = f"{100 * (sum(med) / sum(base) - 1):+.1f}%" if base and med else "n/a"
-        print(
-            f"{name:45s} {' / '.join(f'{m:.2f}' for m in med)} ms/it ({over} vs stock)  "
-            f"{runs[0]['gaussians'] if runs else 0} Gaussians  peak {runs[0]['peak_mem_mib'] if runs else None} MiB"
-        )
-
-
 def save(out: Path, results: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "gpu_bench.json").write_text(json.dumps(results, indent=2, default=str))
-
-
-def checkpoint_parity(rgb_config, gsplat_fn, torch_fn) -> dict:
-    """gsplat vs the torch rasterizer on a trained model's Gaussians, one test view."""
-    import torch
-    from nerfstudio.models.splatfacto import get_viewmat
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(rgb_config, test_mode="test")
-    model = pipeline.model
-    cam = pipeline.datamanager.eval_dataset.cameras[0:1].to(model.device)
-    viewmat = get_viewmat(cam.camera_to_worlds)
-    K = cam.get_intrinsics_matrices().to(model.device)
-    W, H = int(cam.width.item()), int(cam.height.item())
-    colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
-    args_r = (
-        model.means,
-        model.quats,
-        torch.exp(model.scales),
-        torch.sigmoid(model.opacities).squeeze(-1),
-        colors,
-        viewmat,
-        K,
-        W,
-        H,
-    )
-    kw = dict(sh_degree=3, render_mode="RGB+ED", packed=False)
-    with torch.no_grad():
-        a_c, a_a, _ = gsplat_fn(*args_r, **kw)
-        b_c, b_a, _ = torch_fn(*args_r, **kw)
-    seen = a_a > 0.05
-
-    def err(x, y, sel=None):
-        d = (x - y).abs() if sel is None else (x - y).abs()[sel]
-        return {"max_abs": d.max().item(), "mean_abs": d.mean().item()}
-
-    return {
-        "gaussians": int(model.num_points),
-        "size": f"{W}x{H}",
-        "rgb": err(a_c[..., :3], b_c[..., :3]),
-        "alpha": err(a_a, b_a),
-        "depth": err(a_c[..., 3:], b_c[..., 3:], seen),
-    }
+    tmp = out / "gpu_bench.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2, default=str))
+    tmp.replace(out / "gpu_bench.json")
 
 
 def print_table(results: dict) -> None:
-    timing, pipe = results["timing"], results["pipeline"]
-    one_training = pipe["stage_seconds"]["train_rgb"]
-    # Short table, printed last.
     print(f"\n== {results['machine']['device']} ==")
-    base = timing.get("splatfacto (stock)", {}).get("median_ms")
-    for name, tm in timing.items():
-        over = f"{100 * (tm['median_ms'] / base - 1):+.1f}%" if base else "n/a"
+    for key, timing in results["timing"].items():
+        print(f"-- per-iteration cost, {key} (variants interleaved step by step)")
+        for name, tm in timing.items():
+            if name.startswith("_"):
+                continue
+            vs = tm["vs_first"]
+            over = f"{vs['overhead_pct']:+.1f}% [{vs['ci95_ms'][0]:+.2f}, {vs['ci95_ms'][1]:+.2f} ms]" if vs else ""
+            print(
+                f"{name:45s} {tm['median_ms']:7.2f} ms/it {over:30s} {tm['gaussians_mean']:9.0f} Gaussians  "
+                f"work mem {tm['iteration_working_memory_mib']} MiB"
+            )
+        print("   rasterizer calls in timed steps:", timing["_rasterizer_calls_timed_steps"])
+    dt = results["depth_term_cost"]
+    if "error" not in dt:
         print(
-            f"{name:45s} {tm['median_ms']:7.2f} ms/it ({over} vs stock)  peak {tm['peak_mem_mib']} MiB  "
-            f"{tm['gaussians']} Gaussians  calls {tm['rasterizer_calls']}"
+            "depth term alone (%s, %d Gaussians): extra channel %+.3f ms, loss %+.3f ms, whole %+.1f%%"
+            % (
+                dt["size"],
+                dt["gaussians"],
+                dt["extra_channel"]["median_diff_ms"],
+                dt["depth_loss"]["median_diff_ms"],
+                dt["whole_term"]["overhead_pct"],
+            )
         )
-    for key in ("parity_random", "parity_checkpoint"):
-        if key in results:
-            print(key, json.dumps(results[key])[:600])
+    for name, p in results.get("profile", {}).items():
+        if name == "error":
+            continue
+        print(
+            f"profile {name}: wall {p['wall_ms_per_iter_profiled']:.2f} ms, GPU kernels {p['gpu_kernel_ms_per_iter']:.2f}"
+            f" ms, {p['kernel_launches_per_iter']:.0f} launches per iteration"
+        )
+    for key, rnd in results["parity_random"].items():
+        acc = rnd["rgb_over_1e-3_explained"]
+        print(
+            f"parity {key}: rgb max {rnd['rgb']['max_abs']:.2e} mean {rnd['rgb']['mean_abs']:.1e}; >1e-3: "
+            f"{acc['pixels_over']} px, {acc['explained']} explained; max without them {acc['max_abs_without_explained_flips']}"
+        )
+    ck = results.get("parity_checkpoint", {})
+    for i, v in enumerate(ck.get("views", [])):
+        acc = v["rgb_over_1e-3_explained"]
+        print(
+            f"parity checkpoint view {i}: rgb max {v['rgb']['max_abs']:.2e} mean {v['rgb']['mean_abs']:.1e}; >1e-3: "
+            f"{acc['pixels_over']} px, {acc['explained']} explained {acc['explained_by']}; max without them "
+            f"{acc['max_abs_without_explained_flips']}"
+        )
+    pipe = results["pipeline"]
     print(
-        "pipeline end to end %.0f s = %.2f x one training (%.0f s)"
-        % (pipe["end_to_end_seconds"], pipe["end_to_end_over_one_training"], one_training)
+        "pipeline end to end %.1f s = %.2f x the RGB-only training (%.1f s), %.2f x one global-depth training (%.1f s)"
+        % (
+            pipe["end_to_end_seconds"],
+            pipe["end_to_end_over_rgb_training"],
+            pipe["stage_seconds"]["train_rgb"],
+            pipe["end_to_end_over_global_training"],
+            pipe["global_train_seconds"],
+        )
     )
+    print("stages:", {k: round(v, 2) for k, v in pipe["stage_seconds"].items()})
     for label, key in (("RGB-only", "rgb_only"), ("global", "global_tau1"), ("masked 0.18", "masked_tau0.18")):
         r = pipe[key]
         print(
