@@ -58,6 +58,47 @@ class _WeightedSquaredError(torch.autograd.Function):
         return weighted * (2 * grad), None, None
 
 
+ALPHA_EPS = 1e-10
+"""gsplat's floor under alpha when it divides accumulated by expected depth (ED = D / max(alpha, 1e-10))."""
+
+
+class _ExpectedDepthSquaredError(torch.autograd.Function):
+    """sum(w * (D / max(alpha, eps) - target)^2) from accumulated depth D and alpha, in ten kernels forward and
+    backward together (gsplat's ED division, slicing and a generic loss take about twice as many; training is bound
+    by the host launching kernels, so their number is the cost).
+
+    The gradient to alpha leaves out the clamp's zero-gradient region 0 < alpha < eps: a rendered alpha is 0 or at
+    least 1/255 (one Gaussian's smallest contribution), and at alpha = 0, D = 0 makes that gradient 0 anyway.
+    """
+
+    @staticmethod
+    def forward(ctx, acc_depth: Tensor, alpha: Tensor, target: Tensor, weights: Tensor) -> Tensor:
+        safe = alpha.clamp(min=ALPHA_EPS)
+        ed = acc_depth / safe
+        diff = ed - target
+        weighted = diff * weights
+        ctx.save_for_backward(weighted, safe, ed)
+        return torch.dot(weighted.reshape(-1), diff.reshape(-1))
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        weighted, safe, ed = ctx.saved_tensors
+        grad_depth = (weighted / safe).mul_(2 * grad)
+        return grad_depth, (grad_depth * ed).neg_(), None, None
+
+
+def expected_depth_squared_error(acc_depth: Tensor, alpha: Tensor, target: Tensor, weights: Tensor) -> Tensor:
+    """sum(weights * (ED - target)^2) with ED = acc_depth / max(alpha, 1e-10), gsplat's expected depth.
+
+    Takes gsplat's accumulated depth (render mode RGB+D) and alpha, so that the division, the loss and their
+    gradients are one autograd node. Gradients reach `acc_depth` and `alpha`.
+    """
+    for name, t in (("alpha", alpha), ("target", target), ("weights", weights)):
+        if t.shape != acc_depth.shape:
+            raise ValueError(f"shapes differ: acc_depth {tuple(acc_depth.shape)}, {name} {tuple(t.shape)}")
+    return _ExpectedDepthSquaredError.apply(acc_depth, alpha, target, weights)
+
+
 def weighted_squared_error(pred: Tensor, target: Tensor, weights: Tensor) -> Tensor:
     """sum(weights * (pred - target)^2); gradients reach `pred` only. Shapes must match."""
     if pred.shape != target.shape or pred.shape != weights.shape:

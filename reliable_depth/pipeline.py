@@ -151,9 +151,13 @@ def train(s: TrainSettings, out_dir: Path) -> Path:
             return base / "config.yml"
     config.save_config()
     _set_random_seed(s.seed)
+    t0 = time.perf_counter()
     trainer = config.setup(local_rank=0, world_size=1)
     trainer.setup()
+    t1 = time.perf_counter()
     trainer.train()
+    seconds = {"setup": t1 - t0, "train_and_save": time.perf_counter() - t1, "iterations": config.max_num_iterations}
+    write_json(base / "timing.json", seconds)
     return base / "config.yml"
 
 

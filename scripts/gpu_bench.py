@@ -17,6 +17,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -288,66 +289,47 @@ def profile_iterations(trainers: dict, names, start_step: int, iters: int, devic
 
 
 def depth_term_cost(config_path, reps: int, device: str) -> dict:
-    """The depth term alone, on a trained model's Gaussians at full resolution: forward + backward of
-    A: RGB render, L1; B: RGB+ED render, same L1 (the extra channel); C: B + the masked depth loss. Interleaved."""
+    """The depth term alone, through the model's own get_outputs / get_loss_dict on a trained model's Gaussians at
+    full resolution, forward + backward (no optimizer step), interleaved: A: lambda = 0 (RGB render, stock losses);
+    B: lambda > 0 without its loss (the extra channel); C: lambda > 0 (channel + loss)."""
     import torch
-    from nerfstudio.models.splatfacto import get_viewmat
     from nerfstudio.utils.eval_utils import eval_setup
-
-    from reliable_depth.losses import depth_loss_weights, valid_depth, weighted_squared_error
-    from reliable_depth.rasterizer import rasterization
 
     _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     model, dm = pipeline.model, pipeline.datamanager
-    data = dm.cached_train[0]
-    cam = dm.train_dataset.cameras[0:1].to(model.device)
-    gt = data["image"].to(model.device)[..., :3].float()
-    gt = gt / 255.0 if gt.max() > 1.5 else gt
-    target = data["depth_image"].to(model.device)
-    m_eff = data["reliability_mask"].to(model.device) & valid_depth(target)
-    target, weights = depth_loss_weights(target, m_eff, "masked", 0.1)
-    params = [model.means, model.quats, model.scales, model.opacities, model.features_dc, model.features_rest]
-    viewmat, K = get_viewmat(cam.camera_to_worlds), cam.get_intrinsics_matrices().to(model.device)
-    W, H = int(cam.width.item()), int(cam.height.item())
+    model.train()
+    # Past the resolution and SH schedules (full resolution, full SH degree); no optimizer steps are taken.
+    model.step_cb(SimpleNamespace(optimizers={}), 10**6)
+    camera, batch = dm.next_train(0)
+    params = list(model.gauss_params.values())
+    lam = model.config.depth_lambda
 
-    def step(mode: str, depth_loss: bool) -> None:
-        colors = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1)
-        render, alpha, _ = rasterization(
-            model.means,
-            model.quats,
-            torch.exp(model.scales),
-            torch.sigmoid(model.opacities).squeeze(-1),
-            colors,
-            viewmat,
-            K,
-            W,
-            H,
-            sh_degree=3,
-            render_mode=mode,
-            packed=False,
-        )
-        loss = (render[0, ..., :3] - gt).abs().mean()
-        if depth_loss:
-            loss = loss + weighted_squared_error(render[0, ..., 3:4], target, weights)
-        torch.autograd.grad(loss, params)
+    def step(depth_lambda: float, depth_loss: bool) -> None:
+        model.config.depth_lambda = depth_lambda
+        outputs = model.get_outputs(camera)
+        losses = model.get_loss_dict(outputs, batch, model.get_metrics_dict(outputs, batch))
+        if not depth_loss:
+            losses.pop("depth_loss", None)
+        torch.autograd.grad(sum(losses.values()), params, allow_unused=True)
 
-    variants = {"rgb": ("RGB", False), "rgb+ed": ("RGB+ED", False), "rgb+ed+depth_loss": ("RGB+ED", True)}
+    variants = {"lambda0": (0.0, False), "channel_only": (lam, False), "channel_and_loss": (lam, True)}
     times = {k: [] for k in variants}
     for r in range(reps + 10):
-        for name, (mode, dl) in variants.items():
+        for name, (value, dl) in variants.items():
             if device == "cuda":
                 torch.cuda.synchronize()
             t = time.perf_counter()
-            step(mode, dl)
+            step(value, dl)
             if device == "cuda":
                 torch.cuda.synchronize()
             if r >= 10:
                 times[name].append(time.perf_counter() - t)
+    model.config.depth_lambda = lam
     res = {k: {"median_ms": 1000 * statistics.median(v)} for k, v in times.items()}
-    res["extra_channel"] = paired_stats(times["rgb+ed"], times["rgb"])
-    res["depth_loss"] = paired_stats(times["rgb+ed+depth_loss"], times["rgb+ed"])
-    res["whole_term"] = paired_stats(times["rgb+ed+depth_loss"], times["rgb"])
-    res.update(gaussians=int(model.num_points), size=f"{W}x{H}", reps=reps)
+    res["extra_channel"] = paired_stats(times["channel_only"], times["lambda0"])
+    res["depth_loss"] = paired_stats(times["channel_and_loss"], times["channel_only"])
+    res["whole_term"] = paired_stats(times["channel_and_loss"], times["lambda0"])
+    res.update(gaussians=int(model.num_points), size=f"{int(camera.width)}x{int(camera.height)}", reps=reps)
     return res
 
 
@@ -458,6 +440,9 @@ def main() -> None:
     manifest = json.loads((args.work / "pipeline" / "manifest.json").read_text())
     pipe["stage_seconds"] = {k: v["seconds"] for k, v in manifest["stages"].items()}
     for stage in ("rgb", "masked"):
+        pipe[f"train_{stage}_breakdown"] = read_optional(
+            args.work / "pipeline" / stage / "splatfacto-masked" / "run" / "timing.json"
+        )
         pipe[f"eval_{stage}_breakdown"] = json.loads((args.work / "pipeline" / stage / "eval.json").read_text())[
             "seconds"
         ]
@@ -468,6 +453,7 @@ def main() -> None:
     t = time.perf_counter()
     glob_config = train(settings(p_iters, 0.1), args.work / "global")
     pipe["global_train_seconds"] = time.perf_counter() - t
+    pipe["train_global_breakdown"] = read_optional(glob_config.parent / "timing.json")
     pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
     pipe["end_to_end_over_rgb_training"] = pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
     pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
@@ -565,6 +551,14 @@ def main() -> None:
     results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     save(args.out, results)
     print_table(results)
+
+
+def read_optional(path: Path):
+    """A JSON file's content, or None (a missing breakdown must not cost the numbers measured around it)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def save(out: Path, results: dict) -> None:

@@ -90,7 +90,7 @@ def explain_pixel(
     margin: float = 1e-3,
     order_margin: float = 1e-5,
     tol: float = 1e-4,
-    max_candidates: int = 12,
+    max_per_kind: int = 8,
 ) -> Dict:
     """Account for one pixel where implementation A (gsplat) and B (torch) differ; values are RGB + alpha."""
     members = torch.unique(torch.cat([members_a, members_b]))
@@ -123,7 +123,12 @@ def explain_pixel(
         gap = float((dep[j + 1] - dep[j]).abs() / dep[j].abs().clamp(min=1e-12))
         if gap <= order_margin and (keep_a[j] or keep_a[j + 1]):
             cands.append((gap, "order", j))
-    cands = sorted(cands)[:max_candidates]
+    # The nearest few of each kind: near-ties in depth order are common among densified near-duplicates and would
+    # crowd the alpha and transmittance cuts out of one shared list.
+    by_kind: Dict[str, List] = {}
+    for c in sorted(cands):
+        by_kind.setdefault(c[1], []).append(c)
+    cands = [c for kind in by_kind.values() for c in kind[:max_per_kind]]
 
     def value(flips) -> Tensor:
         keep, perm, stop_flip = keep_a.clone(), torch.arange(len(order)), None

@@ -8,6 +8,7 @@ import torch
 from reliable_depth.losses import (
     depth_loss_weights,
     downscale_depth_and_mask,
+    expected_depth_squared_error,
     masked_depth_mse,
     valid_depth,
     weighted_squared_error,
@@ -80,3 +81,29 @@ def test_unsupervised_nan_and_inf_targets_do_not_leak():
 def test_shape_mismatch_is_an_error_not_a_broadcast():
     with pytest.raises(ValueError, match="shapes differ"):
         weighted_squared_error(torch.zeros(4, 4, 1), torch.zeros(4, 4), torch.zeros(4, 4, 1))
+
+
+def test_expected_depth_loss_is_the_masked_mse_of_accumulated_over_alpha():
+    g = torch.Generator().manual_seed(0)
+    alpha = (torch.rand(6, 5, 1, generator=g, dtype=torch.float64) * 0.98 + 0.02).requires_grad_(True)
+    acc = (torch.rand(6, 5, 1, generator=g, dtype=torch.float64) * 20 * alpha.detach()).requires_grad_(True)
+    target = torch.rand(6, 5, 1, generator=g, dtype=torch.float64) * 20 + 1
+    mask = torch.rand(6, 5, 1, generator=g) > 0.3
+    t, w = depth_loss_weights(target, mask, scale=0.1)
+    loss = expected_depth_squared_error(acc, alpha, t, w)
+    ref = 0.1 * masked_depth_mse(acc / alpha, target, mask)
+    assert torch.isclose(loss, ref)
+    grads = torch.autograd.grad(loss, (acc, alpha))
+    ref_grads = torch.autograd.grad(ref, (acc, alpha))
+    assert all(torch.allclose(a, b) for a, b in zip(grads, ref_grads))
+    assert torch.autograd.gradcheck(lambda d, a: expected_depth_squared_error(d, a, t, w), (acc, alpha))
+
+
+def test_expected_depth_loss_at_empty_pixels_matches_gsplats_clamped_division():
+    acc = torch.tensor([[0.0], [3.0]], requires_grad=True)
+    alpha = torch.tensor([[0.0], [0.5]], requires_grad=True)  # nothing rendered at the first pixel
+    t, w = depth_loss_weights(torch.tensor([[4.0], [4.0]]), torch.ones(2, 1, dtype=torch.bool))
+    loss = expected_depth_squared_error(acc, alpha, t, w)
+    loss.backward()
+    assert loss.item() == (16.0 + 4.0) / 2  # ED = 0 where alpha = 0, as gsplat's D / max(alpha, 1e-10)
+    assert alpha.grad[0].item() == 0.0 and torch.isfinite(acc.grad).all()

@@ -89,7 +89,9 @@ def test_mask_gates_the_depth_loss(scene, tmp_path):
     gated = model.get_loss_dict(outputs, dict(batch, reliability_mask=half))["depth_loss"]
     target = batch["depth_image"]
     m_eff = half & (target > 0)
-    expected = 0.1 * ((outputs["depth"] - target)[m_eff] ** 2).mean()
+    assert outputs["depth"] is None  # training reads accumulated depth; expected depth is formed inside the loss
+    expected_depth = outputs["accumulated_depth"] / outputs["accumulation"].clamp(min=1e-10)
+    expected = 0.1 * ((expected_depth - target)[m_eff] ** 2).mean()
     assert torch.isclose(gated, expected) and not torch.isclose(gated, full)
     none = dict(batch, reliability_mask=torch.zeros_like(half))
     assert model.get_loss_dict(outputs, none)["depth_loss"].item() == 0.0
@@ -110,3 +112,15 @@ def test_eval_images_are_nerfstudios_pixels_and_names(scene, tmp_path):
     for name in names:  # same pixels as torchvision's save_image
         assert (read_image(ours / name) == read_image(stock / name)).all(), name
     assert m_ours["psnr"] == m_stock["psnr"] and m_ours["lpips"] is None
+
+
+def test_training_depth_is_the_expected_depth_evaluation_renders(scene, tmp_path):
+    trainer = make_trainer(scene, tmp_path, 3, depth_lambda=0.1, num_downscales=0, output_depth_during_training=True)
+    model = trainer.pipeline.model
+    model.step_cb(trainer.optimizers, 0)
+    camera, _ = trainer.pipeline.datamanager.next_train(0)
+    train_depth = model(camera)["depth"].detach()
+    model.eval()
+    with torch.no_grad():
+        eval_depth = model.get_outputs_for_camera(camera)["depth"]
+    assert torch.allclose(train_depth, eval_depth, rtol=1e-5, atol=1e-5)  # RGB+D / alpha == gsplat's RGB+ED

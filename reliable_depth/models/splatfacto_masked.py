@@ -1,8 +1,8 @@
 """Splatfacto with a reliability-masked depth prior loss (the paper's Splatfacto backbone).
 
 L = L_rgb + depth_lambda * mean over M_eff of (d_hat - d)^2, M_eff = reliability mask AND valid depth target,
-where d_hat is the expected z-depth gsplat renders as the fourth channel (RGB+ED) and d the aligned prior. With
-depth_lambda = 0 training renders RGB only, like stock Splatfacto.
+where d_hat is gsplat's expected z-depth (accumulated depth, a fourth channel, over alpha) and d the aligned prior.
+With depth_lambda = 0 training renders RGB only, like stock Splatfacto.
 """
 
 from __future__ import annotations
@@ -14,7 +14,13 @@ import torch
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 
-from reliable_depth.losses import depth_loss_weights, downscale_depth_and_mask, valid_depth, weighted_squared_error
+from reliable_depth.losses import (
+    ALPHA_EPS,
+    depth_loss_weights,
+    downscale_depth_and_mask,
+    expected_depth_squared_error,
+    valid_depth,
+)
 from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, depth_eval_images, depth_metrics, offline_lpips
 from reliable_depth.rasterizer import rasterization
 
@@ -82,8 +88,12 @@ class SplatfactoMaskedModel(SplatfactoModel):
         self.last_size = (H, W)
         camera.rescale_output_resolution(scale)
 
-        depth_needed = self.config.depth_lambda > 0 or self.config.output_depth_during_training
-        render_mode = "RGB+ED" if depth_needed or not self.training else "RGB"
+        if self.training and self.config.depth_lambda > 0:
+            render_mode = "RGB+D"  # the loss divides by alpha itself (see expected_depth_squared_error)
+        elif self.training and not self.config.output_depth_during_training:
+            render_mode = "RGB"
+        else:
+            render_mode = "RGB+ED"
         if self.config.sh_degree > 0:
             sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
         else:
@@ -113,21 +123,24 @@ class SplatfactoMaskedModel(SplatfactoModel):
                 self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
             )
 
+        # One split, not two slices: its backward is one concatenation instead of zero-filled copies and a sum.
+        rgb, extra = (render, None) if render_mode == "RGB" else render.split([3, 1], dim=-1)
         background = self._get_background_color()
-        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
+        rgb = torch.clamp(rgb + (1 - alpha) * background, 0.0, 1.0)
         if self.config.use_bilateral_grid and self.training and camera.metadata and "cam_idx" in camera.metadata:
             rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
-        depth = None
-        if render_mode == "RGB+ED":
-            depth = render[..., 3:4]
-            if not self.training or self.config.output_depth_during_training:
-                # Empty pixels shown at the far end, as Splatfacto does; the loss does not need it (no Gaussian
-                # there to receive a gradient), so plain training skips the extra reduction.
-                depth = torch.where(alpha > 0, depth, depth.detach().max())
-            depth = depth.squeeze(0)
+        outputs = {"rgb": rgb.squeeze(0), "depth": None, "accumulation": alpha.squeeze(0)}
+        if render_mode == "RGB+D":
+            outputs["accumulated_depth"] = extra.squeeze(0)
+            if self.config.output_depth_during_training:
+                extra = extra / alpha.clamp(min=ALPHA_EPS)  # gsplat's expected depth
+        if extra is not None and (render_mode == "RGB+ED" or self.config.output_depth_during_training):
+            # Empty pixels shown at the far end, as Splatfacto does.
+            outputs["depth"] = torch.where(alpha > 0, extra, extra.detach().max()).squeeze(0)
         if background.shape[0] == 3 and not self.training:
             background = background.expand(H, W, 3)
-        return {"rgb": rgb.squeeze(0), "depth": depth, "accumulation": alpha.squeeze(0), "background": background}
+        outputs["background"] = background
+        return outputs
 
     def depth_supervision(self, batch: Dict) -> Tuple[torch.Tensor, torch.Tensor]:
         """Depth target and loss weights (depth_lambda and the normalisation over M_eff folded in) at the current
@@ -153,7 +166,9 @@ class SplatfactoMaskedModel(SplatfactoModel):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if self.training and self.config.depth_lambda > 0:
             target, weights = self.depth_supervision(batch)
-            loss_dict["depth_loss"] = weighted_squared_error(outputs["depth"], target, weights)
+            loss_dict["depth_loss"] = expected_depth_squared_error(
+                outputs["accumulated_depth"], outputs["accumulation"], target, weights
+            )
         return loss_dict
 
     @torch.no_grad()
