@@ -627,6 +627,7 @@ def print_table(results: dict) -> None:
         )
     )
     print("stages:", {k: round(v, 2) for k, v in pipe["stage_seconds"].items()})
+    print("training setup / train+save:", {k: pipe.get(f"train_{k}_breakdown") for k in ("rgb", "masked", "global")})
     for label, key in (("RGB-only", "rgb_only"), ("global", "global_tau1"), ("masked 0.18", "masked_tau0.18")):
         r = pipe[key]
         print(
