@@ -8,13 +8,14 @@ from its latest checkpoint (saved every `save_every` steps).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, List, Literal, Optional, Union
+from typing import Callable, Dict, Iterator, List, Literal, Optional, Union
 
 from reliable_depth.io import DataError, read_json, write_json
 
@@ -135,6 +136,29 @@ def run_dir(config) -> Path:
     return Path(config.get_base_dir())
 
 
+@contextlib.contextmanager
+def own_event_writers() -> Iterator[None]:
+    """Give one training nerfstudio's event writers to itself, and close them after it.
+
+    nerfstudio keeps its writers in a module-level list that every Trainer.setup appends to and nothing empties: in
+    a process that trains several runs (this pipeline, a sweep) each later run would also log into every earlier
+    run's tensorboard file and print one progress table per earlier run, a cost that grows run by run.
+    """
+    import nerfstudio.configs.base_config  # noqa: F401  (writer and base_config import each other; this order works)
+    from nerfstudio.utils import writer
+
+    saved = list(writer.EVENT_WRITERS)
+    writer.EVENT_WRITERS.clear()
+    try:
+        yield
+    finally:
+        for w in writer.EVENT_WRITERS:
+            if getattr(w, "tb_writer", None) is not None:
+                w.tb_writer.close()
+        writer.EVENT_WRITERS[:] = saved
+        writer.EVENT_STORAGE.clear()
+
+
 def train(s: TrainSettings, out_dir: Path) -> Path:
     """Train (or resume from the latest checkpoint) and return the run's config.yml."""
     from nerfstudio.scripts.train import _set_random_seed
@@ -151,11 +175,12 @@ def train(s: TrainSettings, out_dir: Path) -> Path:
             return base / "config.yml"
     config.save_config()
     _set_random_seed(s.seed)
-    t0 = time.perf_counter()
-    trainer = config.setup(local_rank=0, world_size=1)
-    trainer.setup()
-    t1 = time.perf_counter()
-    trainer.train()
+    with own_event_writers():
+        t0 = time.perf_counter()
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        t1 = time.perf_counter()
+        trainer.train()
     seconds = {"setup": t1 - t0, "train_and_save": time.perf_counter() - t1, "iterations": config.max_num_iterations}
     write_json(base / "timing.json", seconds)
     return base / "config.yml"

@@ -138,3 +138,32 @@ def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path):
     assert summary["tau"] == expected == summary["mask"]["tau"]
     tables = experiment_report(out, tmp_path / "report")
     assert f"auto tau = {expected:g}" in tables["auto_tau"] and "<- auto" in tables["auto_tau"]
+
+
+def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
+    import nerfstudio.configs.base_config  # noqa: F401  (before writer: the two import each other)
+    from nerfstudio.utils import writer
+
+    from reliable_depth.pipeline import TrainSettings, train
+
+    def settings(lam):
+        return TrainSettings(
+            method="splatfacto-masked",
+            scene=scene,
+            iters=12,
+            depth_lambda=lam,
+            mask_name=None,
+            seed=0,
+            depth_dir="lidar_depth",
+            device="cpu",
+            save_every=100,
+        )
+
+    first = train(settings(0.0), tmp_path / "first").parent
+    events = sorted(first.glob("events.out.tfevents.*"))
+    assert events and writer.EVENT_WRITERS == []
+    size = events[0].stat().st_size
+    second = train(settings(0.1), tmp_path / "second").parent
+    assert events[0].stat().st_size == size  # the second run wrote nothing into the first run's log
+    assert sorted(first.glob("events.out.tfevents.*")) == events and list(second.glob("events.out.tfevents.*"))
+    assert json.loads((second / "timing.json").read_text())["iterations"] == 12
