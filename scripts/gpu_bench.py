@@ -339,6 +339,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdbench"))
     parser.add_argument("--out", type=Path, default=Path("/tmp/rdbench_out"))
     parser.add_argument("--smoke", action="store_true", help="tiny settings, to check the script")
+    parser.add_argument(
+        "--timing-only",
+        action="store_true",
+        help="only the per-iteration timings and the depth term alone (a replicate on another host)",
+    )
     args = parser.parse_args()
 
     import torch
@@ -357,6 +362,8 @@ def main() -> None:
         "gsplat": gsplat.__version__,
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
+        "cpu_model": cpu_model(),
+        "load_average_at_start": os.getloadavg(),
     }
     print(json.dumps(results["machine"]))
     args.work.mkdir(parents=True, exist_ok=True)
@@ -386,6 +393,7 @@ def main() -> None:
 
     # 1. Parity on random scenes.
     sizes = ((64, 48, 300, 0),) if smoke else ((320, 180, 2000, 0), (1242, 375, 20000, 1))
+    sizes = () if args.timing_only else sizes
     results["parity_random"] = {f"{w}x{h}_n{n}": parity(w, h, n, s, device, fn_a, orig_torch) for w, h, n, s in sizes}
     if device == "cuda":
         from gsplat.cuda import _backend
@@ -423,58 +431,73 @@ def main() -> None:
     train(settings(10 if smoke else 100, 0.1), args.work / "warmup")
     results["warmup_seconds"] = time.perf_counter() - t
 
-    # 3. The three-stage pipeline at full resolution, then global supervision (tau = 1) for comparison.
-    from reliable_depth.masks import build_mask, validate_masks
-    from reliable_depth.pipeline import PipelineSettings, run_pipeline
+    from reliable_depth.masks import build_mask
 
-    p_iters = 10 if smoke else 3000
-    pipe = {}
-    t0 = time.perf_counter()
-    summary = run_pipeline(
-        PipelineSettings(
-            data=scene, output=args.work / "pipeline", iters=p_iters, lam=0.1, tau=0.18, device=device, save_every=10**9
-        ),
-        log=print,
-    )
-    pipe["end_to_end_seconds"] = time.perf_counter() - t0
-    manifest = json.loads((args.work / "pipeline" / "manifest.json").read_text())
-    pipe["stage_seconds"] = {k: v["seconds"] for k, v in manifest["stages"].items()}
-    for stage in ("rgb", "masked"):
-        pipe[f"train_{stage}_breakdown"] = read_optional(
-            args.work / "pipeline" / stage / "splatfacto-masked" / "run" / "timing.json"
+    if args.timing_only:
+        # An RGB-only model for the tau 0.18 mask and a masked model for the depth term alone.
+        rgb_config = train(settings(20 if smoke else 500, 0.0), args.work / "rgb_for_mask")
+        mask_name = "timing_tau0.18"
+        build_mask(rgb_config, 0.18, mask_name)
+        masked_config = train(settings(20 if smoke else 500, 0.1, mask_name), args.work / "masked_for_cost")
+    else:
+        # 3. The three-stage pipeline at full resolution, then global supervision (tau = 1) for comparison.
+        from reliable_depth.masks import build_mask, validate_masks
+        from reliable_depth.pipeline import PipelineSettings, run_pipeline
+
+        p_iters = 10 if smoke else 3000
+        pipe = {}
+        t0 = time.perf_counter()
+        summary = run_pipeline(
+            PipelineSettings(
+                data=scene,
+                output=args.work / "pipeline",
+                iters=p_iters,
+                lam=0.1,
+                tau=0.18,
+                device=device,
+                save_every=10**9,
+            ),
+            log=print,
         )
-        pipe[f"eval_{stage}_breakdown"] = json.loads((args.work / "pipeline" / stage / "eval.json").read_text())[
-            "seconds"
+        pipe["end_to_end_seconds"] = time.perf_counter() - t0
+        manifest = json.loads((args.work / "pipeline" / "manifest.json").read_text())
+        pipe["stage_seconds"] = {k: v["seconds"] for k, v in manifest["stages"].items()}
+        for stage in ("rgb", "masked"):
+            pipe[f"train_{stage}_breakdown"] = read_optional(
+                args.work / "pipeline" / stage / "splatfacto-masked" / "run" / "timing.json"
+            )
+            pipe[f"eval_{stage}_breakdown"] = json.loads((args.work / "pipeline" / stage / "eval.json").read_text())[
+                "seconds"
+            ]
+        rgb_config = Path(manifest["stages"]["train_rgb"]["outputs"]["config"])
+        masked_config = Path(manifest["stages"]["train_masked"]["outputs"]["config"])
+        pipe["rgb_only"] = summary["rgb_only"]
+        pipe["masked_tau0.18"] = summary["masked"]
+        t = time.perf_counter()
+        glob_config = train(settings(p_iters, 0.1), args.work / "global")
+        pipe["global_train_seconds"] = time.perf_counter() - t
+        pipe["train_global_breakdown"] = read_optional(glob_config.parent / "timing.json")
+        pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
+        pipe["end_to_end_over_rgb_training"] = pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
+        pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
+        mask_name = summary["mask"]["name"]
+        t = time.perf_counter()
+        meta = build_mask(rgb_config, 0.18, "bench_mask_timing")
+        pipe["mask_seconds_per_view_cached_renders"] = (time.perf_counter() - t) / len(meta["frames"])
+        pipe["mask_fraction"] = meta["overall_fraction"]
+        val = validate_masks(scene, mask_name, "test", (0.14, 0.18, 0.22, 1.0))
+        pipe["validation"] = [
+            {k: r[k] for k in ("tau", "mae_in", "mae_out", "ratio", "mask_fraction")} for r in val["taus"]
         ]
-    rgb_config = Path(manifest["stages"]["train_rgb"]["outputs"]["config"])
-    masked_config = Path(manifest["stages"]["train_masked"]["outputs"]["config"])
-    pipe["rgb_only"] = summary["rgb_only"]
-    pipe["masked_tau0.18"] = summary["masked"]
-    t = time.perf_counter()
-    glob_config = train(settings(p_iters, 0.1), args.work / "global")
-    pipe["global_train_seconds"] = time.perf_counter() - t
-    pipe["train_global_breakdown"] = read_optional(glob_config.parent / "timing.json")
-    pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
-    pipe["end_to_end_over_rgb_training"] = pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
-    pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
-    mask_name = summary["mask"]["name"]
-    t = time.perf_counter()
-    meta = build_mask(rgb_config, 0.18, "bench_mask_timing")
-    pipe["mask_seconds_per_view_cached_renders"] = (time.perf_counter() - t) / len(meta["frames"])
-    pipe["mask_fraction"] = meta["overall_fraction"]
-    val = validate_masks(scene, mask_name, "test", (0.14, 0.18, 0.22, 1.0))
-    pipe["validation"] = [
-        {k: r[k] for k in ("tau", "mae_in", "mae_out", "ratio", "mask_fraction")} for r in val["taus"]
-    ]
-    results["pipeline"] = pipe
-    save(args.out, results)
+        results["pipeline"] = pipe
+        save(args.out, results)
 
-    # 4. Parity on the trained RGB-only checkpoint, every test view.
-    try:
-        results["parity_checkpoint"] = checkpoint_parity(rgb_config, fn_a, orig_torch)
-    except Exception as err:  # keep every number measured so far
-        results["parity_checkpoint"] = {"error": repr(err)}
-    save(args.out, results)
+        # 4. Parity on the trained RGB-only checkpoint, every test view.
+        try:
+            results["parity_checkpoint"] = checkpoint_parity(rgb_config, fn_a, orig_torch)
+        except Exception as err:  # keep every number measured so far
+            results["parity_checkpoint"] = {"error": repr(err)}
+        save(args.out, results)
 
     # 5. The depth term alone on the masked model's Gaussians.
     try:
@@ -553,6 +576,17 @@ def main() -> None:
     print_table(results)
 
 
+def cpu_model() -> str:
+    """The host's processor: the training iteration is bound by the host launching kernels, so it matters."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def read_optional(path: Path):
     """A JSON file's content, or None (a missing breakdown must not cost the numbers measured around it)."""
     try:
@@ -615,6 +649,8 @@ def print_table(results: dict) -> None:
             f"{acc['pixels_over']} px, {acc['explained']} explained {acc['explained_by']}; max without them "
             f"{acc['max_abs_without_explained_flips']}"
         )
+    if "pipeline" not in results:
+        return
     pipe = results["pipeline"]
     print(
         "pipeline end to end %.1f s = %.2f x the RGB-only training (%.1f s), %.2f x one global-depth training (%.1f s)"
