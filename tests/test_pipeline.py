@@ -159,9 +159,10 @@ def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
             save_every=100,
         )
 
+    before = list(writer.EVENT_WRITERS)  # other tests' trainers may have left theirs
     first = train(settings(0.0), tmp_path / "first").parent
     events = sorted(first.glob("events.out.tfevents.*"))
-    assert events and writer.EVENT_WRITERS == []
+    assert events and writer.EVENT_WRITERS == before
     size = events[0].stat().st_size
     second = train(settings(0.1), tmp_path / "second").parent
     assert events[0].stat().st_size == size  # the second run wrote nothing into the first run's log
