@@ -159,6 +159,43 @@ def checkpoint_parity(config_path, fn_a, fn_b) -> dict:
     return {"gaussians": int(model.num_points), "size": f"{int(cams.width[0])}x{int(cams.height[0])}", "views": views}
 
 
+def checkpoint_gradients(config_path, fn_a, fn_b, view: int = 0) -> dict:
+    """Gradients of both rasterizers on a trained model's Gaussians (one test view), same loss as `parity`."""
+    import torch
+    from nerfstudio.models.splatfacto import get_viewmat
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    model = pipeline.model
+    cam = pipeline.datamanager.eval_dataset.cameras[view : view + 1].to(model.device)
+    W, H = int(cam.width.item()), int(cam.height.item())
+    leaves = [
+        model.means.detach(),
+        model.quats.detach(),
+        torch.exp(model.scales).detach(),
+        torch.sigmoid(model.opacities).squeeze(-1).detach(),
+        torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach(),
+    ]
+    viewmat, K = get_viewmat(cam.camera_to_worlds), cam.get_intrinsics_matrices().to(model.device)
+    grads = {}
+    for name, fn in (("a", fn_a), ("b", fn_b)):
+        params = [t.clone().requires_grad_(True) for t in leaves]
+        colors, alphas, _ = fn(*params, viewmat, K, W, H, sh_degree=3, render_mode="RGB+ED", packed=False)
+        w = torch.linspace(0, 1, colors.numel(), device=colors.device).reshape(colors.shape)
+        ((colors * w).sum() + alphas.sum()).backward()
+        grads[name] = [p.grad for p in params]
+    res = {"gaussians": int(model.num_points), "view": view}
+    for key, ga, gb in zip(("means", "quats", "scales", "opacities", "sh"), grads["a"], grads["b"]):
+        d = (ga - gb).abs()
+        res[f"grad_{key}"] = {
+            "max_abs": d.max().item(),
+            "mean_abs": d.mean().item(),
+            "ref_max_abs": ga.abs().max().item(),
+            "p99.99_abs": torch.quantile(d.reshape(-1).float()[: 1 << 24].cpu(), 0.9999).item(),
+        }
+    return res
+
+
 def paired_stats(times: list, base: list) -> dict:
     """Median of per-step differences to the baseline (same step, same image), with a bootstrap 95 % interval."""
     diffs = np.asarray(times) - np.asarray(base)
@@ -498,6 +535,11 @@ def main() -> None:
         except Exception as err:  # keep every number measured so far
             results["parity_checkpoint"] = {"error": repr(err)}
         save(args.out, results)
+        try:
+            results["parity_checkpoint_gradients"] = checkpoint_gradients(rgb_config, fn_a, orig_torch)
+        except Exception as err:
+            results["parity_checkpoint_gradients"] = {"error": repr(err)}
+        save(args.out, results)
 
     # 5. The depth term alone on the masked model's Gaussians.
     try:
@@ -648,6 +690,16 @@ def print_table(results: dict) -> None:
             f"parity checkpoint view {i}: rgb max {v['rgb']['max_abs']:.2e} mean {v['rgb']['mean_abs']:.1e}; >1e-3: "
             f"{acc['pixels_over']} px, {acc['explained']} explained {acc['explained_by']}; max without them "
             f"{acc['max_abs_without_explained_flips']}"
+        )
+    grads = results.get("parity_checkpoint_gradients", {})
+    if "error" not in grads and grads:
+        print(
+            "parity checkpoint gradients (view 0): "
+            + ", ".join(
+                f"{k[5:]} {v['max_abs']:.2e} of {v['ref_max_abs']:.2e}"
+                for k, v in grads.items()
+                if k.startswith("grad")
+            )
         )
     if "pipeline" not in results:
         return
