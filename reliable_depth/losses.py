@@ -2,9 +2,10 @@
 
 L_depth = mean over M_eff of (d_hat - d)^2 with M_eff = reliability mask AND valid depth (the paper's eq. 6).
 
-Training evaluates it as sum(w * (d_hat - d)^2) with per-pixel weights w = M_eff / |M_eff| (lambda folded in), which
-are fixed per image: the weights and a sanitised target are built once (`depth_loss_weights`), and each step costs
-three kernels forward and two backward (`weighted_squared_error`).
+Both forms evaluate sum(w * (d_hat - d)^2) with per-pixel weights w = M_eff / |M_eff| (lambda may be folded in) and
+a sanitised target (`depth_loss_weights`): `expected_depth_squared_error` for Splatfacto, whose weights are fixed per
+image and built once, taking gsplat's accumulated depth and alpha; `masked_depth_mse` / `weighted_squared_error` for
+per-ray batches (Mip-NeRF-360), whose depth is already expected depth.
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def downscale_depth_and_mask(
         return depth, mask
     w = mask.to(depth.dtype)
     summed = F.avg_pool2d((torch.where(mask, depth, torch.zeros_like(depth))).permute(2, 0, 1), factor) * factor**2
-    counts = F.avg_pool2d(w.permute(2, 0, 1), factor) * factor * factor
+    counts = F.avg_pool2d(w.permute(2, 0, 1), factor) * factor**2
     coarse_mask = counts > 0.5
     coarse_depth = torch.where(coarse_mask, summed / counts.clamp(min=1), torch.zeros_like(summed))
     return coarse_depth.permute(1, 2, 0), coarse_mask.permute(1, 2, 0)

@@ -183,6 +183,7 @@ def explain_pixels(
     diff = (rgb_a - rgb_b).abs().amax(-1)
     flat = diff.reshape(-1)
     over = torch.nonzero(flat > threshold).squeeze(-1)
+    n_over = len(over)
     over = over[torch.argsort(flat[over], descending=True)][:max_pixels].cpu()
     p64 = project64(*params, width, height, sh_degree)
     m2d_a = meta_a["means2d"][0].detach().cpu()
@@ -204,10 +205,10 @@ def explain_pixels(
             kinds[k] = kinds.get(k, 0) + 1
     radii_differ = int((meta_a["radii"][0].cpu() != meta_b["radii"][0].cpu()).sum())
     below = flat[flat <= threshold]
-    complete = len(rows) == int((flat > threshold).sum())
+    complete = len(rows) == n_over
     return {
         "threshold": threshold,
-        "pixels_over": int((flat > threshold).sum()),
+        "pixels_over": n_over,
         "analysed": len(rows),
         "explained": len(rows) - len(unexplained),
         "explained_by": kinds,

@@ -132,9 +132,9 @@ class SplatfactoMaskedModel(SplatfactoModel):
         outputs = {"rgb": rgb.squeeze(0), "depth": None, "accumulation": alpha.squeeze(0)}
         if render_mode == "RGB+D":
             outputs["accumulated_depth"] = extra.squeeze(0)
-            if self.config.output_depth_during_training:
-                extra = extra / alpha.clamp(min=ALPHA_EPS)  # gsplat's expected depth
-        if extra is not None and (render_mode == "RGB+ED" or self.config.output_depth_during_training):
+            # The loss forms expected depth itself; here it is only for display, when asked for.
+            extra = extra / alpha.clamp(min=ALPHA_EPS) if self.config.output_depth_during_training else None
+        if extra is not None:
             # Empty pixels shown at the far end, as Splatfacto does.
             outputs["depth"] = torch.where(alpha > 0, extra, extra.detach().max()).squeeze(0)
         if background.shape[0] == 3 and not self.training:
