@@ -111,80 +111,19 @@ def compare_renders(params, width, height, fn_a, fn_b, sh_degree=3):
     }
 
 
-def parity(width, height, n, seed, device, fn_a, fn_b):
-    """Rasterizer A (gsplat CUDA) vs B (torch) on one random scene: outputs, per-pixel account, gradients."""
+def compare_gradients(params, width, height, fn_a, fn_b) -> dict:
+    """Gradients of a fixed weighting of both rasterizers' outputs w.r.t. the Gaussians (params: the 7 rasterizer
+    inputs, camera last): max, mean and 99.99th percentile of the absolute difference, and A's largest gradient."""
     import torch
 
-    scene = random_scene(n, width, height, device, seed)
-    res = compare_renders(scene, width, height, fn_a, fn_b)
     grads = {}
     for name, fn in (("a", fn_a), ("b", fn_b)):
-        params = [t.clone().requires_grad_(True) for t in scene[:5]]
-        colors, alphas, _ = fn(*params, *scene[5:], width, height, sh_degree=3, render_mode="RGB+ED", packed=False)
-        w = torch.linspace(0, 1, colors.numel(), device=device).reshape(colors.shape)
-        ((colors * w).sum() + alphas.sum()).backward()
-        grads[name] = [p.grad for p in params]
-    for key, ga, gb in zip(("means", "quats", "scales", "opacities", "sh"), grads["a"], grads["b"]):
-        res[f"grad_{key}"] = {
-            "max_abs": (ga - gb).abs().max().item(),
-            "mean_abs": (ga - gb).abs().mean().item(),
-            "ref_max_abs": ga.abs().max().item(),
-        }
-    return res
-
-
-def checkpoint_parity(config_path, fn_a, fn_b) -> dict:
-    """gsplat vs the torch rasterizer on a trained model's Gaussians, every test view."""
-    import torch
-    from nerfstudio.models.splatfacto import get_viewmat
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
-    model = pipeline.model
-    cams = pipeline.datamanager.eval_dataset.cameras
-    shs = torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach()
-    views = []
-    for i in range(len(cams)):
-        cam = cams[i : i + 1].to(model.device)
-        params = [
-            model.means.detach(),
-            model.quats.detach(),
-            torch.exp(model.scales).detach(),
-            torch.sigmoid(model.opacities).squeeze(-1).detach(),
-            shs,
-            get_viewmat(cam.camera_to_worlds),
-            cam.get_intrinsics_matrices().to(model.device),
-        ]
-        views.append(compare_renders(params, int(cam.width.item()), int(cam.height.item()), fn_a, fn_b))
-    return {"gaussians": int(model.num_points), "size": f"{int(cams.width[0])}x{int(cams.height[0])}", "views": views}
-
-
-def checkpoint_gradients(config_path, fn_a, fn_b, view: int = 0) -> dict:
-    """Gradients of both rasterizers on a trained model's Gaussians (one test view), same loss as `parity`."""
-    import torch
-    from nerfstudio.models.splatfacto import get_viewmat
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
-    model = pipeline.model
-    cam = pipeline.datamanager.eval_dataset.cameras[view : view + 1].to(model.device)
-    W, H = int(cam.width.item()), int(cam.height.item())
-    leaves = [
-        model.means.detach(),
-        model.quats.detach(),
-        torch.exp(model.scales).detach(),
-        torch.sigmoid(model.opacities).squeeze(-1).detach(),
-        torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach(),
-    ]
-    viewmat, K = get_viewmat(cam.camera_to_worlds), cam.get_intrinsics_matrices().to(model.device)
-    grads = {}
-    for name, fn in (("a", fn_a), ("b", fn_b)):
-        params = [t.clone().requires_grad_(True) for t in leaves]
-        colors, alphas, _ = fn(*params, viewmat, K, W, H, sh_degree=3, render_mode="RGB+ED", packed=False)
+        leaves = [t.detach().clone().requires_grad_(True) for t in params[:5]]
+        colors, alphas, _ = fn(*leaves, *params[5:], width, height, sh_degree=3, render_mode="RGB+ED", packed=False)
         w = torch.linspace(0, 1, colors.numel(), device=colors.device).reshape(colors.shape)
         ((colors * w).sum() + alphas.sum()).backward()
-        grads[name] = [p.grad for p in params]
-    res = {"gaussians": int(model.num_points), "view": view}
+        grads[name] = [t.grad for t in leaves]
+    res = {}
     for key, ga, gb in zip(("means", "quats", "scales", "opacities", "sh"), grads["a"], grads["b"]):
         d = (ga - gb).abs()
         res[f"grad_{key}"] = {
@@ -194,6 +133,51 @@ def checkpoint_gradients(config_path, fn_a, fn_b, view: int = 0) -> dict:
             "p99.99_abs": torch.quantile(d.reshape(-1).float()[: 1 << 24].cpu(), 0.9999).item(),
         }
     return res
+
+
+def parity(width, height, n, seed, device, fn_a, fn_b):
+    """Rasterizer A (gsplat CUDA) vs B (torch) on one random scene: outputs, per-pixel account, gradients."""
+    scene = random_scene(n, width, height, device, seed)
+    return {**compare_renders(scene, width, height, fn_a, fn_b), **compare_gradients(scene, width, height, fn_a, fn_b)}
+
+
+def load_trained(config_path):
+    """A trained model and its test cameras (ns-eval's loading)."""
+    from nerfstudio.utils.eval_utils import eval_setup
+
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    return pipeline.model, pipeline.datamanager.eval_dataset.cameras
+
+
+def view_params(model, cameras, i: int):
+    """The rasterizer inputs of a trained model's Gaussians seen from test camera i, and its width and height."""
+    import torch
+    from nerfstudio.models.splatfacto import get_viewmat
+
+    cam = cameras[i : i + 1].to(model.device)
+    params = [
+        model.means.detach(),
+        model.quats.detach(),
+        torch.exp(model.scales).detach(),
+        torch.sigmoid(model.opacities).squeeze(-1).detach(),
+        torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach(),
+        get_viewmat(cam.camera_to_worlds),
+        cam.get_intrinsics_matrices().to(model.device),
+    ]
+    return params, int(cam.width.item()), int(cam.height.item())
+
+
+def checkpoint_parity(model, cameras, fn_a, fn_b) -> dict:
+    """gsplat vs the torch rasterizer on a trained model's Gaussians, every test view."""
+    views = [compare_renders(*view_params(model, cameras, i), fn_a, fn_b) for i in range(len(cameras))]
+    size = f"{int(cameras.width[0])}x{int(cameras.height[0])}"
+    return {"gaussians": int(model.num_points), "size": size, "views": views}
+
+
+def checkpoint_gradients(model, cameras, fn_a, fn_b, view: int = 0) -> dict:
+    """Gradients of both rasterizers on a trained model's Gaussians (one test view), same loss as `parity`."""
+    grads = compare_gradients(*view_params(model, cameras, view), fn_a, fn_b)
+    return {"gaussians": int(model.num_points), "view": view, **grads}
 
 
 def paired_stats(times: list, base: list) -> dict:
@@ -531,14 +515,16 @@ def main() -> None:
 
         # 4. Parity on the trained RGB-only checkpoint, every test view.
         try:
-            results["parity_checkpoint"] = checkpoint_parity(rgb_config, fn_a, orig_torch)
+            trained = load_trained(rgb_config)
+            results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, orig_torch)
         except Exception as err:  # keep every number measured so far
-            results["parity_checkpoint"] = {"error": repr(err)}
+            trained, results["parity_checkpoint"] = None, {"error": repr(err)}
         save(args.out, results)
         try:
-            results["parity_checkpoint_gradients"] = checkpoint_gradients(rgb_config, fn_a, orig_torch)
+            results["parity_checkpoint_gradients"] = checkpoint_gradients(*trained, fn_a, orig_torch)
         except Exception as err:
             results["parity_checkpoint_gradients"] = {"error": repr(err)}
+        del trained
         save(args.out, results)
 
     # 5. The depth term alone on the masked model's Gaussians.
