@@ -51,9 +51,13 @@ def _json_safe(data: Any) -> Any:
     return data
 
 
-def write_json(path: Path, data: Any) -> None:
+def write_text(path: Path, text: str) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
+        tmp.write_text(text)
+
+
+def write_json(path: Path, data: Any) -> None:
+    write_text(path, json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: Path) -> Any:

@@ -13,7 +13,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from reliable_depth.io import atomic_path
+from reliable_depth.io import atomic_path, write_text
 
 
 def fmt(value, digits: int = 3, sci: bool = False) -> str:
@@ -58,15 +58,13 @@ def write_table(rows: Sequence[Dict], columns: Sequence[str], stem: Path, **mark
     """Write STEM.md and STEM.csv; returns the Markdown."""
     stem = Path(stem)
     md = markdown_table(rows, columns, **markdown_kwargs)
-    with atomic_path(stem.with_suffix(".md")) as tmp:
-        tmp.write_text(md)
+    write_text(stem.with_suffix(".md"), md)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
     writer.writeheader()
     for r in rows:
         writer.writerow({c: ("" if r.get(c) is None else r.get(c)) for c in columns})
-    with atomic_path(stem.with_suffix(".csv")) as tmp:
-        tmp.write_text(buf.getvalue())
+    write_text(stem.with_suffix(".csv"), buf.getvalue())
     return md
 
 
@@ -355,8 +353,7 @@ def metric_table(rows: List[Dict], first: List[str], headers: List[str], stem: P
             cells.append(f"**{text}**" if is_best else text)
         lines.append("| " + " | ".join(cells) + " |")
     md = "\n".join(lines) + "\n"
-    with atomic_path(Path(stem).with_suffix(".md")) as tmp:
-        tmp.write_text(md)
+    write_text(Path(stem).with_suffix(".md"), md)
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow([*first, *METRICS, *[f"{m}_std" for m in METRICS], "n_seeds"])
@@ -367,8 +364,7 @@ def metric_table(rows: List[Dict], first: List[str], headers: List[str], stem: P
             + [r.get(f"{m}_std") for m in METRICS]
             + [r.get("n_seeds")]
         )
-    with atomic_path(Path(stem).with_suffix(".csv")) as tmp:
-        tmp.write_text(buf.getvalue())
+    write_text(Path(stem).with_suffix(".csv"), buf.getvalue())
     return md
 
 
@@ -445,8 +441,9 @@ def experiment_report(
     if auto:
         tables["auto_tau"] = auto
     mask_overlays(results, output / "mask_overlays.png")
-    with atomic_path(output / "report.md") as tmp:
-        tmp.write_text("# reliable-depth report\n\n" + "\n".join(f"## {k}\n\n{v}" for k, v in tables.items()))
+    write_text(
+        output / "report.md", "# reliable-depth report\n\n" + "\n".join(f"## {k}\n\n{v}" for k, v in tables.items())
+    )
     return tables
 
 
@@ -622,6 +619,5 @@ def auto_tau_table(runs: Path, results: List[Dict], output: Path) -> str:
         parts.append(f"{path.parent.name}: {note}\n\n{md}")
     text = "\n".join(parts)
     if text:
-        with atomic_path(Path(output) / "auto_tau.md") as tmp:
-            tmp.write_text(text)
+        write_text(Path(output) / "auto_tau.md", text)
     return text

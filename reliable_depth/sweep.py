@@ -20,7 +20,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import yaml
 
-from reliable_depth.io import DataError, read_json, write_json
+from reliable_depth.io import DataError, read_json, write_json, write_text
 from reliable_depth.pipeline import (
     METHODS,
     Manifest,
@@ -424,10 +424,7 @@ def update_table(cfg: SweepConfig) -> None:
         headers=["scene", "method", "seed", "mask", "tau", "lambda", *METRIC_HEADERS],
         digits={"tau": 2, "lambda": 2},
     )
-    from reliable_depth.io import atomic_path
-
-    with atomic_path(Path(cfg.output) / "results.md") as tmp:
-        tmp.write_text(md)
+    write_text(Path(cfg.output) / "results.md", md)
 
 
 def _worker_main() -> None:
