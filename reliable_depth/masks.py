@@ -17,8 +17,9 @@ Renders are cached per checkpoint in SCENE/renders/<key>/ so that several masks 
 from __future__ import annotations
 
 import hashlib
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Dict, Iterator, List, Literal, Optional, Tuple
 
 import numpy as np
 import torch
@@ -31,15 +32,44 @@ MaskKind = Literal["low", "high", "random", "dim"]
 RENDERS_DIR = "renders"
 
 
-def load_pipeline(config_path: Path, split: str = "train"):
+_LOADED: Optional[Dict] = None
+
+
+@contextmanager
+def loads_shared() -> Iterator[None]:
+    """Inside the block, `load_pipeline` loads each run once: the mask, the RGB-only evaluation and the mask's
+    validation read one model instead of loading it three times (those loads are most of the pipeline's time
+    outside training). Nothing is kept after the block, so no model stays on the GPU during the next training."""
+    global _LOADED
+    outer = _LOADED
+    _LOADED = {} if outer is None else outer
+    try:
+        yield
+    finally:
+        _LOADED = outer
+
+
+def _checkpoints_key(config_path: Path) -> Tuple:
+    ckpts = config_path.parent / "nerfstudio_models"
+    files = sorted(ckpts.glob("step-*.ckpt")) if ckpts.is_dir() else []
+    return (str(config_path.resolve()), *((f.name, f.stat().st_mtime_ns) for f in files))
+
+
+def load_pipeline(config_path: Path):
     """The trained pipeline of a run (either method) with its datasets, via nerfstudio's eval_setup."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     config_path = Path(config_path)
     if not config_path.exists():
         raise DataError(f"{config_path}: run config not found")
+    key = _checkpoints_key(config_path) if _LOADED is not None else None
+    if key is not None and key in _LOADED:
+        return _LOADED[key]
     config, pipeline, checkpoint, step = eval_setup(config_path, test_mode="test")
-    return config, pipeline, Path(checkpoint), step
+    loaded = (config, pipeline, Path(checkpoint), step)
+    if key is not None:
+        _LOADED[key] = loaded
+    return loaded
 
 
 def _render_key(checkpoint: Path) -> str:

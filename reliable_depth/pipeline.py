@@ -192,10 +192,10 @@ def final_checkpoint(config_path: Path, iters: int) -> Path:
 
 def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = None) -> Dict:
     """ns-eval's computation for a run: mean and std of the test-view metrics, plus the eval images."""
-    from nerfstudio.utils.eval_utils import eval_setup
+    from reliable_depth.masks import load_pipeline
 
     t0 = time.perf_counter()
-    config, pipeline, checkpoint, _ = eval_setup(Path(config_path), test_mode="test")
+    config, pipeline, checkpoint, _ = load_pipeline(Path(config_path))
     t1 = time.perf_counter()
     metrics = pipeline.get_average_eval_image_metrics(output_path=images_dir, get_std=True)
     record = {
@@ -379,7 +379,7 @@ def auto_tau(scene: Path, rgb_config: Path, grid=None, min_coverage: float = 0.9
 
 def run_pipeline(p: PipelineSettings, log=print) -> Dict:
     """The whole protocol for one (tau, lambda); returns the summary written to RUN/summary.json."""
-    from reliable_depth.masks import validate_masks
+    from reliable_depth.masks import loads_shared, validate_masks
     from reliable_depth.report import mask_validation_tables
 
     p.check()
@@ -399,32 +399,39 @@ def run_pipeline(p: PipelineSettings, log=print) -> Dict:
     )
     rgb_settings = TrainSettings(depth_lambda=0.0, mask_name=None, **base)
     rgb = train_stage(manifest, "train_rgb", rgb_settings, out / "rgb", upstream, log)
-    tau = p.tau
-    auto = None
-    if tau == "auto":
-        auto = run_stage(
-            manifest, "auto_tau", {"rgb": rgb}, lambda: {"outputs": auto_tau(scene, Path(rgb["config"]))}, log
+    # The RGB-only model's readers (auto tau, the mask, its evaluation, the mask's validation) share one load, and
+    # all run before the second training: the mask's validation is known before that training is paid for.
+    with loads_shared():
+        tau = p.tau
+        auto = None
+        if tau == "auto":
+            auto = run_stage(
+                manifest, "auto_tau", {"rgb": rgb}, lambda: {"outputs": auto_tau(scene, Path(rgb["config"]))}, log
+            )
+            tau = auto["tau"]
+            log(f"       auto tau = {tau:g} ({auto['criterion']})")
+        mask = mask_stage(manifest, "mask", p, rgb, float(tau), p.mask_kind, p.mask_seed, log)
+        rgb_eval = eval_stage(manifest, "eval_rgb", rgb, out / "rgb", log)
+
+        def validation():
+            result = validate_masks(scene, mask["name"], p.validate_split, p.taus_for_validation)
+            write_json(out / "validation" / "validation.json", result)
+            mask_validation_tables(result, out / "validation")
+            return {
+                "outputs": {"json": str(out / "validation" / "validation.json")},
+                "paths": [out / "validation" / "validation.json"],
+            }
+
+        run_stage(
+            manifest,
+            "validate",
+            {"mask": mask, "split": p.validate_split, "taus": p.taus_for_validation},
+            validation,
+            log,
         )
-        tau = auto["tau"]
-        log(f"       auto tau = {tau:g} ({auto['criterion']})")
-    mask = mask_stage(manifest, "mask", p, rgb, float(tau), p.mask_kind, p.mask_seed, log)
     masked_settings = TrainSettings(depth_lambda=p.lam, mask_name=mask["name"], **base)
     masked = train_stage(manifest, "train_masked", masked_settings, out / "masked", {**upstream, "mask": mask}, log)
-    rgb_eval = eval_stage(manifest, "eval_rgb", rgb, out / "rgb", log)
     masked_eval = eval_stage(manifest, "eval_masked", masked, out / "masked", log)
-
-    def validation():
-        result = validate_masks(scene, mask["name"], p.validate_split, p.taus_for_validation)
-        write_json(out / "validation" / "validation.json", result)
-        mask_validation_tables(result, out / "validation")
-        return {
-            "outputs": {"json": str(out / "validation" / "validation.json")},
-            "paths": [out / "validation" / "validation.json"],
-        }
-
-    run_stage(
-        manifest, "validate", {"mask": mask, "split": p.validate_split, "taus": p.taus_for_validation}, validation, log
-    )
     summary = {
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(p).items()},
         "tau": tau,

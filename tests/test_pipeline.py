@@ -125,13 +125,32 @@ def test_impossible_settings_stop_before_training(scene, tmp_path, field, value,
     assert not (tmp_path / "run").exists()
 
 
-def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path):
+def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path, monkeypatch):
+    from nerfstudio.utils import eval_utils
+
+    from reliable_depth.pipeline import evaluate
     from reliable_depth.report import experiment_report
 
+    loads = []
+    real_setup = eval_utils.eval_setup
+
+    def counted(config_path, *args, **kwargs):
+        loads.append(Path(config_path).parts[-4])  # rgb / masked
+        return real_setup(config_path, *args, **kwargs)
+
+    monkeypatch.setattr(eval_utils, "eval_setup", counted)
     out = tmp_path / "auto"
     summary = run_pipeline(
         PipelineSettings(data=scene, output=out, iters=20, device="cpu", tau="auto", lam=0.05), log=lambda *_: None
     )
+    # Auto tau, the mask, the RGB-only evaluation and the validation read one load of the RGB-only model; a fresh
+    # evaluation of it outside the pipeline gives the same metrics.
+    assert sorted(loads) == ["masked", "rgb"]
+    rgb_config = out / "rgb" / "splatfacto-masked" / "run" / "config.yml"
+    fresh = evaluate(rgb_config, tmp_path / "fresh_eval.json")["results"]
+    speed = ("fps", "fps_std", "num_rays_per_sec", "num_rays_per_sec_std")
+    quality = {k: v for k, v in fresh.items() if k not in speed}
+    assert len(quality) >= 8 and quality == {k: summary["rgb_only"][k] for k in quality} and loads[-1] == "rgb"
     grid = summary["auto_tau"]["grid"]
     eligible = [r for r in grid if r["mask_fraction"] >= 0.9 and r["ratio"] is not None and r["ratio"] > 1]
     expected = max(eligible, key=lambda r: r["ratio"])["tau"] if eligible else 1.0
