@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
-from reliable_depth.sweep import AblationSpec, KittiSpec, PriorSpec, SceneSpec, SweepConfig
+from reliable_depth.data.kitti import KittiFragment
+from reliable_depth.sweep import AblationSpec, PriorSpec, SceneSpec, SweepConfig
 
 DEMO_ROWS = (
     ("RGB-only", {"mask_kind": None}),
@@ -28,8 +29,8 @@ def demo_config(output: Path, gpu: bool) -> SweepConfig:
         scenes=[
             SceneSpec(
                 name="sfnd",
-                kitti=KittiSpec(
-                    root=str(BUNDLED_ROOT),
+                kitti=KittiFragment(
+                    root=BUNDLED_ROOT,
                     sequence=BUNDLED_SEQUENCE,
                     subsample=2,
                     test_every=5,

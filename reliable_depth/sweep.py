@@ -20,6 +20,7 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import yaml
 
+from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError, read_json, write_json, write_text
 from reliable_depth.pipeline import (
     METHODS,
@@ -35,32 +36,12 @@ from reliable_depth.pipeline import (
 
 
 @dataclass
-class KittiSpec:
-    root: str
-    """KITTI odometry root (sequences/, poses/)."""
-    sequence: str
-    """Sequence name, e.g. "02"."""
-    first: int = 0
-    """First raw frame of the fragment."""
-    num_frames: Optional[int] = None
-    """Raw frames in the fragment."""
-    subsample: int = 2
-    """Keep every n-th raw frame."""
-    test_every: int = 10
-    """Every n-th kept frame is a test frame."""
-    downscale: int = 1
-    """Image downscale factor."""
-    max_points: int = 300_000
-    """Seed points kept."""
-
-
-@dataclass
 class SceneSpec:
     name: str
     """Label used in tables."""
     data: Optional[str] = None
     """A prepared scene folder (nerfstudio transforms.json with lidar_depth/ or other anchors)."""
-    kitti: Optional[KittiSpec] = None
+    kitti: Optional[KittiFragment] = None
     """Or: prepare the scene from KITTI odometry into OUTPUT/scenes/NAME."""
 
 
@@ -162,7 +143,7 @@ def _build(cls, data: Any, where: str):
                 raise DataError(f"{where}: missing key {name!r}")
             continue
         value, sub = data[name], f"{where}.{name}"
-        kind = {"prior": PriorSpec, "ablation": AblationSpec, "slurm": SlurmSpec, "kitti": KittiSpec}.get(name)
+        kind = {"prior": PriorSpec, "ablation": AblationSpec, "slurm": SlurmSpec, "kitti": KittiFragment}.get(name)
         if kind is not None and value is not None:
             value = _build(kind, value, sub)
         elif name == "scenes":
@@ -381,8 +362,6 @@ def run_job(cfg: SweepConfig, job: Job, log=print) -> Dict:
 
 
 def prepare_scenes(cfg: SweepConfig, log=print) -> None:
-    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
-
     for s in cfg.scenes:
         if s.kitti is None:
             continue
@@ -390,15 +369,7 @@ def prepare_scenes(cfg: SweepConfig, log=print) -> None:
         if (out / "transforms.json").exists():
             log(f"[skip] scene {s.name}: prepared")
             continue
-        k = s.kitti
-        prepare_kitti(
-            Path(k.root),
-            k.sequence,
-            out,
-            SplitSpec(k.first, k.num_frames, k.subsample, k.test_every),
-            k.downscale,
-            max_points=k.max_points,
-        )
+        s.kitti.prepare(out)
 
 
 def update_table(cfg: SweepConfig) -> None:

@@ -18,7 +18,9 @@ from typing import Dict, List, Optional, Tuple
 import cv2
 import numpy as np
 import pykitti
+import tyro
 from tqdm import tqdm
+from typing_extensions import Annotated
 
 from reliable_depth.io import DataError, write_image, write_json, write_npy, write_ply_points
 
@@ -38,6 +40,37 @@ class SplitSpec:
     test_every: int = 10
     """Of the kept frames, every `test_every`-th (1-based: positions test_every-1, 2*test_every-1, ...) is a test
     frame, the rest train. 88 kept frames give 8 test frames, as in the paper's fragment 034."""
+
+
+@dataclass(kw_only=True)
+class KittiFragment(SplitSpec):
+    """A KITTI odometry fragment and how it becomes a scene: prepare-kitti's arguments and a sweep's scenes[].kitti."""
+
+    root: Annotated[Path, tyro.conf.arg(aliases=("--kitti-root",))]
+    """KITTI odometry root holding sequences/SEQ/ and poses/SEQ.txt."""
+    sequence: str
+    """Sequence name, e.g. 02."""
+    downscale: int = 1
+    """Integer image downscale (intrinsics and LiDAR depth follow)."""
+    voxel_size: float = 0.1
+    """Voxel size in metres for the accumulated LiDAR seed points."""
+    max_points: int = 300_000
+    """Random subset of at most this many seed points."""
+    far_points_per_frame: int = 400
+    """Seed points per frame on pixels above the LiDAR's coverage (sky, tall far structure), placed at 80 m."""
+
+    def prepare(self, output: Path) -> Dict:
+        split = SplitSpec(self.first, self.num_frames, self.subsample, self.test_every)
+        return prepare_kitti(
+            self.root,
+            self.sequence,
+            output,
+            split,
+            self.downscale,
+            self.voxel_size,
+            self.max_points,
+            far_points_per_frame=self.far_points_per_frame,
+        )
 
 
 def split_frames(n_raw: int, spec: SplitSpec) -> Tuple[List[int], List[int]]:
