@@ -12,6 +12,7 @@ from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError
+from reliable_depth.pipeline import PipelineSettings
 
 
 @dataclass(kw_only=True)
@@ -234,60 +235,15 @@ class ValidateMask:
 
 
 @dataclass
-class Pipeline:
-    """The whole protocol on one scene: prior -> alignment -> RGB-only model -> mask at tau -> masked model from a
-    fresh initialisation -> evaluation of both -> mask validation. Resumable: finished stages are skipped."""
-
-    data: Path
-    """Scene folder (prepare-kitti output or any nerfstudio scene with anchors)."""
-    output: Path
-    """Run folder (manifest.json, rgb/, masked/, validation/, summary.json)."""
-    method: Literal["splatfacto-masked", "mipnerf360-masked"] = "splatfacto-masked"
-    """Backbone."""
-    tau: str = "0.18"
-    """Mask threshold in (0, 1] (1 = global supervision), or 'auto' (see docs/pipeline.md)."""
-    lam: float = 0.1
-    """Depth loss weight of the masked model."""
-    iters: int = 30000
-    """Iterations of each training stage; Splatfacto's schedules follow (the paper: 50000)."""
-    seed: int = 0
-    """Training seed."""
-    prior_backend: Literal["pydnet", "depth-anything-v2"] = "pydnet"
-    """Monocular network for the prior stage (skipped when SCENE/priors/NAME is complete)."""
-    prior_checkpoint: Optional[Path] = None
-    """Weights for the prior backend."""
-    space: Optional[Literal["depth", "disparity"]] = None
-    """Alignment space (default from the prior's sense)."""
-    fit: Literal["lsq", "robust"] = "lsq"
-    """Alignment fit."""
-    mask_kind: Literal["low", "high", "random", "dim"] = "low"
-    """Mask kind for the masked model."""
-    device: Optional[str] = None
-    """cuda or cpu (default: cuda when available)."""
-    save_every: int = 2000
-    """Checkpoint interval of the training stages (a killed training resumes from its last checkpoint)."""
+class Pipeline(PipelineSettings):
+    """The whole protocol on one scene: prior -> alignment -> RGB-only model -> mask at tau -> its evaluation and the
+    mask's validation -> masked model from a fresh initialisation -> its evaluation. Resumable: finished stages are
+    skipped."""
 
     def main(self) -> None:
-        from reliable_depth.pipeline import PipelineSettings, run_pipeline
+        from reliable_depth.pipeline import run_pipeline
 
-        tau = self.tau if self.tau == "auto" else float(self.tau)
-        p = PipelineSettings(
-            data=self.data,
-            method=self.method,
-            tau=tau,
-            lam=self.lam,
-            iters=self.iters,
-            seed=self.seed,
-            output=self.output,
-            prior_backend=self.prior_backend,
-            prior_checkpoint=self.prior_checkpoint,
-            space=self.space,
-            fit=self.fit,
-            mask_kind=self.mask_kind,
-            device=self.device,
-            save_every=self.save_every,
-        )
-        summary = run_pipeline(p)
+        summary = run_pipeline(self)
         keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
         rows = [
             {"run": "RGB-only", **{k: summary["rgb_only"].get(k) for k in keys}},

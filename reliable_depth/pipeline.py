@@ -15,7 +15,9 @@ import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Literal, Optional, Union
+from typing import Callable, Dict, Iterator, List, Literal, Optional, Tuple, Union
+
+import tyro
 
 from reliable_depth.io import DataError, read_json, write_json
 
@@ -211,30 +213,55 @@ def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = Non
 
 @dataclass
 class PipelineSettings:
-    """The three-stage protocol on one scene."""
+    """The whole protocol on one scene: prior -> alignment -> RGB-only model -> mask at tau -> its evaluation and the
+    mask's validation -> masked model from a fresh initialisation -> its evaluation. Resumable: finished stages are
+    skipped."""
 
     data: Path
-    method: Method = "splatfacto-masked"
-    tau: Union[float, str] = 0.18
-    lam: float = 0.1
-    iters: int = 30000
-    seed: int = 0
+    """Scene folder (prepare-kitti output or any nerfstudio scene with anchors)."""
     output: Path = Path("runs/pipeline")
-    prior_backend: str = "pydnet"
+    """Run folder (manifest.json, rgb/, masked/, validation/, summary.json)."""
+    method: Method = "splatfacto-masked"
+    """Backbone."""
+    tau: Union[float, Literal["auto"]] = 0.18
+    """Mask threshold in (0, 1] (1 = global supervision), or auto (see docs/pipeline.md)."""
+    lam: float = 0.1
+    """Depth loss weight of the masked model."""
+    iters: int = 30000
+    """Iterations of each training stage; Splatfacto's schedules follow (the paper: 50000)."""
+    seed: int = 0
+    """Training seed."""
+    prior_backend: Literal["pydnet", "depth-anything-v2", "precomputed"] = "pydnet"
+    """Monocular network of the prior stage, skipped when SCENE/priors/NAME is complete (precomputed: only reuses
+    the maps that `reliable-depth prior --backend precomputed` wrote under --prior-name)."""
     prior_checkpoint: Optional[Path] = None
+    """Weights for the prior backend."""
     prior_name: Optional[str] = None
+    """Which SCENE/priors/NAME (default: the backend's name)."""
     prior_model: str = "small"
-    space: Optional[str] = None
-    fit: str = "lsq"
+    """Depth Anything V2 variant when no --prior-checkpoint."""
+    space: Optional[Literal["depth", "disparity"]] = None
+    """Alignment space (default from the prior's sense)."""
+    fit: Literal["lsq", "robust"] = "lsq"
+    """Alignment fit."""
     max_depth: float = 80.0
+    """Clip of the aligned prior (metres for LiDAR anchors, COLMAP units for COLMAP anchors)."""
     anchors: str = "lidar_depth"
-    mask_kind: str = "low"
+    """Anchor folder: lidar_depth (prepare-kitti) or colmap_depth (colmap-anchors)."""
+    mask_kind: Literal["low", "high", "random", "dim"] = "low"
+    """Mask kind for the masked model (see docs/masks.md)."""
     mask_seed: int = 0
-    overrides: Dict[str, object] = field(default_factory=dict)
+    """Seed of --mask-kind random."""
+    overrides: tyro.conf.Suppress[Dict[str, object]] = field(default_factory=dict)
+    """Dotted TrainerConfig paths set in both trainings (a sweep's per-method overrides)."""
     device: Optional[str] = None
+    """cuda or cpu (default: cuda when available)."""
     save_every: int = 2000
-    validate_split: str = "test"
-    taus_for_validation: tuple = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+    """Checkpoint interval of the training stages (a killed training resumes from its last checkpoint)."""
+    validate_split: Literal["train", "test"] = "test"
+    """Views of the mask validation."""
+    taus_for_validation: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+    """Thresholds of the mask validation table."""
 
     def check(self) -> None:
         if self.method not in METHODS:

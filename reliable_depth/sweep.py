@@ -48,7 +48,8 @@ class SceneSpec:
 @dataclass
 class PriorSpec:
     backend: str = "pydnet"
-    """pydnet or depth-anything-v2 (or a name of maps already under SCENE/priors/ with backend: existing)."""
+    """pydnet or depth-anything-v2, or precomputed with `name`: maps that `reliable-depth prior --backend precomputed`
+    already wrote under SCENE/priors/NAME."""
     checkpoint: Optional[str] = None
     """Weights for the backend."""
     model: str = "small"
