@@ -365,6 +365,11 @@ def main() -> None:
         action="store_true",
         help="only the per-iteration timings and the depth term alone (a replicate on another host)",
     )
+    parser.add_argument(
+        "--skip-timing",
+        action="store_true",
+        help="parity, pipeline and the depth term alone, without the per-iteration comparison (a short replicate)",
+    )
     args = parser.parse_args()
 
     import torch
@@ -579,8 +584,12 @@ def main() -> None:
         variants.pop("splatfacto (stock)")  # stock splatfacto calls .cuda()
     timing = {}
     for densify, (iters, warmup) in (
-        (True, (8, 2) if smoke else (1000, 200)),
-        (False, (8, 2) if smoke else (600, 100)),
+        ()
+        if args.skip_timing
+        else (
+            (True, (8, 2) if smoke else (1000, 200)),
+            (False, (8, 2) if smoke else (600, 100)),
+        )
     ):
         key = "densification_on" if densify else "densification_off"
         makers = {n: prep(m, n.replace(" ", "_").replace("=", ""), densify) for n, m in variants.items()}
@@ -632,7 +641,7 @@ def save(out: Path, results: dict) -> None:
 
 def print_table(results: dict) -> None:
     print(f"\n== {results['machine']['device']} ==")
-    for key, timing in results["timing"].items():
+    for key, timing in results.get("timing", {}).items():
         print(f"-- per-iteration cost, {key} (variants interleaved step by step)")
         for name, tm in timing.items():
             if name.startswith("_"):
