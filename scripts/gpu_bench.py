@@ -499,13 +499,7 @@ def main() -> None:
         masked_config = Path(manifest["stages"]["train_masked"]["outputs"]["config"])
         pipe["rgb_only"] = summary["rgb_only"]
         pipe["masked_tau0.18"] = summary["masked"]
-        t = time.perf_counter()
-        glob_config = train(settings(p_iters, 0.1), args.work / "global")
-        pipe["global_train_seconds"] = time.perf_counter() - t
-        pipe["train_global_breakdown"] = read_optional(glob_config.parent / "timing.json")
-        pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
         pipe["end_to_end_over_rgb_training"] = pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
-        pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
         mask_name = summary["mask"]["name"]
         t = time.perf_counter()
         meta = build_mask(rgb_config, 0.18, "bench_mask_timing")
@@ -518,7 +512,7 @@ def main() -> None:
         results["pipeline"] = pipe
         save(args.out, results)
 
-        # 4. Parity on the trained RGB-only checkpoint, every test view.
+        # 4. Parity on the trained RGB-only checkpoint, every test view, forward and gradients.
         try:
             trained = load_trained(rgb_config)
             results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, orig_torch)
@@ -530,6 +524,15 @@ def main() -> None:
         except Exception as err:
             results["parity_checkpoint_gradients"] = {"error": repr(err)}
         del trained
+        save(args.out, results)
+
+        # Global supervision (tau = 1) for comparison, after the checkpoint parity so that a short call has that.
+        t = time.perf_counter()
+        glob_config = train(settings(p_iters, 0.1), args.work / "global")
+        pipe["global_train_seconds"] = time.perf_counter() - t
+        pipe["train_global_breakdown"] = read_optional(glob_config.parent / "timing.json")
+        pipe["global_tau1"] = evaluate(glob_config, args.work / "global" / "eval.json")["results"]
+        pipe["end_to_end_over_global_training"] = pipe["end_to_end_seconds"] / pipe["global_train_seconds"]
         save(args.out, results)
 
     # 5. The depth term alone on the masked model's Gaussians.
