@@ -370,6 +370,12 @@ def main() -> None:
         action="store_true",
         help="parity, pipeline and the depth term alone, without the per-iteration comparison (a short replicate)",
     )
+    parser.add_argument(
+        "--checkpoint-only",
+        action="store_true",
+        help="random-scene parity, then one RGB-only training like the pipeline's first stage and the parity on its "
+        "checkpoint (forward and gradients); nothing else",
+    )
     args = parser.parse_args()
 
     import torch
@@ -459,6 +465,17 @@ def main() -> None:
 
     from reliable_depth.masks import build_mask
 
+    if args.checkpoint_only:
+        rgb_config = train(settings(10 if smoke else 3000, 0.0), args.work / "rgb_for_parity")
+        trained = load_trained(rgb_config)
+        results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, orig_torch)
+        save(args.out, results)
+        results["parity_checkpoint_gradients"] = checkpoint_gradients(*trained, fn_a, orig_torch)
+        results["depth_term_cost"] = {"error": "not run (--checkpoint-only)"}
+        results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        save(args.out, results)
+        print_table(results)
+        return
     if args.timing_only:
         # An RGB-only model for the tau 0.18 mask and a masked model for the depth term alone.
         rgb_config = train(settings(20 if smoke else 500, 0.0), args.work / "rgb_for_mask")
