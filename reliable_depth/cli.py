@@ -12,7 +12,7 @@ from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError
-from reliable_depth.pipeline import PipelineSettings
+from reliable_depth.pipeline import PipelineSettings, run_pipeline
 
 
 @dataclass(kw_only=True)
@@ -241,8 +241,6 @@ class Pipeline(PipelineSettings):
     skipped."""
 
     def main(self) -> None:
-        from reliable_depth.pipeline import run_pipeline
-
         summary = run_pipeline(self)
         keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
         rows = [

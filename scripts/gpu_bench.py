@@ -180,6 +180,21 @@ def checkpoint_gradients(model, cameras, fn_a, fn_b, view: int = 0) -> dict:
     return {"gaussians": int(model.num_points), "view": view, **grads}
 
 
+def parity_on_checkpoint(results: dict, config_path, fn_a, fn_b, out: Path) -> None:
+    """Forward parity on every test view, then gradient parity, of a trained run; each saved as soon as it exists."""
+    try:
+        trained = load_trained(config_path)
+        results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, fn_b)
+    except Exception as err:  # keep every number measured so far
+        trained, results["parity_checkpoint"] = None, {"error": repr(err)}
+    save(out, results)
+    try:
+        results["parity_checkpoint_gradients"] = checkpoint_gradients(*trained, fn_a, fn_b)
+    except Exception as err:
+        results["parity_checkpoint_gradients"] = {"error": repr(err)}
+    save(out, results)
+
+
 def paired_stats(times: list, base: list) -> dict:
     """Median of per-step differences to the baseline (same step, same image), with a bootstrap 95 % interval."""
     diffs = np.asarray(times) - np.asarray(base)
@@ -467,11 +482,7 @@ def main() -> None:
 
     if args.checkpoint_only:
         rgb_config = train(settings(10 if smoke else 3000, 0.0), args.work / "rgb_for_parity")
-        trained = load_trained(rgb_config)
-        results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, orig_torch)
-        save(args.out, results)
-        results["parity_checkpoint_gradients"] = checkpoint_gradients(*trained, fn_a, orig_torch)
-        results["depth_term_cost"] = {"error": "not run (--checkpoint-only)"}
+        parity_on_checkpoint(results, rgb_config, fn_a, orig_torch, args.out)
         results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
         save(args.out, results)
         print_table(results)
@@ -530,18 +541,7 @@ def main() -> None:
         save(args.out, results)
 
         # 4. Parity on the trained RGB-only checkpoint, every test view, forward and gradients.
-        try:
-            trained = load_trained(rgb_config)
-            results["parity_checkpoint"] = checkpoint_parity(*trained, fn_a, orig_torch)
-        except Exception as err:  # keep every number measured so far
-            trained, results["parity_checkpoint"] = None, {"error": repr(err)}
-        save(args.out, results)
-        try:
-            results["parity_checkpoint_gradients"] = checkpoint_gradients(*trained, fn_a, orig_torch)
-        except Exception as err:
-            results["parity_checkpoint_gradients"] = {"error": repr(err)}
-        del trained
-        save(args.out, results)
+        parity_on_checkpoint(results, rgb_config, fn_a, orig_torch, args.out)
 
         # Global supervision (tau = 1) for comparison, after the checkpoint parity so that a short call has that.
         t = time.perf_counter()
@@ -673,7 +673,7 @@ def print_table(results: dict) -> None:
                 f"work mem {tm['iteration_working_memory_mib']} MiB"
             )
         print("   rasterizer calls in timed steps:", timing["_rasterizer_calls_timed_steps"])
-    dt = results["depth_term_cost"]
+    dt = results.get("depth_term_cost", {"error": "not run"})
     if "error" not in dt:
         print(
             "depth term alone (%s, %d Gaussians): extra channel %+.3f ms, loss %+.3f ms, whole %+.1f%%"

@@ -60,6 +60,7 @@ class KittiFragment(SplitSpec):
     """Seed points per frame on pixels above the LiDAR's coverage (sky, tall far structure), placed at 80 m."""
 
     def prepare(self, output: Path) -> Dict:
+        # A plain SplitSpec: transforms.json records the split fields alone.
         split = SplitSpec(self.first, self.num_frames, self.subsample, self.test_every)
         return prepare_kitti(
             self.root,
