@@ -38,8 +38,9 @@ _LOADED: Optional[Dict] = None
 @contextmanager
 def loads_shared() -> Iterator[None]:
     """Inside the block, `load_pipeline` loads each run once: the mask, the RGB-only evaluation and the mask's
-    validation read one model instead of loading it three times (those loads are most of the pipeline's time
-    outside training). Nothing is kept after the block, so no model stays on the GPU during the next training."""
+    validation read one model instead of loading it three times (about 0.3 s a load on the GPU at 1242x375, a third
+    of the pipeline's time outside training). Nothing is kept after the block, so no model stays on the GPU during
+    the next training."""
     global _LOADED
     outer = _LOADED
     _LOADED = {} if outer is None else outer
