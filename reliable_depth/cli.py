@@ -72,17 +72,23 @@ class Prior:
 
 
 @dataclass
-class Align:
-    """Fit a per-image scale and shift of a raw prior to the metric anchors; aligned depth to SCENE/depth_prior/."""
+class _PriorFit:
+    """Which raw prior of a scene, and how its per-image scale and shift are fitted (align and its reports)."""
 
     data: Path
     """Scene folder."""
     prior: Optional[str] = None
-    """Which SCENE/priors/NAME to align (the only one if omitted)."""
+    """Which SCENE/priors/NAME (the only one if omitted)."""
     space: Optional[Literal["depth", "disparity"]] = None
     """Fit d = s r + t (depth) or 1/d = s r + t (disparity). Default: from the prior's recorded sense."""
     fit: Literal["lsq", "robust"] = "lsq"
     """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
+
+
+@dataclass
+class Align(_PriorFit):
+    """Fit a per-image scale and shift of a raw prior to the metric anchors; aligned depth to SCENE/depth_prior/."""
+
     max_depth: float = 80.0
     """Clip aligned depth to (0, max-depth] metres."""
     num_anchors: Optional[int] = None
@@ -123,19 +129,11 @@ class Align:
 
 
 @dataclass
-class AnchorDensity:
+class AnchorDensity(_PriorFit):
     """Alignment MAE against all valid LiDAR pixels vs anchors per frame (the paper's anchor-density table)."""
 
-    data: Path
-    """Scene folder."""
     output: Optional[Path] = None
     """Folder for anchor_density.md/.csv (default SCENE/reports)."""
-    prior: Optional[str] = None
-    """Which SCENE/priors/NAME."""
-    space: Optional[Literal["depth", "disparity"]] = None
-    """Fit space (default from the prior's sense)."""
-    fit: Literal["lsq", "robust"] = "lsq"
-    """Fit."""
     seeds: Tuple[int, ...] = (0, 1, 2)
     """Anchor subsampling seeds."""
 
@@ -148,19 +146,11 @@ class AnchorDensity:
 
 
 @dataclass
-class PriorReport:
+class PriorReport(_PriorFit):
     """Aligned-prior quality vs LiDAR (all and held-out anchors), scatter plot and depth panels as PNG."""
 
-    data: Path
-    """Scene folder."""
     output: Optional[Path] = None
     """Report folder (default SCENE/reports)."""
-    prior: Optional[str] = None
-    """Which SCENE/priors/NAME."""
-    space: Optional[Literal["depth", "disparity"]] = None
-    """Fit space (default from the prior's sense)."""
-    fit: Literal["lsq", "robust"] = "lsq"
-    """Fit."""
     holdout: float = 0.2
     """Share of anchors held out of the fit and scored separately."""
 
