@@ -36,6 +36,13 @@ def test_it_is_a_mip_nerf_360(scene, tmp_path):
     assert model.field.use_integrated_encoding and isinstance(model.field.spatial_distortion, SceneContraction)
     assert model.field.spatial_distortion.order is None  # the L2 ball: valid for Gaussians
     assert len(model.proposal_networks) == 2 and not model.proposal_networks[0].use_integrated_encoding
+    # The paper's octaves: the first L features of x = (a, 0, 0) are sin(2 pi 2^k a) for k = 0 .. L-1.
+    L = model.config.ipe_num_frequencies
+    a = 0.013
+    out = model.field.position_encoding(torch.tensor([[a, 0.0, 0.0]]))[0]
+    assert out.shape[-1] == 3 * (2 * L + 1)
+    octaves = 2.0 ** torch.arange(L, dtype=torch.float64)
+    assert torch.allclose(out[:L].double(), torch.sin(2 * torch.pi * octaves * a), atol=1e-3)
 
 
 def test_training_loss_falls_with_distortion_and_depth_terms(scene, tmp_path):

@@ -88,6 +88,18 @@ class MipNerf360MaskedModelConfig(ModelConfig):
     """Ground-truth depths beyond this many metres are left out of the depth metrics."""
 
 
+def frequency_encoding(num_frequencies: int) -> NeRFEncoding:
+    """Mip-NeRF's octaves 2^0 .. 2^(L-1) plus the input. nerfstudio's own mipnerf passes max_freq_exp=L, which spaces
+    L frequencies over 2^0 .. 2^L at non-integer exponents; L - 1 gives the paper's integer octaves."""
+    return NeRFEncoding(
+        in_dim=3,
+        num_frequencies=num_frequencies,
+        min_freq_exp=0.0,
+        max_freq_exp=float(num_frequencies - 1),
+        include_input=True,
+    )
+
+
 class MipNerf360MaskedModel(Model):
     """Mip-NeRF-360 + masked depth prior loss."""
 
@@ -98,20 +110,8 @@ class MipNerf360MaskedModel(Model):
         cfg = self.config
         contraction = SceneContraction(order=None)  # None: the L2 ball, the only order valid for Gaussians
         self.field = NeRFField(
-            position_encoding=NeRFEncoding(
-                in_dim=3,
-                num_frequencies=cfg.ipe_num_frequencies,
-                min_freq_exp=0.0,
-                max_freq_exp=float(cfg.ipe_num_frequencies),
-                include_input=True,
-            ),
-            direction_encoding=NeRFEncoding(
-                in_dim=3,
-                num_frequencies=cfg.direction_num_frequencies,
-                min_freq_exp=0.0,
-                max_freq_exp=float(cfg.direction_num_frequencies),
-                include_input=True,
-            ),
+            position_encoding=frequency_encoding(cfg.ipe_num_frequencies),
+            direction_encoding=frequency_encoding(cfg.direction_num_frequencies),
             base_mlp_num_layers=cfg.nerf_mlp_num_layers,
             base_mlp_layer_width=cfg.nerf_mlp_width,
             skip_connections=(cfg.nerf_mlp_num_layers // 2,),
@@ -121,13 +121,7 @@ class MipNerf360MaskedModel(Model):
         self.proposal_networks = torch.nn.ModuleList(
             [
                 NeRFField(
-                    position_encoding=NeRFEncoding(
-                        in_dim=3,
-                        num_frequencies=cfg.proposal_num_frequencies,
-                        min_freq_exp=0.0,
-                        max_freq_exp=float(cfg.proposal_num_frequencies),
-                        include_input=True,
-                    ),
+                    position_encoding=frequency_encoding(cfg.proposal_num_frequencies),
                     direction_encoding=NeRFEncoding(in_dim=3, num_frequencies=1, min_freq_exp=0.0, max_freq_exp=1.0),
                     base_mlp_num_layers=cfg.proposal_mlp_num_layers,
                     base_mlp_layer_width=cfg.proposal_mlp_width,
