@@ -42,3 +42,22 @@ def kitti_copy(tmp_path) -> Path:
     lines = (BUNDLED_ROOT / "poses" / f"{BUNDLED_SEQUENCE}.txt").read_text().splitlines()[:6]
     (root / "poses" / f"{BUNDLED_SEQUENCE}.txt").write_text("\n".join(lines) + "\n")
     return root
+
+
+@pytest.fixture()
+def loss_log():
+    """`loss_log(model)` makes the model record each step's loss dict (as floats) into the list it returns."""
+
+    def attach(model) -> list:
+        seen = []
+        original = model.get_loss_dict
+
+        def record(outputs, batch, metrics_dict=None):
+            loss_dict = original(outputs, batch, metrics_dict)
+            seen.append({k: float(v) for k, v in loss_dict.items()})
+            return loss_dict
+
+        model.get_loss_dict = record
+        return seen
+
+    return attach

@@ -45,18 +45,9 @@ def test_it_is_a_mip_nerf_360(scene, tmp_path):
     assert torch.allclose(out[:L].double(), torch.sin(2 * torch.pi * octaves * a), atol=1e-3)
 
 
-def test_training_loss_falls_with_distortion_and_depth_terms(scene, tmp_path):
+def test_training_loss_falls_with_distortion_and_depth_terms(scene, tmp_path, loss_log):
     trainer = small_trainer(scene, tmp_path, 150, depth_lambda=0.1)
-    model = trainer.pipeline.model
-    seen = []
-    original = model.get_loss_dict
-
-    def record(outputs, batch, metrics_dict=None):
-        loss_dict = original(outputs, batch, metrics_dict)
-        seen.append({k: float(v) for k, v in loss_dict.items()})
-        return loss_dict
-
-    model.get_loss_dict = record
+    seen = loss_log(trainer.pipeline.model)
     trainer.train()
     assert set(seen[0]) == {"rgb_loss", "interlevel_loss", "distortion_loss", "depth_loss"}
     assert all(torch.isfinite(torch.tensor(list(d.values()))).all() for d in seen)

@@ -39,20 +39,12 @@ def train_view_psnr(pipeline) -> float:
     return sum(values) / len(values)
 
 
-def test_training_raises_train_view_psnr_and_logs_depth_loss(scene, tmp_path):
+def test_training_raises_train_view_psnr_and_logs_depth_loss(scene, tmp_path, loss_log):
     trainer = make_trainer(scene, tmp_path, 150, num_downscales=1, depth_lambda=0.1)
     model = trainer.pipeline.model
     assert isinstance(model, SplatfactoMaskedModel) and model.device.type == "cpu"
     before = train_view_psnr(trainer.pipeline)
-    losses = []
-    original = model.get_loss_dict
-
-    def record(outputs, batch, metrics_dict=None):
-        loss_dict = original(outputs, batch, metrics_dict)
-        losses.append({k: float(v) for k, v in loss_dict.items()})
-        return loss_dict
-
-    model.get_loss_dict = record
+    losses = loss_log(model)
     trainer.train()
     after = train_view_psnr(trainer.pipeline)
     assert after > before + 2.0, (before, after)
