@@ -375,17 +375,18 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=Path("/tmp/rdbench"))
     parser.add_argument("--out", type=Path, default=Path("/tmp/rdbench_out"))
     parser.add_argument("--smoke", action="store_true", help="tiny settings, to check the script")
-    parser.add_argument(
+    mode = parser.add_mutually_exclusive_group()  # each names a different subset; combined they would run nothing
+    mode.add_argument(
         "--timing-only",
         action="store_true",
         help="only the per-iteration timings and the depth term alone (a replicate on another host)",
     )
-    parser.add_argument(
+    mode.add_argument(
         "--skip-timing",
         action="store_true",
         help="parity, pipeline and the depth term alone, without the per-iteration comparison (a short replicate)",
     )
-    parser.add_argument(
+    mode.add_argument(
         "--checkpoint-only",
         action="store_true",
         help="random-scene parity, then one RGB-only training like the pipeline's first stage and the parity on its "
@@ -603,14 +604,8 @@ def main() -> None:
     if device == "cpu":
         variants.pop("splatfacto (stock)")  # stock splatfacto calls .cuda()
     timing = {}
-    for densify, (iters, warmup) in (
-        ()
-        if args.skip_timing
-        else (
-            (True, (8, 2) if smoke else (1000, 200)),
-            (False, (8, 2) if smoke else (600, 100)),
-        )
-    ):
+    phases = [(True, (8, 2) if smoke else (1000, 200)), (False, (8, 2) if smoke else (600, 100))]
+    for densify, (iters, warmup) in [] if args.skip_timing else phases:
         key = "densification_on" if densify else "densification_off"
         makers = {n: prep(m, n.replace(" ", "_").replace("=", ""), densify) for n, m in variants.items()}
         timing[key], trainers = interleaved_timing(makers, iters, warmup, device, calls)
