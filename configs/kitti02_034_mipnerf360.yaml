@@ -8,6 +8,7 @@ methods: [mipnerf360-masked]
 taus: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0]
 lambdas: [0.05, 0.10, 0.15]
 seeds: [0]
-iters: 50000
-prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf, space: depth, fit: lsq}
+train: {iters: 50000}
+prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf}
+align: {space: depth, fit: lsq}
 executor: local-gpus

@@ -14,8 +14,8 @@ methods: [splatfacto-masked]
 taus: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0]
 lambdas: [0.05, 0.10, 0.15]
 seeds: [0]
-iters: 50000
-prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf, space: depth, fit: lsq,
-        max_depth: 80.0}
+train: {iters: 50000}
+prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf}
+align: {space: depth, fit: lsq, max_depth: 80.0}
 ablation: {tau: 0.18, lam: 0.10, kinds: [high, random], mask_seeds: [0, 1, 2]}
 executor: local-gpus

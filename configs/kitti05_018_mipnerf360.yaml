@@ -8,6 +8,7 @@ methods: [mipnerf360-masked]
 taus: [0.18, 1.0]
 lambdas: [0.15]
 seeds: [0]
-iters: 50000
-prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf, space: depth, fit: lsq}
+train: {iters: 50000}
+prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf}
+align: {space: depth, fit: lsq}
 executor: local-gpus

@@ -14,6 +14,7 @@ methods: [splatfacto-masked]
 taus: [0.18, 1.0]
 lambdas: [0.10]
 seeds: [0, 1, 2]
-iters: 50000
-prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf, space: depth, fit: lsq}
+train: {iters: 50000}
+prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf}
+align: {space: depth, fit: lsq}
 executor: local-gpus

@@ -10,7 +10,7 @@ methods: [splatfacto-masked]
 taus: [0.18, 1.0]
 lambdas: [0.01]
 seeds: [0]
-iters: 300
+train: {iters: 300}
 prior: {backend: pydnet}
 ablation: {tau: 0.18, lam: 0.01, kinds: [high, random], mask_seeds: [0]}
 executor: sequential

@@ -10,10 +10,9 @@ methods: [mipnerf360-masked]
 taus: [0.18, 1.0]
 lambdas: [0.01]
 seeds: [0]
-iters: 500
+train: {iters: 500, device: cpu}
 prior: {backend: pydnet}
 executor: sequential
-device: cpu
 overrides:
   mipnerf360-masked:
     pipeline.datamanager.train_num_rays_per_batch: 1024

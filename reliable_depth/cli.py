@@ -12,7 +12,7 @@ from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError
-from reliable_depth.pipeline import PipelineSettings, run_pipeline
+from reliable_depth.pipeline import PipelineConfig, run_pipeline
 
 
 @dataclass(kw_only=True)
@@ -225,23 +225,23 @@ class ValidateMask:
 
 
 @dataclass
-class Pipeline(PipelineSettings):
+class Pipeline(PipelineConfig):
     """The whole protocol on one scene: prior -> alignment -> RGB-only model -> mask at tau -> its evaluation and the
-    mask's validation -> masked model from a fresh initialisation -> its evaluation. Resumable: finished stages are
-    skipped."""
+    mask's validation -> depth-supervised model from a fresh initialisation -> its evaluation. Resumable: finished
+    stages are skipped; a stage whose settings or inputs changed runs again (docs/pipeline.md)."""
 
     def main(self) -> None:
+        from reliable_depth.report import markdown_table
+
         summary = run_pipeline(self)
         keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
         rows = [
             {"run": "RGB-only", **{k: summary["rgb_only"].get(k) for k in keys}},
             {
-                "run": f"masked (tau {summary['tau']:g}, lambda {self.lam:g})",
+                "run": f"masked (tau {summary['tau']:g}, lambda {self.supervision.lam:g})",
                 **{k: summary["masked"].get(k) for k in keys},
             },
         ]
-        from reliable_depth.report import markdown_table
-
         print(markdown_table(rows, ["run", *keys], headers=["run", "PSNR", "SSIM", "LPIPS", "AbsRel", "RMSE (m)"]))
 
 

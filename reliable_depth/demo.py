@@ -11,7 +11,8 @@ from pathlib import Path
 
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
 from reliable_depth.data.kitti import KittiFragment
-from reliable_depth.sweep import AblationSpec, PriorSpec, SceneSpec, SweepConfig
+from reliable_depth.pipeline import PriorConfig, TrainConfig
+from reliable_depth.sweep import AblationSpec, SceneSpec, SweepConfig
 
 DEMO_ROWS = (
     ("RGB-only", {"mask_kind": None}),
@@ -46,8 +47,8 @@ def demo_config(output: Path, gpu: bool) -> SweepConfig:
         # from swamping the RGB loss (docs/benchmarks.md shows 0.003 to 0.1).
         lambdas=[0.01],
         seeds=[0],
-        iters=3000 if gpu else 300,
-        prior=PriorSpec(backend="pydnet"),
+        prior=PriorConfig(backend="pydnet"),
+        train=TrainConfig(iters=3000 if gpu else 300, device="cuda" if gpu else "cpu"),
         ablation=AblationSpec(tau=0.18, lam=0.01, kinds=["high", "random"], mask_seeds=[0, 1, 2] if gpu else [0]),
         executor="sequential",
     )
@@ -57,8 +58,7 @@ def run_demo(output: Path, device: str = "auto") -> str:
     import torch
 
     from reliable_depth.alignment import anchor_density
-    from reliable_depth.io import write_json
-    from reliable_depth.masks import validate_masks
+    from reliable_depth.io import read_json, write_json
     from reliable_depth.report import (
         aggregate,
         anchor_density_report,
@@ -68,24 +68,21 @@ def run_demo(output: Path, device: str = "auto") -> str:
         metric_table,
         prior_report,
     )
-    from reliable_depth.sweep import execute, plan, prepare_scenes
+    from reliable_depth.sweep import run_sweep_config
 
     gpu = torch.cuda.is_available() if device == "auto" else device == "cuda"
     t0 = time.perf_counter()
     output = Path(output)
     cfg = demo_config(output, gpu)
-    cfg.device = "cuda" if gpu else "cpu"
-    prepare_scenes(cfg)
-    baselines, masked = plan(cfg)
-    for jobs in (baselines, masked):
-        execute(cfg, Path("<demo>"), jobs)
-    scene = Path(baselines[0].scene_path)
+    jobs = run_sweep_config(cfg)
+    scene = Path(jobs[0].scene_path)
     report = output / "report"
     prior_report(scene, report)
     anchor_density_report(anchor_density(scene), report)
     results = collect_results(output / "runs")
-    low = next(r for r in results if r.get("mask_kind") == "low" and r["tau"] == 0.18)
-    validation = validate_masks(scene, low["mask_name"], "test")
+    # The protocol validated each job's mask on the test views; the demo shows the tau 0.18 one.
+    low = next(j for j in jobs if j.mask_kind == "low" and j.tau == 0.18)
+    validation = read_json(Path(low.run) / "validation" / "validation.json")
     write_json(report / "validation.json", validation)
     mask_validation_tables(validation, report)
     experiment_report(output / "runs", report)
@@ -98,6 +95,6 @@ def run_demo(output: Path, device: str = "auto") -> str:
     minutes = (time.perf_counter() - t0) / 60
     header = (
         f"reliable-depth demo on the bundled KITTI frames ({'GPU, gsplat CUDA' if gpu else 'CPU, torch rasterizer'}"
-        f", {cfg.iters} iterations per model, {minutes:.1f} min); test views, depth metrics in metres vs LiDAR\n"
+        f", {cfg.train.iters} iterations per model, {minutes:.1f} min); test views, depth metrics in metres vs LiDAR\n"
     )
     return header + table

@@ -1,38 +1,47 @@
-"""`reliable-depth sweep`: the paper's grids (tau x lambda x seeds x scenes x methods) and the matched-ratio ablation.
+"""`reliable-depth sweep`: grids (scenes x methods x inits x seeds x variants x taus x lambdas) and the matched-ratio
+ablation, every job one call of the pipeline's protocol (`reliable_depth.pipeline.run_protocol`).
 
-One RGB-only baseline per (scene, method, seed) is trained and reused for every tau; masks are built from it;
-each masked model is one job. Jobs run in sequence, one per local GPU in parallel, or as Slurm jobs through
-submitit. Every job is a resumable pipeline run (its own manifest), so a rerun skips what is finished, and the
-results table is rewritten after each job.
+One RGB-only baseline per (scene, method, init, seed) is trained and shared by every supervised job of its group; it
+also builds the group's masks, so jobs running in parallel never write the same files. A supervised job starts only
+after its baseline finished. Jobs run in sequence, N at a time on each local GPU (`executor: local-gpus`,
+`jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and inputs (see
+reliable_depth/pipeline.py), so a rerun skips exactly what is finished under the same settings and redoes what a
+changed config touches; results.md is rewritten after each job.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Literal, Optional, Tuple, Union
 
 import yaml
 
 from reliable_depth.data.kitti import KittiFragment
+from reliable_depth.decode import decode, to_plain
 from reliable_depth.io import DataError, read_json, write_json, write_text
 from reliable_depth.pipeline import (
     METHODS,
-    Manifest,
-    PipelineSettings,
-    TrainSettings,
-    ensure_prior,
-    eval_stage,
-    mask_stage,
-    train_stage,
-    write_result,
+    AlignConfig,
+    Layout,
+    MaskConfig,
+    Method,
+    PipelineConfig,
+    PriorConfig,
+    SupervisionConfig,
+    TrainConfig,
+    ValidationConfig,
+    model_options,
+    run_protocol,
 )
+
+Executor = Literal["sequential", "local-gpus", "slurm", "submitit-local"]
+EXECUTORS = ("sequential", "local-gpus", "slurm", "submitit-local")
 
 
 @dataclass
@@ -46,24 +55,15 @@ class SceneSpec:
 
 
 @dataclass
-class PriorSpec:
-    backend: str = "pydnet"
-    """pydnet or depth-anything-v2, or precomputed with `name`: maps that `reliable-depth prior --backend precomputed`
-    already wrote under SCENE/priors/NAME."""
-    checkpoint: Optional[str] = None
-    """Weights for the backend."""
-    model: str = "small"
-    """Depth Anything V2 variant when no checkpoint is given (small, base, large, metric-outdoor-*)."""
-    name: Optional[str] = None
-    """Name under SCENE/priors/ (default: the backend)."""
-    space: Optional[str] = None
-    """depth or disparity (default: from the prior's sense)."""
-    fit: str = "lsq"
-    """lsq or robust."""
-    max_depth: float = 80.0
-    """Clip of the aligned prior (metres for LiDAR anchors; COLMAP units for COLMAP anchors)."""
-    anchors: str = "lidar_depth"
-    """Anchor folder of each scene: lidar_depth (prepare-kitti) or colmap_depth (colmap-anchors)."""
+class VariantSpec:
+    """One way of supervising depth: model settings of the supervised model (the depth loss form, schedule...)."""
+
+    name: str
+    """Label in tables and folder names."""
+    model: Dict[str, Any] = field(default_factory=dict)
+    """Model-config fields, e.g. {depth_loss: pearson, depth_trim: 0.05} (see `ns-train splatfacto-masked --help`)."""
+    lambdas: Optional[List[float]] = None
+    """This variant's lambda grid (default: the sweep's lambdas); loss forms differ in scale."""
 
 
 @dataclass
@@ -72,10 +72,12 @@ class AblationSpec:
     """tau of the matched-ratio ablation."""
     lam: float = 0.1
     """lambda of the matched-ratio ablation."""
-    kinds: List[str] = field(default_factory=lambda: ["high", "random"])
+    kinds: List[Literal["high", "random", "dim"]] = field(default_factory=lambda: ["high", "random"])
     """Mask kinds compared with the low-error mask at the same pixel count."""
     mask_seeds: List[int] = field(default_factory=lambda: [0, 1, 2])
     """Seeds of the random mask."""
+    variant: Optional[str] = None
+    """Which variant the ablation uses (default: the first)."""
 
 
 @dataclass
@@ -83,13 +85,13 @@ class SlurmSpec:
     partition: Optional[str] = None
     """Slurm partition."""
     timeout_min: int = 240
-    """Time limit per job."""
+    """Time limit per array task."""
     gpus_per_node: int = 1
-    """GPUs per job."""
+    """GPUs per task."""
     cpus_per_task: int = 8
-    """CPUs per job."""
+    """CPUs per task."""
     mem_gb: int = 32
-    """Memory per job."""
+    """Memory per task."""
     folder: str = "slurm_logs"
     """submitit log folder (inside the sweep output)."""
 
@@ -99,72 +101,94 @@ class SweepConfig:
     name: str
     """Sweep name."""
     output: str
-    """Output folder (scenes/, runs/, report/)."""
+    """Output folder (scenes/, runs/, results.md)."""
     scenes: List[SceneSpec]
     """Scenes of the grid."""
-    methods: List[str] = field(default_factory=lambda: ["splatfacto-masked"])
+    methods: List[Method] = field(default_factory=lambda: ["splatfacto-masked"])
     """Backbones."""
-    taus: List[float] = field(default_factory=lambda: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0])
-    """Mask thresholds (1.0 = global supervision)."""
+    inits: List[Literal["lidar", "random"]] = field(default_factory=lambda: ["lidar"])
+    """Initialisations of splatfacto-masked (train.init); each has its own RGB-only baseline."""
+    taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0])
+    """Mask thresholds (1.0 = global supervision; auto = chosen per baseline on its training views)."""
     lambdas: List[float] = field(default_factory=lambda: [0.05, 0.10, 0.15])
     """Depth loss weights (lambda = 0 is the shared RGB-only baseline)."""
     seeds: List[int] = field(default_factory=lambda: [0])
     """Training seeds."""
-    iters: int = 50000
-    """Iterations per training run."""
-    prior: PriorSpec = field(default_factory=PriorSpec)
-    """Depth prior."""
+    variants: List[VariantSpec] = field(default_factory=lambda: [VariantSpec(name="mse")])
+    """Depth-supervision variants (model settings of the supervised model); default: the paper's MSE."""
+    prior: PriorConfig = field(default_factory=PriorConfig)
+    """Depth prior (stage 1)."""
+    align: AlignConfig = field(default_factory=AlignConfig)
+    """Alignment (stage 2)."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Training settings of every job (train.method, train.init and train.seed come from the grid)."""
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    """Mask validation and the auto-tau criterion."""
     ablation: Optional[AblationSpec] = None
     """Matched-ratio ablation (omit to skip)."""
-    executor: str = "sequential"
-    """sequential | local-gpus | slurm | submitit-local."""
-    slurm: SlurmSpec = field(default_factory=SlurmSpec)
-    """Slurm settings for executor slurm."""
     overrides: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     """Per method: {dotted TrainerConfig path: value}, e.g. pipeline.model.num_downscales."""
-    device: Optional[str] = None
-    """cuda or cpu (default: cuda when available)."""
+    executor: Executor = "sequential"
+    """sequential | local-gpus (jobs_per_gpu processes per visible GPU; on a CPU-only machine jobs_per_gpu processes
+    in all) | slurm | submitit-local."""
+    jobs_per_gpu: Union[int, Literal["auto"]] = 1
+    """Trainings at once on each GPU (local-gpus, slurm array tasks); auto: from the card's free memory and the
+    first baseline's measured peak, never oversubscribing."""
+    slurm: SlurmSpec = field(default_factory=SlurmSpec)
+    """Slurm settings for executor slurm."""
 
-
-EXECUTORS = ("sequential", "local-gpus", "slurm", "submitit-local")
-
-
-def _build(cls, data: Any, where: str):
-    """Instantiate a dataclass from YAML data, rejecting unknown keys with the key's full path."""
-    if not isinstance(data, dict):
-        raise DataError(f"{where}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise DataError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(fields)})")
-    kwargs = {}
-    for name, f in fields.items():
-        if name not in data:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:  # type: ignore[misc]
-                raise DataError(f"{where}: missing key {name!r}")
-            continue
-        value, sub = data[name], f"{where}.{name}"
-        kind = {"prior": PriorSpec, "ablation": AblationSpec, "slurm": SlurmSpec, "kitti": KittiFragment}.get(name)
-        if kind is not None and value is not None:
-            value = _build(kind, value, sub)
-        elif name == "scenes":
-            if not isinstance(value, list) or not value:
-                raise DataError(f"{sub}: expected a non-empty list of scenes")
-            value = [_build(SceneSpec, v, f"{sub}[{i}]") for i, v in enumerate(value)]
-        kwargs[name] = value
-    return cls(**kwargs)
-
-
-def _numbers(values, where: str, ok, what: str) -> None:
-    if not isinstance(values, list) or not values:
-        raise DataError(f"{where}: expected a non-empty list")
-    for i, v in enumerate(values):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
-            raise DataError(f"{where}[{i}]: {v!r} is not {what}")
+    def check(self, where: str) -> None:
+        if not self.scenes:
+            raise DataError(f"{where}.scenes: expected a non-empty list of scenes")
+        names = [s.name for s in self.scenes]
+        for i, s in enumerate(self.scenes):
+            if (s.data is None) == (s.kitti is None):
+                raise DataError(f"{where}.scenes[{i}]: give exactly one of 'data' or 'kitti'")
+            if names.count(s.name) > 1:
+                raise DataError(f"{where}.scenes[{i}].name: {s.name!r} is used twice")
+        for key in ("methods", "inits", "taus", "lambdas", "seeds", "variants"):
+            if not getattr(self, key):
+                raise DataError(f"{where}.{key}: expected a non-empty list")
+        for i, t in enumerate(self.taus):
+            if t != "auto" and not 0 < t <= 1:
+                raise DataError(f"{where}.taus[{i}]: {t!r} is not a threshold in (0, 1] or auto")
+        for i, lam in enumerate(self.lambdas):
+            if lam <= 0:
+                raise DataError(f"{where}.lambdas[{i}]: {lam!r} is not a positive depth weight (0 is the baseline)")
+        for i, s in enumerate(self.seeds):
+            if s < 0:
+                raise DataError(f"{where}.seeds[{i}]: {s!r} is not a non-negative integer seed")
+        vnames = [v.name for v in self.variants]
+        for i, v in enumerate(self.variants):
+            if vnames.count(v.name) > 1 or not v.name or "/" in v.name:
+                raise DataError(f"{where}.variants[{i}].name: {v.name!r} is empty, has '/' or is used twice")
+            for m in self.methods:
+                model_options(m, v.model, f"{where}.variants[{i}].model")
+            for j, lam in enumerate(v.lambdas or []):
+                if lam <= 0:
+                    raise DataError(f"{where}.variants[{i}].lambdas[{j}]: {lam!r} is not a positive depth weight")
+        if "random" in self.inits and "mipnerf360-masked" in self.methods:
+            raise DataError(f"{where}.inits: random applies to splatfacto-masked only")
+        if self.jobs_per_gpu != "auto" and self.jobs_per_gpu < 1:
+            raise DataError(f"{where}.jobs_per_gpu: {self.jobs_per_gpu!r} is not a positive integer or auto")
+        if self.ablation is not None:
+            a = self.ablation
+            if not 0 < a.tau < 1:
+                raise DataError(f"{where}.ablation.tau: {a.tau!r} is not a threshold in (0, 1)")
+            if a.lam <= 0:
+                raise DataError(f"{where}.ablation.lam: {a.lam!r} is not a positive depth weight")
+            for i, s in enumerate(a.mask_seeds):
+                if s < 0:
+                    raise DataError(f"{where}.ablation.mask_seeds[{i}]: {s!r} is not a non-negative integer seed")
+            if a.variant is not None and a.variant not in vnames:
+                raise DataError(f"{where}.ablation.variant: {a.variant!r} is not one of the variants {vnames}")
+        for m, over in self.overrides.items():
+            if m not in METHODS:
+                raise DataError(f"{where}.overrides: unknown method {m!r}")
 
 
 def load_sweep_config(path: Path) -> SweepConfig:
-    """Parse and check a sweep config; every problem is reported before anything runs."""
+    """Parse and check a sweep config; every problem is reported (with the key's path) before anything runs."""
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: sweep config not found")
@@ -172,194 +196,129 @@ def load_sweep_config(path: Path) -> SweepConfig:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
         raise DataError(f"{path}: not valid YAML ({err})") from err
-    cfg = _build(SweepConfig, data, str(path))
-    _numbers(cfg.taus, f"{path}.taus", lambda v: 0 < v <= 1, "a threshold in (0, 1]")
-    _numbers(cfg.lambdas, f"{path}.lambdas", lambda v: v > 0, "a positive depth weight (lambda 0 is the baseline)")
-    _numbers(cfg.seeds, f"{path}.seeds", lambda v: isinstance(v, int) and v >= 0, "a non-negative integer seed")
-    if not isinstance(cfg.iters, int) or cfg.iters < 1:
-        raise DataError(f"{path}.iters: {cfg.iters!r} is not a positive integer")
-    for i, m in enumerate(cfg.methods):
-        if m not in METHODS:
-            raise DataError(f"{path}.methods[{i}]: unknown method {m!r} (choose from {', '.join(METHODS)})")
-    if cfg.executor not in EXECUTORS:
-        raise DataError(f"{path}.executor: {cfg.executor!r} is not one of {', '.join(EXECUTORS)}")
-    if cfg.prior.fit not in ("lsq", "robust"):
-        raise DataError(f"{path}.prior.fit: {cfg.prior.fit!r} is not lsq or robust")
-    if cfg.prior.space not in (None, "depth", "disparity"):
-        raise DataError(f"{path}.prior.space: {cfg.prior.space!r} is not depth or disparity")
-    names = [s.name for s in cfg.scenes]
-    for i, s in enumerate(cfg.scenes):
-        if (s.data is None) == (s.kitti is None):
-            raise DataError(f"{path}.scenes[{i}]: give exactly one of 'data' or 'kitti'")
-        if names.count(s.name) > 1:
-            raise DataError(f"{path}.scenes[{i}].name: {s.name!r} is used twice")
-    if cfg.ablation is not None:
-        a = cfg.ablation
-        _numbers([a.tau], f"{path}.ablation.tau", lambda v: 0 < v < 1, "a threshold in (0, 1)")
-        _numbers([a.lam], f"{path}.ablation.lam", lambda v: v > 0, "a positive depth weight")
-        for i, k in enumerate(a.kinds):
-            if k not in ("high", "random", "dim"):
-                raise DataError(f"{path}.ablation.kinds[{i}]: {k!r} is not high, random or dim")
-    for m, over in cfg.overrides.items():
-        if m not in METHODS:
-            raise DataError(f"{path}.overrides: unknown method {m!r}")
-        if not isinstance(over, dict):
-            raise DataError(f"{path}.overrides.{m}: expected a mapping of dotted config paths")
-    return cfg
+    return decode(SweepConfig, data, str(path))
 
 
 def check_inputs(cfg: SweepConfig) -> None:
     """Input paths exist and overrides name real config fields (before any training)."""
-    from reliable_depth.pipeline import trainer_config
+    from reliable_depth.pipeline import TrainSettings, trainer_config
 
     for i, s in enumerate(cfg.scenes):
         if s.data is not None and not (Path(s.data) / "transforms.json").exists():
             raise DataError(f"scenes[{i}].data: {s.data} is not a prepared scene (no transforms.json)")
         if s.kitti is not None and not (Path(s.kitti.root) / "sequences" / s.kitti.sequence).is_dir():
             raise DataError(f"scenes[{i}].kitti: no sequence {s.kitti.sequence!r} under {s.kitti.root}")
+    cfg.prior.check_files("prior")
     for m, over in cfg.overrides.items():
-        trainer_config(
-            TrainSettings(
-                method=m, scene=Path("."), iters=cfg.iters, depth_lambda=0.0, mask_name=None, seed=0, overrides=over
-            ),
-            Path("/tmp/_check"),
-        )
+        s = TrainSettings(method=m, scene=Path("."), iters=cfg.train.iters, depth_lambda=0.0, mask_name=None, seed=0)
+        s.overrides = over
+        trainer_config(s, Path("/tmp/_check"))
 
 
 @dataclass
 class Job:
-    """One unit of work: the RGB-only baseline of a group, or one masked model."""
+    """One unit of work: the RGB-only baseline of a group, or one supervised model."""
 
-    kind: str  # "baseline" or "masked"
+    kind: str  # "baseline" or "supervised"
     scene: str
     scene_path: str
     method: str
+    init: str
     seed: int
-    run: str
-    tau: Optional[float] = None
+    baseline: str
+    run: Optional[str] = None
+    variant: Optional[str] = None
+    tau: Optional[Union[float, str]] = None
     lam: Optional[float] = None
     mask_kind: Optional[str] = None
     mask_seed: int = 0
 
-    def label(self) -> str:
-        if self.kind == "baseline":
-            return f"{self.scene}/{self.method}/seed{self.seed}/rgb"
-        return f"{self.scene}/{self.method}/seed{self.seed}/{self.mask_kind}-tau{self.tau:g}-lam{self.lam:g}" + (
+    def group(self) -> str:
+        return f"{self.scene}/{self.method}/{self.init}/seed{self.seed}"
+
+    def cell(self) -> str:
+        tau = self.tau if self.tau == "auto" else f"{self.tau:g}"
+        return f"{self.variant}-{self.mask_kind}-tau{tau}-lam{self.lam:g}" + (
             f"-mseed{self.mask_seed}" if self.mask_kind == "random" else ""
         )
 
+    def label(self) -> str:
+        return f"{self.group()}/" + ("rgb" if self.kind == "baseline" else self.cell())
+
 
 def plan(cfg: SweepConfig) -> Tuple[List[Job], List[Job]]:
-    """Baseline jobs and masked jobs of the grid plus the ablation."""
+    """Baseline jobs and supervised jobs of the grid plus the ablation."""
     out = Path(cfg.output)
-    baselines, masked = [], []
+    baselines, supervised = [], []
     for s in cfg.scenes:
         scene_path = str(Path(s.data) if s.data else out / "scenes" / s.name)
         for method in cfg.methods:
-            for seed in cfg.seeds:
-                group = out / "runs" / s.name / method / f"seed{seed}"
-                baselines.append(Job("baseline", s.name, scene_path, method, seed, str(group / "rgb")))
-                cells = [(tau, lam, "low", 0) for tau in cfg.taus for lam in cfg.lambdas]
-                if cfg.ablation is not None:
-                    a = cfg.ablation
-                    cells.append((a.tau, a.lam, "low", 0))
-                    for kind in a.kinds:
-                        for ms in a.mask_seeds if kind == "random" else [0]:
-                            cells.append((a.tau, a.lam, kind, ms))
-                for tau, lam, kind, ms in dict.fromkeys(cells):
-                    job = Job("masked", s.name, scene_path, method, seed, "", tau, lam, kind, ms)
-                    job.run = str(group / job.label().split("/")[-1])
-                    masked.append(job)
-    return baselines, masked
+            for init in cfg.inits:
+                for seed in cfg.seeds:
+                    group = out / "runs" / s.name / method / init / f"seed{seed}"
+                    base = Job("baseline", s.name, scene_path, method, init, seed, str(group / "rgb"))
+                    baselines.append(base)
+                    cells = []
+                    for v in cfg.variants:
+                        cells += [(v.name, tau, lam, "low", 0) for tau in cfg.taus for lam in (v.lambdas or cfg.lambdas)]
+                    if cfg.ablation is not None:
+                        a = cfg.ablation
+                        vname = a.variant or cfg.variants[0].name
+                        cells.append((vname, a.tau, a.lam, "low", 0))
+                        for kind in a.kinds:
+                            for ms in a.mask_seeds if kind == "random" else [0]:
+                                cells.append((vname, a.tau, a.lam, kind, ms))
+                    for vname, tau, lam, kind, ms in dict.fromkeys(cells):
+                        job = dataclasses.replace(
+                            base, kind="supervised", variant=vname, tau=tau, lam=lam, mask_kind=kind, mask_seed=ms
+                        )
+                        job.run = str(group / job.cell())
+                        supervised.append(job)
+    return baselines, supervised
 
 
-def pipeline_settings(cfg: SweepConfig, job: Job) -> PipelineSettings:
-    return PipelineSettings(
+def pipeline_config(cfg: SweepConfig, job: Job) -> PipelineConfig:
+    """The protocol's settings of one job: the sweep's stage settings with the job's grid values."""
+    variant = next((v for v in cfg.variants if v.name == job.variant), cfg.variants[0])
+    train = dataclasses.replace(
+        cfg.train,
+        method=job.method,
+        init=job.init,
+        seed=job.seed,
+        overrides={**cfg.train.overrides, **cfg.overrides.get(job.method, {})},
+    )
+    tau = 1.0 if job.tau is None else job.tau
+    return PipelineConfig(
         data=Path(job.scene_path),
-        method=job.method,
-        seed=job.seed,
-        iters=cfg.iters,
-        output=Path(job.run),
-        prior_backend=cfg.prior.backend,
-        prior_checkpoint=Path(cfg.prior.checkpoint) if cfg.prior.checkpoint else None,
-        prior_name=cfg.prior.name,
-        prior_model=cfg.prior.model,
-        space=cfg.prior.space,
-        fit=cfg.prior.fit,
-        max_depth=cfg.prior.max_depth,
-        anchors=cfg.prior.anchors,
-        overrides=dict(cfg.overrides.get(job.method, {})),
-        device=cfg.device,
+        output=Path(job.run or job.baseline),
+        prior=cfg.prior,
+        align=cfg.align,
+        train=train,
+        mask=MaskConfig(tau=tau, kind=job.mask_kind or "low", seed=job.mask_seed),
+        validation=cfg.validation,
+        supervision=SupervisionConfig(lam=job.lam or 0.0, model=dict(variant.model)),
     )
 
 
-def run_job(cfg: SweepConfig, job: Job, log=print) -> Dict:
-    """Run one job (resumable through its manifest) and write its result.json."""
-    p = pipeline_settings(cfg, job)
-    group = Path(job.run).parent
-    base_manifest = Manifest(group / "rgb" / "manifest.json")
-    upstream = ensure_prior(Path(job.scene_path), base_manifest, p, log)
-    common = dict(
-        method=job.method,
-        scene=Path(job.scene_path),
-        iters=cfg.iters,
-        seed=job.seed,
-        overrides=p.overrides,
-        device=cfg.device,
-    )
-    rgb = train_stage(
-        base_manifest,
-        "train_rgb",
-        TrainSettings(depth_lambda=0.0, mask_name=None, **common),
-        group / "rgb",
-        upstream,
-        log,
-    )
+def group_masks(cfg: SweepConfig, baseline: Job, supervised: List[Job]) -> Tuple[Tuple[float, str, int], ...]:
+    """The fixed-tau masks the supervised jobs of `baseline`'s group need (auto is chosen per job)."""
+    masks = [
+        (float(j.tau), j.mask_kind, j.mask_seed)
+        for j in supervised
+        if j.group() == baseline.group() and j.tau != "auto" and j.mask_kind != "dim"
+    ]
+    return tuple(dict.fromkeys(masks))
+
+
+def run_job(cfg: SweepConfig, job: Job, log=print, masks: Tuple = ()) -> Dict:
+    """Run one job through the protocol (each stage resumable and keyed) and return its result record."""
+    pc = pipeline_config(cfg, job)
     if job.kind == "baseline":
-        ev = eval_stage(base_manifest, "eval_rgb", rgb, group / "rgb", log)
-        write_result(
-            group / "rgb" / "result.json",
-            Path(job.scene_path),
-            job.method,
-            job.seed,
-            None,
-            0.0,
-            None,
-            0,
-            cfg.iters,
-            ev["results"],
-            None,
-            group / "rgb",
-        )
-        return ev
-    manifest = Manifest(Path(job.run) / "manifest.json")
-    # The mask is recorded in this job's own manifest: parallel jobs never write the same file.
-    mask = mask_stage(manifest, "mask", p, rgb, job.tau, job.mask_kind, job.mask_seed, log)
-    trained = train_stage(
-        manifest,
-        "train_masked",
-        TrainSettings(depth_lambda=job.lam, mask_name=mask["name"], **common),
-        Path(job.run),
-        {**upstream, "mask": mask},
-        log,
-    )
-    ev = eval_stage(manifest, "eval_masked", trained, Path(job.run), log)
-    write_result(
-        Path(job.run) / "result.json",
-        Path(job.scene_path),
-        job.method,
-        job.seed,
-        job.tau,
-        job.lam,
-        job.mask_kind,
-        job.mask_seed,
-        cfg.iters,
-        ev["results"],
-        mask["fraction"],
-        Path(job.run),
-        mask["name"],
-    )
-    return ev
+        run_protocol(pc, Layout(baseline=Path(job.baseline)), log, masks_for_group=masks)
+        return read_json(Path(job.baseline) / "result.json")
+    layout = Layout(baseline=Path(job.baseline), run=Path(job.run), supervised=Path(job.run))
+    run_protocol(pc, layout, log, variant=job.variant)
+    return read_json(Path(job.run) / "result.json")
 
 
 def prepare_scenes(cfg: SweepConfig, log=print) -> None:
@@ -378,11 +337,14 @@ def update_table(cfg: SweepConfig) -> None:
     from reliable_depth.report import METRIC_HEADERS, METRICS, collect_results, markdown_table
 
     runs = collect_results(Path(cfg.output) / "runs")
+    cols = ["scene", "method", "init", "seed", "variant", "mask", "tau", "lambda"]
     rows = [
         {
             "scene": r["scene"],
             "method": r["method"],
+            "init": r.get("init", "lidar"),
             "seed": r["seed"],
+            "variant": r.get("variant") or "",
             "mask": r["mask_kind"] or "RGB-only",
             "tau": r["tau"],
             "lambda": r["lambda"],
@@ -390,109 +352,244 @@ def update_table(cfg: SweepConfig) -> None:
         }
         for r in runs
     ]
-    md = markdown_table(
-        rows,
-        ["scene", "method", "seed", "mask", "tau", "lambda", *METRICS],
-        headers=["scene", "method", "seed", "mask", "tau", "lambda", *METRIC_HEADERS],
-        digits={"tau": 2, "lambda": 2},
-    )
+    md = markdown_table(rows, [*cols, *METRICS], headers=[*cols, *METRIC_HEADERS], digits={"tau": 2, "lambda": 3})
     write_text(Path(cfg.output) / "results.md", md)
 
 
-def _worker_main() -> None:
-    """Entry of one subprocess job: python -m reliable_depth.sweep CONFIG JOB_JSON."""
-    cfg = load_sweep_config(Path(sys.argv[1]))
-    job = Job(**read_json(Path(sys.argv[2])))
-    run_job(cfg, job)
-
-
 def run_sweep(config_path: Path, log=print) -> List[Job]:
-    cfg = load_sweep_config(config_path)
+    return run_sweep_config(load_sweep_config(config_path), log)
+
+
+def run_sweep_config(cfg: SweepConfig, log=print) -> List[Job]:
     check_inputs(cfg)
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "sweep.json", to_plain(cfg))  # what the worker processes decode
     prepare_scenes(cfg, log)
-    baselines, masked = plan(cfg)
-    log(f"sweep {cfg.name}: {len(baselines)} baselines, {len(masked)} masked runs, executor {cfg.executor}")
-    for phase in (baselines, masked):
-        execute(cfg, Path(config_path), phase, log)
+    baselines, supervised = plan(cfg)
+    log(f"sweep {cfg.name}: {len(baselines)} baselines, {len(supervised)} supervised runs, executor {cfg.executor}")
+    execute(cfg, baselines, supervised, log)
     update_table(cfg)
-    return baselines + masked
+    return baselines + supervised
 
 
-def execute(cfg: SweepConfig, config_path: Path, jobs: List[Job], log=print) -> None:
-    todo = [j for j in jobs if not (Path(j.run) / "result.json").exists()]
-    for j in jobs:
-        if j not in todo:
-            log(f"[skip] {j.label()}: finished")
+class JobFailures(RuntimeError):
+    """Some jobs failed (the others ran to the end); the message lists each with its log."""
+
+
+def execute(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=print) -> None:
     if cfg.executor == "sequential":
-        for j in todo:
-            log(f"[job ] {j.label()}")
-            run_job(cfg, j, log)
+        failures = []
+        for job in baselines + supervised:
+            if job.kind == "supervised" and any(f[0].label() == _baseline_of(job).label() for f in failures):
+                failures.append((job, "its baseline failed"))
+                continue
+            log(f"[job ] {job.label()}")
+            try:
+                run_job(cfg, job, log, group_masks(cfg, job, supervised) if job.kind == "baseline" else ())
+            except DataError:
+                raise
+            except Exception as err:  # noqa: BLE001 - one failed job must not stop the others
+                failures.append((job, f"{type(err).__name__}: {err}"))
+                log(f"[fail] {job.label()}: {type(err).__name__}: {err}")
             update_table(cfg)
+        _raise_failures(failures)
     elif cfg.executor == "local-gpus":
-        _run_local_gpus(cfg, config_path, todo, log)
+        run_local(cfg, baselines, supervised, log)
     else:
-        import submitit
-
-        folder = Path(cfg.output) / cfg.slurm.folder
-        if cfg.executor == "slurm":
-            executor = submitit.AutoExecutor(folder=folder)
-            executor.update_parameters(
-                timeout_min=cfg.slurm.timeout_min,
-                gpus_per_node=cfg.slurm.gpus_per_node,
-                cpus_per_task=cfg.slurm.cpus_per_task,
-                mem_gb=cfg.slurm.mem_gb,
-                slurm_partition=cfg.slurm.partition,
-            )
-        else:
-            executor = submitit.LocalExecutor(folder=folder)
-            executor.update_parameters(timeout_min=cfg.slurm.timeout_min)
-        futures = [(j, executor.submit(run_job, cfg, j, _quiet)) for j in todo]
-        for j, fut in futures:
-            fut.result()  # raises with the job's traceback if it failed
-            log(f"[done] {j.label()} (submitit job {fut.job_id})")
-            update_table(cfg)
+        _run_submitit(cfg, baselines, supervised, log)
 
 
-def _quiet(*_args, **_kwargs) -> None:
-    pass
+def _baseline_of(job: Job) -> Job:
+    return Job("baseline", job.scene, job.scene_path, job.method, job.init, job.seed, job.baseline)
 
 
-def _run_local_gpus(cfg: SweepConfig, config_path: Path, jobs: List[Job], log=print) -> None:
-    """One job per visible GPU at a time, each in its own process pinned with CUDA_VISIBLE_DEVICES."""
+def _raise_failures(failures) -> None:
+    if failures:
+        lines = "\n".join(f"  {job.label()}: {why}" for job, why in failures)
+        raise JobFailures(f"{len(failures)} job(s) failed:\n{lines}")
+
+
+def _visible_devices() -> List[Optional[str]]:
+    """CUDA device indices visible to this process ([None] when there is none: jobs then run on the CPU)."""
     import torch
 
-    gpus = list(range(torch.cuda.device_count()))
-    if not gpus:
-        raise DataError("executor local-gpus: no CUDA device visible")
-    pending, running = list(jobs), {}
-    while pending or running:
-        for gpu in [g for g in gpus if g not in running]:
-            if not pending:
-                break
-            job = pending.pop(0)
-            spec = Path(job.run) / "job.json"
-            write_json(spec, dataclasses.asdict(job))
-            env = dict(os.environ, CUDA_VISIBLE_DEVICES=str(gpu))
-            log_file = open(Path(job.run) / "job.log", "w")  # noqa: SIM115 - closed when the process ends
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "reliable_depth.sweep", str(config_path), str(spec)],
-                env=env,
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-            )
-            running[gpu] = (job, proc, log_file)
-            log(f"[gpu{gpu}] {job.label()}")
-        time.sleep(2)
-        for gpu, (job, proc, log_file) in list(running.items()):
-            if proc.poll() is not None:
-                log_file.close()
-                del running[gpu]
-                if proc.returncode != 0:
-                    raise RuntimeError(f"{job.label()} failed on GPU {gpu}; see {Path(job.run) / 'job.log'}")
-                update_table(cfg)
+    n = torch.cuda.device_count()
+    return [str(i) for i in range(n)] if n else [None]
 
+
+def free_gpu_memory(device: str) -> Optional[int]:
+    """Free memory of a GPU in bytes, from nvidia-smi (no CUDA context in this process), else None."""
+    try:
+        out = subprocess.run(
+            ["nvidia-smi", f"--id={device}", "--query-gpu=memory.free", "--format=csv,noheader,nounits"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        return int(out.stdout.strip().splitlines()[0]) * (1 << 20)
+    except (OSError, ValueError, IndexError, subprocess.SubprocessError):
+        return None
+
+
+CUDA_CONTEXT_BYTES = 1 << 30
+"""Memory a training process holds beyond torch's allocations (CUDA context, cuBLAS workspaces, gsplat)."""
+
+
+def auto_jobs_per_gpu(peak_bytes: Optional[int], free_bytes: Optional[int], limit: int = 8) -> int:
+    """Jobs per GPU from one job's measured peak and the card's free memory (90 %), at least 1, at most `limit`."""
+    if not peak_bytes or not free_bytes:
+        return 1
+    return max(1, min(limit, int(0.9 * free_bytes // (peak_bytes + CUDA_CONTEXT_BYTES))))
+
+
+def _spawn(cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple) -> Tuple[subprocess.Popen, Any, Path]:
+    folder = Path(job.run or job.baseline)
+    folder.mkdir(parents=True, exist_ok=True)
+    spec = folder / "job.json"
+    write_json(spec, {"job": dataclasses.asdict(job), "masks": [list(m) for m in masks]})
+    env = dict(os.environ)
+    if device is not None:
+        env["CUDA_VISIBLE_DEVICES"] = device
+    log_path = folder / "job.log"
+    log_file = open(log_path, "a")  # noqa: SIM115 - closed when the process ends
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "reliable_depth.sweep", str(Path(cfg.output) / "sweep.json"), str(spec)],
+        env=env,
+        stdout=log_file,
+        stderr=subprocess.STDOUT,
+    )
+    return proc, log_file, log_path
+
+
+def run_local(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=print) -> Dict:
+    """jobs_per_gpu processes on each visible GPU (or jobs_per_gpu CPU processes), fed from one queue.
+
+    Baselines are queued first and a supervised job starts only after its group's baseline succeeded; a failed job
+    is reported and the others go on. Returns per-job wall times (for the throughput benchmark).
+    """
+    devices = _visible_devices()
+    per_gpu = cfg.jobs_per_gpu
+    queue = list(baselines) + list(supervised)
+    done_groups: Dict[str, bool] = {}
+    running: Dict[Tuple[Optional[str], int], Tuple[Job, subprocess.Popen, Any, Path, float]] = {}
+    failures, times = [], {}
+    if per_gpu == "auto":
+        per_gpu = 1
+        if devices != [None] and queue:
+            first = queue.pop(0)
+            log(f"[auto] {first.label()} alone, to measure one job's peak memory")
+            proc, f, path = _spawn(cfg, first, devices[0], group_masks(cfg, first, supervised))
+            proc.wait()
+            f.close()
+            ok = proc.returncode == 0
+            done_groups[first.group()] = ok
+            if not ok:
+                failures.append((first, f"exit {proc.returncode}; see {path}"))
+            else:
+                peak = read_json(Path(first.baseline) / "result.json").get("peak_gpu_memory_bytes")
+                per_gpu = auto_jobs_per_gpu(peak, free_gpu_memory(devices[0]))
+                log(f"[auto] peak {peak / 2**30 if peak else float('nan'):.2f} GiB -> jobs_per_gpu {per_gpu}")
+            update_table(cfg)
+    slots = [(d, i) for d in devices for i in range(int(per_gpu))]
+    log(f"[local] {len(slots)} slot(s): {len(devices)} device(s) x {per_gpu}")
+    t_start = time.perf_counter()
+    while queue or running:
+        for slot in [s for s in slots if s not in running]:
+            ready = next(
+                (j for j in queue if j.kind == "baseline" or done_groups.get(j.group()) is True),
+                None,
+            )
+            blocked = [j for j in queue if j.kind == "supervised" and done_groups.get(j.group()) is False]
+            for j in blocked:
+                queue.remove(j)
+                failures.append((j, "its baseline failed"))
+            if ready is None:
+                break
+            queue.remove(ready)
+            masks = group_masks(cfg, ready, supervised) if ready.kind == "baseline" else ()
+            proc, f, path = _spawn(cfg, ready, slot[0], masks)
+            running[slot] = (ready, proc, f, path, time.perf_counter())
+            log(f"[{'gpu' + slot[0] if slot[0] is not None else 'cpu'}.{slot[1]}] {ready.label()}")
+        time.sleep(0.5)
+        for slot, (job, proc, f, path, t0) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            f.close()
+            del running[slot]
+            times[job.label()] = time.perf_counter() - t0
+            ok = proc.returncode == 0
+            if job.kind == "baseline":
+                done_groups[job.group()] = ok
+            if not ok:
+                failures.append((job, f"exit {proc.returncode}; see {path}"))
+                log(f"[fail] {job.label()} (exit {proc.returncode}; see {path})")
+            else:
+                log(f"[done] {job.label()} in {times[job.label()]:.1f} s")
+            update_table(cfg)
+        if not running and queue and all(j.kind == "supervised" and j.group() not in done_groups for j in queue):
+            break  # nothing can start: should not happen (baselines come first)
+    wall = time.perf_counter() - t_start
+    _raise_failures(failures)
+    return {"wall_seconds": wall, "job_seconds": times, "slots": len(slots), "jobs_per_gpu": per_gpu}
+
+
+def _run_submitit(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=print) -> None:
+    """Slurm (or submitit's local executor): baselines as one array, then the supervised jobs as a second one.
+
+    jobs_per_gpu > 1 packs that many jobs into one array task (run side by side in it on its GPU).
+    """
+    import submitit
+
+    folder = Path(cfg.output) / cfg.slurm.folder
+    if cfg.executor == "slurm":
+        executor = submitit.AutoExecutor(folder=folder)
+        executor.update_parameters(
+            timeout_min=cfg.slurm.timeout_min,
+            gpus_per_node=cfg.slurm.gpus_per_node,
+            cpus_per_task=cfg.slurm.cpus_per_task,
+            mem_gb=cfg.slurm.mem_gb,
+            slurm_partition=cfg.slurm.partition,
+        )
+    else:
+        executor = submitit.LocalExecutor(folder=folder)
+        executor.update_parameters(timeout_min=cfg.slurm.timeout_min)
+    n = 1 if cfg.jobs_per_gpu == "auto" else int(cfg.jobs_per_gpu)
+    failures = []
+    for phase in (baselines, supervised):
+        packs = [phase[i : i + n] for i in range(0, len(phase), n)]
+        futures = [(pack, executor.submit(_run_pack, cfg, pack, supervised)) for pack in packs]
+        for pack, fut in futures:
+            try:
+                for label, why in fut.result():
+                    failures.append((next(j for j in pack if j.label() == label), why))
+            except Exception as err:  # noqa: BLE001
+                failures += [(j, f"{type(err).__name__}: {err}") for j in pack]
+            log(f"[done] {', '.join(j.label() for j in pack)} (submitit job {fut.job_id})")
+            update_table(cfg)
+    _raise_failures(failures)
+
+
+def _run_pack(cfg: SweepConfig, pack: List[Job], supervised: List[Job]) -> List[Tuple[str, str]]:
+    """Inside one array task: its jobs side by side (each its own process) on the task's GPU."""
+    procs = [(j, *_spawn(cfg, j, None, group_masks(cfg, j, supervised) if j.kind == "baseline" else ())) for j in pack]
+    failed = []
+    for job, proc, f, path in procs:
+        proc.wait()
+        f.close()
+        if proc.returncode != 0:
+            failed.append((job.label(), f"exit {proc.returncode}; see {path}"))
+    return failed
+
+
+def _worker_main() -> None:
+    """Entry of one subprocess job: python -m reliable_depth.sweep SWEEP_JSON JOB_JSON."""
+    cfg = decode(SweepConfig, read_json(Path(sys.argv[1])), sys.argv[1])
+    spec = read_json(Path(sys.argv[2]))
+    run_job(cfg, Job(**spec["job"]), masks=tuple(tuple(m) for m in spec["masks"]))
+
+
+__all__ = ["SweepConfig", "run_sweep", "AlignConfig", "PriorConfig", "ValidationConfig", "TrainConfig"]
 
 if __name__ == "__main__":
     _worker_main()

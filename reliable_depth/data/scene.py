@@ -1,0 +1,118 @@
+"""A scene folder and every path in it, in one place: what prepare-kitti / ns-process-data wrote and what the stages add.
+
+    SCENE/transforms.json, images/          nerfstudio scene (any dataparser-readable layout)
+    SCENE/lidar_depth/<stem>.npy            dense-ish ground truth for metrics and validation (KITTI); optional
+    SCENE/colmap_depth/<stem>.npy           sparse anchors from a COLMAP model (colmap-anchors); optional
+    SCENE/priors/<name>/                    raw monocular maps (prior stage)
+    SCENE/depth_prior/                      aligned prior written by `reliable-depth align` (the default for ns-train)
+    SCENE/aligned/<key>/                    aligned priors of pipeline/sweep runs, one folder per alignment key
+    SCENE/masks/<name>/                     reliability mask sets (build-mask, pipeline)
+    SCENE/renders/<key>/                    renders of a trained model (shared by its masks)
+
+Splits come from nerfstudio's own dataparser, so they are what training sees whatever layout the scene uses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Iterable, List, Optional
+
+from reliable_depth.io import DataError
+
+LIDAR_DIR = "lidar_depth"
+COLMAP_ANCHORS_DIR = "colmap_depth"
+PRIORS_DIR = "priors"
+DEFAULT_ALIGNED_DIR = "depth_prior"
+ALIGNED_ROOT = "aligned"
+MASKS_DIR = "masks"
+RENDERS_DIR = "renders"
+
+
+def fingerprint(paths: Iterable[Path]) -> str:
+    """Hash of the names, sizes and modification times of files (folders: every file below them).
+
+    Cheap enough to take on every run and changes when a file is rewritten, replaced or removed.
+    """
+    h = hashlib.sha1()
+    for p in sorted(Path(p) for p in paths):
+        files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
+        for f in files:
+            if not f.exists():
+                h.update(f"{f}:missing".encode())
+                continue
+            st = f.stat()
+            h.update(f"{f.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One scene folder; every stage asks it for paths instead of spelling them."""
+
+    root: Path
+
+    @staticmethod
+    def at(path: Path) -> "Scene":
+        root = Path(path)
+        root = root.parent if root.suffix == ".json" else root
+        if not (root / "transforms.json").exists():
+            raise DataError(f"{root}: not a scene (no transforms.json); run prepare-kitti or ns-process-data first")
+        return Scene(root.resolve())
+
+    @property
+    def transforms(self) -> Path:
+        return self.root / "transforms.json"
+
+    def prior_dir(self, name: str) -> Path:
+        return self.root / PRIORS_DIR / name
+
+    def aligned_dir_name(self, key: str) -> str:
+        """Folder name (relative to the scene, what the dataparser's --depth-dir takes) of an alignment key."""
+        return f"{ALIGNED_ROOT}/{key}"
+
+    def mask_dir(self, name: str) -> Path:
+        return self.root / MASKS_DIR / name
+
+    def anchors_dir(self, name: str) -> Path:
+        return self.root / name
+
+    @property
+    def lidar_dir(self) -> Path:
+        return self.root / LIDAR_DIR
+
+    def ground_truth_dir(self) -> Optional[Path]:
+        """Dense ground-truth depth (KITTI LiDAR) if the scene has it for every image, else None."""
+        d = self.lidar_dir
+        if not d.is_dir():
+            return None
+        stems = [s for split in ("train", "test") for s in self.stems(split)]
+        return d if all((d / f"{s}.npy").exists() for s in stems) else None
+
+    def stems(self, split: str) -> List[str]:
+        """Image stems of a split as nerfstudio's dataparser reads them (train, val or test)."""
+        return list(self._splits()[split])
+
+    def _splits(self) -> Dict[str, List[str]]:
+        cache = self.__dict__.get("_split_cache")
+        if cache is None:
+            cache = {
+                split: [Path(f).stem for f in self._dataparser_filenames(split)] for split in ("train", "val", "test")
+            }
+            object.__setattr__(self, "_split_cache", cache)
+        return cache
+
+    def _dataparser_filenames(self, split: str) -> List[Path]:
+        from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+        parser = NerfstudioDataParserConfig(data=self.root, load_3D_points=False).setup()
+        return list(parser.get_dataparser_outputs(split=split).image_filenames)
+
+    def input_files(self) -> List[Path]:
+        """The files a training reads from the scene (poses, images, seed points), for stage keys."""
+        files = [self.transforms]
+        for name in ("images", "points3D.ply", "sparse_pc.ply"):
+            if (self.root / name).exists():
+                files.append(self.root / name)
+        return files

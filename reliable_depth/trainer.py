@@ -1,0 +1,158 @@
+"""nerfstudio's Trainer with checkpoints that survive a kill at any instant and resumes that continue the same run.
+
+Differences from `nerfstudio.engine.trainer.Trainer` (nerfstudio 1.1.5):
+- `save_checkpoint` writes to a temporary file beside the target and renames it into place, so a kill inside a save
+  never leaves a torn `step-*.ckpt`; it keeps the latest `keep_checkpoints` files (nerfstudio keeps one or all).
+- The checkpoint also holds what an uninterrupted run would still have in memory: the Python / numpy / torch random
+  states, the full-image datamanager's queue of unseen training cameras and Splatfacto's densification statistics.
+  `_load_checkpoint` restores them, so a resumed run draws the same images and noise as one that never stopped.
+- `KILL_HOOK` (environment variable RELIABLE_DEPTH_KILL_AT=before|during|after:STEP) kills the process at a chosen
+  point of a save: the deterministic kill points of the resume tests.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Type
+
+import numpy as np
+import torch
+from nerfstudio.engine.trainer import Trainer, TrainerConfig
+from nerfstudio.utils.rich_utils import CONSOLE
+
+from reliable_depth.io import atomic_path
+
+KILL_ENV = "RELIABLE_DEPTH_KILL_AT"
+
+
+def _kill_point(where: str, step: int) -> None:
+    """SIGKILL this process if RELIABLE_DEPTH_KILL_AT names this point of this step's save (tests only)."""
+    spec = os.environ.get(KILL_ENV)
+    if spec and spec == f"{where}:{step}":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def checkpoint_steps(folder: Path) -> List[int]:
+    """Steps of the finished checkpoints in a nerfstudio_models folder, ascending (temporary files excluded)."""
+    if not Path(folder).is_dir():
+        return []
+    return sorted(int(p.stem[5:]) for p in Path(folder).glob("step-*.ckpt") if p.stem[5:].isdigit())
+
+
+def _rng_state() -> Dict:
+    np_state = np.random.get_state()
+    return {
+        "python": random.getstate(),
+        # numpy's state holds an ndarray, which weights-only loading refuses; a tensor and plain numbers load.
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].copy()), *[float(x) for x in np_state[2:]]],
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def _set_rng_state(state: Dict) -> None:
+    random.setstate(_as_tuple(state["python"]))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy().astype(np.uint32), int(pos), int(has_gauss), float(cached)))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _as_tuple(x):
+    return tuple(_as_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+@dataclass
+class ReliableTrainerConfig(TrainerConfig):
+    """nerfstudio's TrainerConfig with atomic checkpoints and exact resumes (reliable_depth.trainer)."""
+
+    _target: Type = field(default_factory=lambda: ReliableTrainer)
+    keep_checkpoints: int = 2
+    """Finished checkpoints kept (the newest ones); 2 leaves one to fall back to if the newest is unreadable."""
+
+
+class ReliableTrainer(Trainer):
+    """Trainer whose checkpoints are written atomically and whose resumes continue the interrupted run exactly."""
+
+    config: ReliableTrainerConfig
+
+    def _extra_state(self) -> Dict:
+        extra: Dict = {"rng": _rng_state()}
+        dm = self.pipeline.datamanager
+        if hasattr(dm, "train_unseen_cameras"):
+            extra["train_unseen_cameras"] = [int(i) for i in dm.train_unseen_cameras]
+        model = self.pipeline.model
+        if isinstance(getattr(model, "strategy_state", None), dict):
+            extra["strategy_state"] = model.strategy_state
+        return extra
+
+    def save_checkpoint(self, step: int) -> None:
+        """nerfstudio's checkpoint content plus the run state, written atomically; older checkpoints pruned."""
+        _kill_point("before", step)
+        self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        ckpt_path: Path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
+        state = {
+            "step": step,
+            "pipeline": self.pipeline.module.state_dict() if hasattr(self.pipeline, "module") else self.pipeline.state_dict(),
+            "optimizers": {k: v.state_dict() for (k, v) in self.optimizers.optimizers.items()},
+            "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
+            "scalers": self.grad_scaler.state_dict(),
+            "reliable_depth": self._extra_state(),
+        }
+        with atomic_path(ckpt_path) as tmp:
+            torch.save(state, tmp)
+            _kill_point("during", step)  # the temporary file is complete but not yet renamed
+        _kill_point("after", step)
+        keep = 1 if self.config.save_only_latest_checkpoint else max(1, self.config.keep_checkpoints)
+        for old in checkpoint_steps(self.checkpoint_dir)[:-keep]:
+            (self.checkpoint_dir / f"step-{old:09d}.ckpt").unlink(missing_ok=True)
+
+    def _load_checkpoint(self) -> None:
+        """nerfstudio's loading (load_dir / load_step or load_checkpoint) plus the run state saved with it."""
+        if self.config.load_dir is None and self.config.load_checkpoint is None:
+            CONSOLE.print("No Nerfstudio checkpoint to load, so training from scratch.")
+            return
+        if self.config.load_dir is not None:
+            step: Optional[int] = self.config.load_step
+            if step is None:
+                steps = checkpoint_steps(self.config.load_dir)
+                if not steps:
+                    raise FileNotFoundError(f"{self.config.load_dir}: no step-*.ckpt to resume from")
+                step = steps[-1]
+            load_path = Path(self.config.load_dir) / f"step-{step:09d}.ckpt"
+        else:
+            load_path = Path(self.config.load_checkpoint)
+        loaded = torch.load(load_path, map_location="cpu")
+        self._start_step = loaded["step"] + 1
+        self.pipeline.load_pipeline(loaded["pipeline"], loaded["step"])
+        self.optimizers.load_optimizers(loaded["optimizers"])
+        if "schedulers" in loaded and self.config.load_scheduler:
+            self.optimizers.load_schedulers(loaded["schedulers"])
+        self.grad_scaler.load_state_dict(loaded["scalers"])
+        extra = loaded.get("reliable_depth")
+        if extra is not None:
+            _set_rng_state(extra["rng"])
+            dm = self.pipeline.datamanager
+            if "train_unseen_cameras" in extra and hasattr(dm, "train_unseen_cameras"):
+                dm.train_unseen_cameras = list(extra["train_unseen_cameras"])
+            model = self.pipeline.model
+            if "strategy_state" in extra and isinstance(getattr(model, "strategy_state", None), dict):
+                model.strategy_state.update(
+                    {k: (v.to(model.device) if torch.is_tensor(v) else v) for k, v in extra["strategy_state"].items()}
+                )
+        CONSOLE.print(f"Done loading Nerfstudio checkpoint from {load_path}")
+
+
+def as_reliable(config: TrainerConfig) -> ReliableTrainerConfig:
+    """The same trainer settings under ReliableTrainerConfig (fields copied, nothing else changed)."""
+    if isinstance(config, ReliableTrainerConfig):
+        return config
+    import dataclasses
+
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "_target"}
+    return ReliableTrainerConfig(**values)
