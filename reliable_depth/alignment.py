@@ -6,7 +6,9 @@ disparity space (right for DA-V2):    1 / d = s * r + t, then d = 1 / (s * r + t
 The least-squares fit is closed-form and vectorised over all frames at once (sums per frame via bincount).
 The robust fit starts from a median/MAD match and refines with iteratively reweighted least squares (Tukey
 biweight). Aligned maps are clipped to (0, max_depth] and written as float32 metres, 0 where the fit is undefined
-(non-positive depth, or non-positive disparity after inversion, e.g. sky).
+(non-positive depth, or non-positive disparity after inversion, e.g. sky); OUTPUT/clipped/<stem>.png (255 = the fitted
+depth reached max_depth and was cut there) records which pixels the clip changed. A frame needs MIN_FIT_ANCHORS
+anchors for an ok fit; frames that fail keep an all-zero (invalid) map and say why in alignment.json.
 """
 
 from __future__ import annotations
@@ -18,13 +20,40 @@ from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 
-from reliable_depth.io import DataError, read_depth, write_json, write_npy
-from reliable_depth.prior import PRIORS_DIR, load_prior_record, scene_images
+from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_depth, write_json, write_mask, write_npy
+from reliable_depth.prior import PRIORS_DIR, load_prior_record, prior_key, scene_images
 
 Space = Literal["depth", "disparity"]
 Fit = Literal["lsq", "robust"]
 ALIGNED_DIR = "depth_prior"
 LIDAR_DIR = "lidar_depth"
+CLIPPED_DIR = "clipped"
+MIN_FIT_ANCHORS = 10
+"""Fewest anchors a frame needs for an ok fit: with 2 or 3 a line fits them exactly (MAE 0) and says nothing."""
+
+
+def check_fit_args(
+    max_depth: float = 80.0,
+    num_anchors: Optional[int] = None,
+    space: Optional[str] = None,
+    fit: str = "lsq",
+    flag: str = "--num-anchors",
+) -> None:
+    """DataError naming the flag for arguments no alignment can use (checked before anything is read or written)."""
+    bad_number = isinstance(max_depth, bool) or not isinstance(max_depth, (int, float, np.number))
+    if bad_number or not np.isfinite(max_depth) or max_depth <= 0:
+        raise DataError(f"--max-depth must be a finite number of metres > 0, got {max_depth!r}")
+    if num_anchors is not None:
+        bad_int = isinstance(num_anchors, bool) or not isinstance(num_anchors, (int, np.integer))
+        if bad_int or num_anchors < MIN_FIT_ANCHORS:
+            raise DataError(
+                f"{flag} must be an integer >= {MIN_FIT_ANCHORS} (the fewest anchors an ok fit needs), "
+                f"got {num_anchors!r}"
+            )
+    if space is not None and space not in ("depth", "disparity"):
+        raise DataError(f"--space must be depth or disparity, got {space!r}")
+    if fit not in ("lsq", "robust"):
+        raise DataError(f"--fit must be lsq or robust, got {fit!r}")
 
 
 @dataclass
@@ -138,13 +167,16 @@ def fit_frames(
     scale, shift, counts, var = lsq_fit_frames(x, y, frame, n)
     if fit == "robust":
         scale, shift = robust_fit_frames(x, y, frame, n)
+    non_finite = np.bincount(frame, ~np.isfinite(x), n).astype(int) if n else np.zeros(0, int)
     sign = expected_sign(sense, space)
     fits = []
     for f in range(n):
-        spread = np.sqrt(max(var[f], 0.0)) if counts[f] else 0.0
+        spread = np.sqrt(max(var[f], 0.0)) if counts[f] and np.isfinite(var[f]) else 0.0
         level = np.abs(x[frame == f]).mean() if counts[f] else 0.0
-        if counts[f] < 2:
-            status = f"fewer than 2 anchors ({counts[f]})"
+        if counts[f] < MIN_FIT_ANCHORS:
+            status = f"fewer than {MIN_FIT_ANCHORS} anchors ({counts[f]})"
+        elif non_finite[f]:
+            status = f"non-finite prior values (NaN or inf at {non_finite[f]} of {counts[f]} anchor pixels)"
         elif not np.isfinite(var[f]) or spread <= 1e-7 * max(level, 1e-12):
             status = "constant prediction over the anchors"
         elif not np.isfinite(scale[f]):
@@ -159,15 +191,24 @@ def fit_frames(
 
 def apply_fit(pred: np.ndarray, fit: FrameFit, space: Space, max_depth: float) -> np.ndarray:
     """Metric z-depth from a relative map; 0 where undefined, clipped to max_depth."""
+    return align_and_clip(pred, fit, space, max_depth)[0]
+
+
+def align_and_clip(pred: np.ndarray, fit: FrameFit, space: Space, max_depth: float) -> Tuple[np.ndarray, np.ndarray]:
+    """(metric z-depth, clipped): depth as in `apply_fit`; clipped is True where the fitted depth reached
+    max_depth and was cut there (sky and far structure), so a loss can tell a measured 80 m from a clipped one."""
     if fit.status != "ok":
-        return np.zeros_like(pred, dtype=np.float32)
+        return np.zeros_like(pred, dtype=np.float32), np.zeros(pred.shape, bool)
     q = fit.scale * pred.astype(np.float64) + fit.shift
+    with np.errstate(invalid="ignore"):
+        valid = q > 0  # False at NaN: a non-finite raw value is an invalid pixel
     if space == "depth":
-        depth = np.where(q > 0, q, 0.0)
+        depth = np.where(valid, q, 0.0)
     else:
         with np.errstate(divide="ignore"):
-            depth = np.where(q > 0, 1.0 / np.where(q > 0, q, 1.0), 0.0)
-    return np.minimum(depth, max_depth).astype(np.float32)
+            depth = np.where(valid, 1.0 / np.where(valid, q, 1.0), 0.0)
+    clipped = valid & (depth >= max_depth)
+    return np.minimum(depth, max_depth).astype(np.float32), clipped
 
 
 def error_stats(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> Dict[str, float]:
@@ -182,6 +223,11 @@ def error_stats(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> Dict[str,
         "rmse": float(np.sqrt((err**2).mean())),
         "n": int(m.sum()),
     }
+
+
+def _json_stats(stats: Dict[str, float]) -> Dict:
+    """Error stats as a record writes them: None where undefined (no scored pixel)."""
+    return {k: v if k == "n" else json_number(v) for k, v in stats.items()}
 
 
 def pooled(stats: List[Dict[str, float]]) -> Dict[str, float]:
@@ -209,10 +255,19 @@ def subsample_anchors(anchor: np.ndarray, count: Optional[int], rng: np.random.G
 
 
 def load_anchors(scene: Path, stems: List[str], source: str = LIDAR_DIR) -> List[np.ndarray]:
+    """Anchor depth maps (metres, 0 = none); a NaN, inf or negative value is a DataError naming the file."""
     folder = Path(scene) / source
     if not folder.is_dir():
         raise DataError(f"{folder}: anchor depth folder not found (prepare-kitti writes lidar_depth/)")
-    return [read_depth(folder / f"{s}.npy") for s in stems]
+    anchors = []
+    for s in stems:
+        path = folder / f"{s}.npy"
+        a = read_depth(path)
+        bad = ~np.isfinite(a) | (a < 0)
+        if bad.any():
+            raise DataError(f"{path}: {int(bad.sum())} anchor values are NaN, inf or negative (0 marks no anchor)")
+        anchors.append(a)
+    return anchors
 
 
 def load_prior_maps(scene: Path, prior: Optional[str]) -> Tuple[str, Dict, List[str], List[np.ndarray]]:
@@ -226,14 +281,15 @@ def load_prior_maps(scene: Path, prior: Optional[str]) -> Tuple[str, Dict, List[
             raise DataError(f"{root}: several prior runs {names}; pass --prior NAME")
         prior = names[0]
     folder = root / prior
-    record = load_prior_record(folder)
+    # Refuses an unfinished run and maps whose images changed since (a scene re-prepared into the same folder).
+    record = {**load_prior_record(folder), "prior_key": prior_key(scene, prior)}
     stems = [p.stem for p in scene_images(scene)]
     maps = []
     for s in stems:
         path = folder / f"{s}.npy"
         if not path.exists():
             raise DataError(f"{path}: raw prior map missing; rerun `reliable-depth prior`")
-        maps.append(np.load(path))
+        maps.append(read_depth(path))  # a 2-D float map or a DataError naming it
     return prior, record, stems, maps
 
 
@@ -267,46 +323,67 @@ def align_scene(
     """Align every raw map of a scene and write SCENE/OUTPUT/<stem>.npy plus alignment.json; returns the record.
 
     With `num_anchors`, each frame is fitted on that many random anchors and also scored on the held-out rest.
+    Every frame also gets OUTPUT/clipped/<stem>.png (uint8, 255 where the fitted depth reached max_depth and was
+    clipped); alignment.json counts the clipped share per frame and overall. Arguments are checked first.
     """
     t0 = time.perf_counter()
+    check_fit_args(max_depth, num_anchors, space, fit)
+    if Path(output) == Path(anchors_dir):
+        raise DataError(f"--output {output}: would overwrite the anchors it is fitted to")
     scene = Path(scene)
     name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
+    out = ensure_writable_dir(scene / output, "aligned prior folder")
+    ensure_writable_dir(out / CLIPPED_DIR, "clip record folder")
     rng = np.random.default_rng(seed)
     fit_masks = [subsample_anchors(a, num_anchors, rng) for a in anchors]
     fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
     frames, fit_stats, held_stats = {}, [], []
+    n_clipped = n_pixels = 0
     for s, m, a, fm, ff in zip(stems, maps, anchors, fit_masks, fits):
-        aligned = apply_fit(m, ff, space, max_depth)
-        write_npy(scene / output / f"{s}.npy", aligned)
+        aligned, clipped = align_and_clip(m, ff, space, max_depth)
+        write_npy(out / f"{s}.npy", aligned)
+        write_mask(out / CLIPPED_DIR / f"{s}.png", clipped)
+        n_clipped, n_pixels = n_clipped + int(clipped.sum()), n_pixels + clipped.size
         st = error_stats(aligned, a, fm) if ff.status == "ok" else error_stats(aligned, a, np.zeros_like(fm))
-        entry = {"scale": ff.scale, "shift": ff.shift, "space": space, "fit": fit, "n_anchors": int(fm.sum())}
-        entry.update({k: st[k] for k in ("mae", "abs_rel", "rmse")})
+        entry = {
+            "scale": json_number(ff.scale),
+            "shift": json_number(ff.shift),
+            "space": space,
+            "fit": fit,
+            "n_anchors": int(fm.sum()),
+        }
+        entry.update({k: json_number(st[k]) for k in ("mae", "abs_rel", "rmse")})
+        entry["clipped_fraction"] = float(clipped.mean())
         entry["status"] = ff.status
         if num_anchors is not None:
             held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st
-            entry.update({f"heldout_{k}": held[k] for k in ("mae", "abs_rel", "rmse")})
+            entry.update({f"heldout_{k}": json_number(held[k]) for k in ("mae", "abs_rel", "rmse")})
             held_stats.append(held)
         frames[s] = entry
         fit_stats.append(st)
     ok = [f for f in frames.values() if f["status"] == "ok"]
     overall = {
         "prior": name,
+        "prior_key": record["prior_key"],
         "backend": record["backend"],
         "sense": record["sense"],
         "space": space,
         "fit": fit,
         "max_depth": max_depth,
         "num_anchors": num_anchors,
+        "min_fit_anchors": MIN_FIT_ANCHORS,
         "seed": seed,
         "frames_ok": len(ok),
         "frames_failed": len(frames) - len(ok),
-        **{k: v for k, v in pooled(fit_stats).items()},
+        **{k: json_number(v) if k != "n" else v for k, v in pooled(fit_stats).items()},
+        "clipped_fraction": n_clipped / n_pixels if n_pixels else 0.0,
+        "clipped_dir": CLIPPED_DIR,
     }
     if num_anchors is not None:
-        overall.update({f"heldout_{k}": v for k, v in pooled(held_stats).items()})
+        overall.update({f"heldout_{k}": json_number(v) if k != "n" else v for k, v in pooled(held_stats).items()})
     overall["seconds"] = time.perf_counter() - t0
     result = {"frames": frames, "overall": overall}
-    write_json(scene / output / "alignment.json", result)
+    write_json(out / "alignment.json", result)
     return result
 
 
@@ -324,6 +401,11 @@ def anchor_density(
     anchors_dir: str = LIDAR_DIR,
 ) -> List[Dict]:
     """The paper's anchor-density table: fit on N random anchors per frame, score MAE on all valid LiDAR pixels."""
+    check_fit_args(max_depth, None, space, fit)
+    for c in counts:
+        check_fit_args(max_depth, c, space, fit, flag="anchor count")
+    if not seeds:
+        raise DataError("--seeds: need at least one seed")
     _, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
     rows = []
     for count in counts:
@@ -343,8 +425,8 @@ def anchor_density(
             {
                 "anchors": "all" if count is None else count,
                 "mean_anchors_per_frame": float(anchors_per_frame),
-                "mae": float(maes.mean()),
-                "mae_std": float(maes.std()) if len(maes) > 1 else 0.0,
+                "mae": json_number(maes.mean()),
+                "mae_std": json_number(maes.std() if len(maes) > 1 else 0.0),
                 "seeds": len(per_seed),
                 "failed_frames": int(max(p[1] for p in per_seed)),
             }
@@ -367,6 +449,9 @@ def prior_quality(
 
     Returns {"frames": [...], "overall": {...}, "maps": [...], "anchors": [...], "stems": [...]}.
     """
+    check_fit_args(max_depth, None, space, fit)
+    if isinstance(holdout, bool) or not isinstance(holdout, (int, float)) or not 0 < holdout < 1:
+        raise DataError(f"--holdout must be a share in (0, 1), got {holdout!r}")
     name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
     rng = np.random.default_rng(seed)
     fit_masks = [(a > 0) & (rng.random(a.shape) >= holdout) for a in anchors]
@@ -382,8 +467,8 @@ def prior_quality(
                 "frame": s,
                 "status": fa.status,
                 "n_anchors": int((a > 0).sum()),
-                **st,
-                **{f"heldout_{k}": v for k, v in ht.items()},
+                **_json_stats(st),
+                **{f"heldout_{k}": v for k, v in _json_stats(ht).items()},
             }
         )
         all_stats.append(st)
@@ -396,7 +481,7 @@ def prior_quality(
         "space": space,
         "fit": fit,
         "holdout": holdout,
-        **pooled(all_stats),
-        **{f"heldout_{k}": v for k, v in pooled(held_stats).items()},
+        **_json_stats(pooled(all_stats)),
+        **{f"heldout_{k}": v for k, v in _json_stats(pooled(held_stats)).items()},
     }
     return {"frames": rows, "overall": overall, "maps": aligned_maps, "anchors": anchors, "stems": stems}

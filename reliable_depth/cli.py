@@ -51,8 +51,8 @@ class Prior:
     """Output name under SCENE/priors/ (default: the backend name)."""
     batch_size: int = 4
     """Images per forward pass (Depth Anything; the TFLite PyDNet runs one at a time)."""
-    device: str = "cpu"
-    """Torch device for Depth Anything."""
+    device: Optional[str] = None
+    """Torch device for Depth Anything (default: cuda when available, else cpu)."""
     overwrite: bool = False
     """Recompute every frame, replacing maps from another backend."""
 

@@ -108,7 +108,10 @@ def decode(cls, data: Any, where: str):
                 raise DataError(f"{where}: missing key {name!r}")
             continue
         kwargs[name] = decode_value(hints[name], data[name], f"{where}.{name}")
-    obj = cls(**kwargs)
+    try:
+        obj = cls(**kwargs)
+    except DataError as err:  # a dataclass that checks itself (__post_init__) does not know the key's path
+        raise DataError(f"{where}: {err}") from err
     check = getattr(obj, "check", None)
     if callable(check):
         check(where)

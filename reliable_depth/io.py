@@ -7,11 +7,15 @@ interrupted run never leaves a truncated file where a finished one is expected.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
+import math
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Optional
 
 import cv2
 import numpy as np
@@ -36,16 +40,27 @@ def atomic_path(path: Path) -> Iterator[Path]:
             os.unlink(tmp)
 
 
-def _json_safe(data: Any) -> Any:
-    """NaN and inf become null (JSON has neither); numpy scalars become Python numbers."""
+def json_number(value: Any) -> Optional[float]:
+    """A finite float, or None where the value is missing or not finite: how a record says "n/a" in JSON."""
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _json_safe(data: Any, path: Path, where: str = "") -> Any:
+    """numpy scalars become Python numbers and paths strings; NaN and inf are refused (JSON has neither, and
+    writing them as null would hide a bug: a record that means "n/a" writes None)."""
     if isinstance(data, dict):
-        return {str(k): _json_safe(v) for k, v in data.items()}
+        return {str(k): _json_safe(v, path, f"{where}.{k}" if where else str(k)) for k, v in data.items()}
     if isinstance(data, (list, tuple)):
-        return [_json_safe(v) for v in data]
+        return [_json_safe(v, path, f"{where}[{i}]") for i, v in enumerate(data)]
+    if isinstance(data, np.ndarray):
+        return _json_safe(data.tolist(), path, where)
     if isinstance(data, np.generic):
         data = data.item()
-    if isinstance(data, float) and not np.isfinite(data):
-        return None
+    if isinstance(data, float) and not math.isfinite(data):
+        raise DataError(f"{path}: refusing to write {data} at {where or 'the top level'} (JSON has no NaN or inf)")
     if isinstance(data, Path):
         return str(data)
     return data
@@ -57,7 +72,9 @@ def write_text(path: Path, text: str) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
-    write_text(path, json.dumps(_json_safe(data), indent=2, allow_nan=False) + "\n")
+    """Atomic JSON; a NaN or inf anywhere is a DataError naming the file and the key path (nothing is written)."""
+    text = json.dumps(_json_safe(data, Path(path)), indent=2, allow_nan=False) + "\n"
+    write_text(path, text)
 
 
 def read_json(path: Path) -> Any:
@@ -87,10 +104,82 @@ def write_image(path: Path, image: np.ndarray) -> None:
 
 def read_image(path: Path) -> np.ndarray:
     """Read an image as RGB uint8 (H, W, 3)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: image not found")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise DataError(f"{path}: missing or not a readable image")
+        raise DataError(f"{path}: not a readable image (truncated or corrupt)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def sha1_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha1 of a file's bytes (what keys a derived file to the content it came from)."""
+    digest = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def ensure_writable_dir(path: Path, what: str = "output folder") -> Path:
+    """Create folder `path` (and its parents) and check that files can be created in it, before any work starts.
+
+    DataError naming `path` and `what` when it is a file, is below a file, or is not writable.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise DataError(f"{path}: {what} is a file, not a folder")
+    existing = path
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise DataError(f"{path}: {what} is below a file ({existing})")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        # A real probe: permission bits say nothing under root or on a read-only mount.
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise DataError(f"{path}: {what} is not writable ({err.strerror or err})") from err
+    return path
+
+
+def check_checkpoint(path: Path) -> None:
+    """Check that `path` is a complete torch checkpoint that weights-only loading opens; DataError otherwise.
+
+    torch.save writes a zip archive whose central directory is at the end, so a torn or truncated write loses it;
+    each member's CRC catches damage inside; the weights-only unpickling (memory-mapped: storages are not read)
+    catches an archive that is not a checkpoint. Cost: one read of the file, no tensor copies.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: torn or truncated checkpoint (empty file)")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != b"PK\x03\x04":
+        raise DataError(f"{path}: not a checkpoint (not a torch zip archive)")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if not any(n == "data.pkl" or n.endswith("/data.pkl") for n in archive.namelist()):
+                raise DataError(f"{path}: not a checkpoint (a zip archive without data.pkl)")
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, EOFError, OSError, zlib.error) as err:
+        raise DataError(f"{path}: torn or truncated checkpoint ({err})") from err
+    if bad is not None:
+        raise DataError(f"{path}: torn or truncated checkpoint (member {bad} fails its CRC)")
+    import torch
+
+    try:
+        torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as err:  # UnpicklingError for disallowed globals, RuntimeError for a malformed record
+        # torch's message starts with advice to load unsafely; only its "WeightsUnpickler error" line is the cause.
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        cause = next((line for line in lines if "WeightsUnpickler error" in line), lines[0] if lines else repr(err))
+        raise DataError(f"{path}: not a checkpoint that weights-only loading opens ({cause})") from err
 
 
 def read_depth(path: Path) -> np.ndarray:

@@ -17,6 +17,8 @@ Renders are cached per checkpoint in SCENE/renders/<key>/ so that several masks 
 from __future__ import annotations
 
 import hashlib
+import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Dict, Iterator, List, Literal, Optional, Tuple
@@ -26,7 +28,18 @@ import torch
 from tqdm import tqdm
 
 from reliable_depth.data.dataparser import MASKS_DIR
-from reliable_depth.io import DataError, atomic_path, read_depth, read_json, write_json, write_mask, write_npy
+from reliable_depth.io import (
+    DataError,
+    atomic_path,
+    check_checkpoint,
+    ensure_writable_dir,
+    json_number,
+    read_depth,
+    read_json,
+    write_json,
+    write_mask,
+    write_npy,
+)
 
 MaskKind = Literal["low", "high", "random", "dim"]
 RENDERS_DIR = "renders"
@@ -56,16 +69,65 @@ def _checkpoints_key(config_path: Path) -> Tuple:
     return (str(config_path.resolve()), *((f.name, f.stat().st_mtime_ns) for f in files))
 
 
+def _read_run_config(config_path: Path):
+    """The TrainerConfig of a run's config.yml (what eval_setup reads), without setting anything up."""
+    import yaml
+    from nerfstudio.engine.trainer import TrainerConfig
+
+    config_path = Path(config_path)
+    if not config_path.is_file():
+        raise DataError(f"{config_path}: run config not found")
+    try:
+        config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    except (yaml.YAMLError, UnicodeDecodeError, AttributeError, TypeError, ImportError) as err:
+        raise DataError(f"{config_path}: not a readable nerfstudio run config ({err})") from err
+    if not isinstance(config, TrainerConfig):
+        raise DataError(f"{config_path}: not a nerfstudio run config (got {type(config).__name__})")
+    return config
+
+
+STEP_CKPT = re.compile(r"step-(\d+)\.ckpt")
+
+
+def run_checkpoint(config_path: Path, config=None) -> Path:
+    """The checkpoint eval_setup will load for a run (its load_step, else the latest step-*.ckpt), checked with
+    `io.check_checkpoint`: a missing, torn or foreign file is a DataError before the slow pipeline setup."""
+    config = config if config is not None else _read_run_config(config_path)
+    folder = Path(config.get_checkpoint_dir())
+    if not folder.is_dir():
+        raise DataError(f"{folder}: checkpoint folder of {config_path} not found")
+    names = sorted(p.name for p in folder.iterdir())
+    # nerfstudio parses a step out of every name in the folder; anything else there breaks its loader.
+    stray = [n for n in names if not STEP_CKPT.fullmatch(n)]
+    if stray:
+        raise DataError(f"{folder / stray[0]}: not a step-NNNNNNNNN.ckpt file in the checkpoint folder")
+    if config.load_step is not None:
+        path = folder / f"step-{config.load_step:09d}.ckpt"
+    elif names:
+        path = folder / max(names, key=lambda n: int(STEP_CKPT.fullmatch(n).group(1)))
+    else:
+        raise DataError(f"{folder}: no checkpoint (step-*.ckpt) of {config_path}")
+    check_checkpoint(path)
+    return path
+
+
+def run_scene(config) -> Path:
+    """The scene folder a run was trained on."""
+    scene = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
+    return scene.parent if scene.suffix == ".json" else scene
+
+
 def load_pipeline(config_path: Path):
-    """The trained pipeline of a run (either method) with its datasets, via nerfstudio's eval_setup."""
+    """The trained pipeline of a run (either method) with its datasets, via nerfstudio's eval_setup.
+
+    The config and its checkpoint are checked first (seconds before the setup would fail)."""
     from nerfstudio.utils.eval_utils import eval_setup
 
     config_path = Path(config_path)
-    if not config_path.exists():
-        raise DataError(f"{config_path}: run config not found")
-    key = _checkpoints_key(config_path) if _LOADED is not None else None
+    key = _checkpoints_key(config_path) if _LOADED is not None and config_path.exists() else None
     if key is not None and key in _LOADED:
         return _LOADED[key]
+    run_checkpoint(config_path)
     config, pipeline, checkpoint, step = eval_setup(config_path, test_mode="test")
     loaded = (config, pipeline, Path(checkpoint), step)
     if key is not None:
@@ -86,12 +148,12 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     config, pipeline, checkpoint, step = load_pipeline(config_path)
     dm = pipeline.datamanager
     dataset = dm.train_dataset if split == "train" else dm.eval_dataset
-    scene = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
-    scene = scene.parent if scene.suffix == ".json" else scene
+    scene = run_scene(config)
     folder = scene / RENDERS_DIR / _render_key(checkpoint)
+    ensure_writable_dir(folder / split, "render folder")
     record = {
-        "config": str(config_path),
-        "checkpoint": str(checkpoint),
+        "config": _relative(config_path, folder),
+        "checkpoint": _relative(checkpoint, folder),
         "step": int(step),
         "method": config.method_name,
         "scale": float(dataset.metadata["dataparser_scale"]),
@@ -118,6 +180,16 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     return folder, record
 
 
+def _relative(path: Path, folder: Path) -> str:
+    """`path` relative to the folder of the record that stores it, so the record reads the same from any cwd."""
+    return os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
+
+
+def _resolve(value: str, folder: Path) -> Path:
+    """A path stored by `_relative` (or an absolute one) as a path usable from the current directory."""
+    return Path(os.path.normpath(Path(folder) / value))
+
+
 def model_z_depth(outputs: Dict[str, torch.Tensor]) -> torch.Tensor:
     """Rendered camera z-depth: Splatfacto's depth is z already; NeRF depth is distance along the ray."""
     depth = outputs["depth"]
@@ -129,7 +201,10 @@ def model_z_depth(outputs: Dict[str, torch.Tensor]) -> torch.Tensor:
 def load_renders(folder: Path, split: str, stems: List[str]) -> Tuple[List[np.ndarray], List[np.ndarray]]:
     errors, depths = [], []
     for s in stems:
-        data = np.load(folder / split / f"{s}.npz")
+        path = folder / split / f"{s}.npz"
+        if not path.is_file():
+            raise DataError(f"{path}: render of view {s} not found; rebuild the mask (build-mask)")
+        data = np.load(path)
         errors.append(data["error"])
         depths.append(data["depth"])
     return errors, depths
@@ -175,11 +250,29 @@ def build_mask(
     target_fraction: Optional[float] = None,
     prior_dir: str = "depth_prior",
 ) -> Dict:
-    """Build one mask set from an RGB-only run and write it into the run's scene; returns mask.json's content."""
-    if not 0 < tau <= 1:
-        raise DataError(f"tau must be in (0, 1], got {tau}")
+    """Build one mask set from an RGB-only run and write it into the run's scene; returns mask.json's content.
+
+    Arguments, the run's config and checkpoint and the output folders are checked before the model is loaded.
+    mask.json stores its config, checkpoint and renders paths relative to its own folder (`mask_record` resolves
+    them)."""
+    check_taus((tau,), "--tau")
+    if kind not in ("low", "high", "random", "dim"):
+        raise DataError(f"--kind must be low, high, random or dim, got {kind!r}")
+    if not name or Path(name).name != name or name in (".", ".."):
+        raise DataError(f"--name {name!r}: must be a plain folder name (no slashes)")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise DataError(f"--seed must be an integer, got {seed!r}")
+    if target_fraction is not None and not (isinstance(target_fraction, (int, float)) and 0 < target_fraction <= 1):
+        raise DataError(f"--target-fraction must be in (0, 1], got {target_fraction!r}")
+    config = _read_run_config(config_path)
+    run_checkpoint(config_path, config)
+    scene = run_scene(config)
+    out = ensure_writable_dir(scene / MASKS_DIR / name, "mask folder")
+    ensure_writable_dir(scene / RENDERS_DIR, "render folder")
+    if kind == "dim":
+        if not (scene / prior_dir).is_dir() or not any((scene / prior_dir).glob("*.npy")):
+            raise DataError(f"{scene / prior_dir}: aligned prior not found (--kind dim needs --prior-dir)")
     folder, record = render_views(config_path, "train")
-    scene = folder.parent.parent
     stems = sorted(p.stem for p in (folder / "train").glob("*.npz"))
     errors, rendered = load_renders(folder, "train", stems)
     low = [e < tau for e in errors]
@@ -189,14 +282,11 @@ def build_mask(
         masks = low
     elif kind in ("high", "random"):
         masks = matched_masks(errors, counts, kind, seed)
-    elif kind == "dim":
+    else:
         prior = [read_depth(scene / prior_dir / f"{s}.npy") for s in stems]
         frac = target_fraction if target_fraction is not None else sum(counts) / sum(e.size for e in errors)
         masks, epsilon = dim_masks(prior, rendered, frac)
         info.update({"target_fraction": frac, "epsilon_m": epsilon, "prior_dir": prior_dir})
-    else:
-        raise DataError(f"unknown mask kind {kind!r}")
-    out = scene / MASKS_DIR / name
     for s, m in zip(stems, masks):
         write_mask(out / f"{s}.png", m)
     for s, e in zip(stems, errors):
@@ -209,22 +299,39 @@ def build_mask(
         "overall_fraction": float(sum(m.sum() for m in masks) / total),
         "low_fraction": float(sum(counts) / total),
         "n_pixels": int(total),
-        "checkpoint": record["checkpoint"],
-        "config": record["config"],
+        "checkpoint": _relative(_resolve(record["checkpoint"], folder), out),
+        "config": _relative(config_path, out),
         "step": record["step"],
-        "renders": str(folder),
+        "renders": _relative(folder, out),
+        "paths_relative_to": "this file's folder",
     }
     write_json(out / "mask.json", meta)
     return meta
 
 
 def mask_record(scene: Path, name: str) -> Dict:
-    return read_json(Path(scene) / MASKS_DIR / name / "mask.json")
+    """mask.json of a mask set, with its config, checkpoint and renders paths resolved against its folder."""
+    folder = Path(scene) / MASKS_DIR / name
+    record = read_json(folder / "mask.json")
+    for key in ("config", "checkpoint", "renders"):
+        if isinstance(record.get(key), str):
+            record[key] = str(_resolve(record[key], folder))
+    return record
+
+
+def check_taus(taus, flag: str = "--taus") -> None:
+    """Each tau a finite number in (0, 1] (the error e lies in [0, 1]; tau = 1 keeps every pixel)."""
+    if len(taus) == 0:
+        raise DataError(f"{flag}: need at least one threshold")
+    for tau in taus:
+        ok = not isinstance(tau, bool) and isinstance(tau, (int, float, np.number)) and np.isfinite(tau)
+        if not ok or not 0 < tau <= 1:
+            raise DataError(f"{flag}: {tau!r} is not a threshold in (0, 1]")
 
 
 def _error_stats(err: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
     if err.size == 0:
-        return {"mae": float("nan"), "abs_rel": float("nan"), "rmse": float("nan")}
+        return {"mae": None, "abs_rel": None, "rmse": None}
     return {
         "mae": float(np.abs(err).mean()),
         "abs_rel": float((np.abs(err) / gt).mean()),
@@ -254,36 +361,37 @@ def split_stats(masks: List[np.ndarray], prior: List[np.ndarray], lidar: List[np
     result = {
         "n_inside": int(len(e_in)),
         "n_outside": int(len(e_out)),
-        "mask_fraction": float(len(e_in) / n_valid) if n_valid else float("nan"),
+        "mask_fraction": float(len(e_in) / n_valid) if n_valid else None,
         **{f"{k}_in": v for k, v in _error_stats(e_in, g_in).items()},
         **{f"{k}_out": v for k, v in _error_stats(e_out, g_out).items()},
     }
-    result["ratio"] = result["mae_out"] / result["mae_in"] if len(e_in) and len(e_out) else float("nan")
-    nan = float("nan")
+    both_sides = len(e_in) and len(e_out) and result["mae_in"] > 0
+    result["ratio"] = result["mae_out"] / result["mae_in"] if both_sides else None
+    # None where a statistic is undefined (one side empty or too small): "n/a" in the tables and in JSON.
     result.update(
         {
-            "mann_whitney_p": nan,
-            "welch_p": nan,
-            "wilcoxon_p": nan,
-            "paired_t_p": nan,
-            "cohens_d": nan,
+            "mann_whitney_p": None,
+            "welch_p": None,
+            "wilcoxon_p": None,
+            "paired_t_p": None,
+            "cohens_d": None,
             "n_frames_paired": 0,
         }
     )
     if len(e_in) > 1 and len(e_out) > 1:
         a_in, a_out = np.abs(e_in), np.abs(e_out)
-        result["mann_whitney_p"] = float(stats.mannwhitneyu(a_in, a_out, alternative="two-sided").pvalue)
-        result["welch_p"] = float(stats.ttest_ind(a_in, a_out, equal_var=False).pvalue)
+        result["mann_whitney_p"] = json_number(stats.mannwhitneyu(a_in, a_out, alternative="two-sided").pvalue)
+        result["welch_p"] = json_number(stats.ttest_ind(a_in, a_out, equal_var=False).pvalue)
         pooled = np.sqrt(
             ((len(a_in) - 1) * a_in.var(ddof=1) + (len(a_out) - 1) * a_out.var(ddof=1)) / (len(a_in) + len(a_out) - 2)
         )
-        result["cohens_d"] = float((a_out.mean() - a_in.mean()) / pooled) if pooled > 0 else nan
+        result["cohens_d"] = json_number((a_out.mean() - a_in.mean()) / pooled) if pooled > 0 else None
         f_in, f_out = np.array(frame_in), np.array(frame_out)
         both = np.isfinite(f_in) & np.isfinite(f_out)
         result["n_frames_paired"] = int(both.sum())
         if both.sum() >= 2:
-            result["wilcoxon_p"] = float(stats.wilcoxon(f_in[both], f_out[both]).pvalue)
-            result["paired_t_p"] = float(stats.ttest_rel(f_in[both], f_out[both]).pvalue)
+            result["wilcoxon_p"] = json_number(stats.wilcoxon(f_in[both], f_out[both]).pvalue)
+            result["paired_t_p"] = json_number(stats.ttest_rel(f_in[both], f_out[both]).pvalue)
     return result
 
 
@@ -297,10 +405,18 @@ def validate_masks(
     dim_tau: Optional[float] = None,
 ) -> Dict:
     """Validate the photometric mask of `mask_name`'s RGB-only model at every tau on `split`, and compare it with
-    the static DIM proxy at a matched pixel fraction."""
+    the static DIM proxy at a matched pixel fraction. Arguments are checked before anything is read."""
     scene = Path(scene)
+    check_taus(taus)
+    if split not in ("train", "test"):
+        raise DataError(f"--split must be train or test, got {split!r}")
+    if dim_tau is not None:
+        check_taus((dim_tau,), "dim_tau")
     record = mask_record(scene, mask_name)
     folder = Path(record["renders"])
+    for d in (prior_dir, lidar_dir):
+        if not (scene / d).is_dir():
+            raise DataError(f"{scene / d}: folder not found (validate-mask compares {prior_dir} with {lidar_dir})")
     if not (folder / split).is_dir() or not any((folder / split).glob("*.npz")):
         folder, _ = render_views(Path(record["config"]), split)
     meta = read_json(scene / "transforms.json")

@@ -296,7 +296,9 @@ class PipelineConfig:
         if not (Path(self.data) / "transforms.json").exists():
             raise DataError(f"data: {self.data} is not a scene (no transforms.json); run prepare-kitti first")
         if self.train.init == "random" and self.train.method != "splatfacto-masked":
-            raise DataError("train.init: random applies to splatfacto-masked only (mipnerf360-masked has no seed points)")
+            raise DataError(
+                "train.init: random applies to splatfacto-masked only (mipnerf360-masked has no seed points)"
+            )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -346,7 +348,11 @@ def run_stage(manifest: Manifest, stage: str, key_parts: Dict, fn: Callable[[], 
         log(f"[skip] {stage}: done ({entry['seconds']:.1f} s, key {key})")
         return {**entry["outputs"], "key": key}
     previous = manifest.data["stages"].get(stage)
-    why = "" if previous is None else (" (settings or inputs changed)" if previous["key"] != key else " (outputs changed)")
+    why = (
+        ""
+        if previous is None
+        else (" (settings or inputs changed)" if previous["key"] != key else " (outputs changed)")
+    )
     log(f"[run ] {stage}{why}")
     t = time.perf_counter()
     result = fn()
@@ -495,7 +501,10 @@ def train(s: TrainSettings, out_dir: Path, log: Log = print) -> Path:
     """
     from nerfstudio.scripts.train import _set_random_seed
 
+    from reliable_depth.compat import register_prebuilt_gsplat
     from reliable_depth.trainer import checkpoint_steps
+
+    register_prebuilt_gsplat()
 
     out_dir = Path(out_dir)
     key = settings_key(s.key_dict())
@@ -516,8 +525,10 @@ def train(s: TrainSettings, out_dir: Path, log: Log = print) -> Path:
     steps = checkpoint_steps(ckpts)
     while steps and not _readable_checkpoint(ckpts / f"step-{steps[-1]:09d}.ckpt"):
         torn = ckpts / f"step-{steps[-1]:09d}.ckpt"
-        os.replace(torn, torn.with_suffix(".ckpt.torn"))
-        log(f"       {torn.name} is torn or unreadable (kept as {torn.name}.torn); falling back")
+        # kept beside, not in, nerfstudio_models/: nerfstudio's loaders parse every file name there as a step
+        (base / "torn_checkpoints").mkdir(exist_ok=True)
+        os.replace(torn, base / "torn_checkpoints" / torn.name)
+        log(f"       {torn.name} is torn or unreadable (moved to torn_checkpoints/); falling back")
         steps.pop()
     if steps:
         if steps[-1] >= s.iters - 1:
@@ -571,36 +582,22 @@ def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = Non
 
 
 def prior_stage(scene: Scene, manifest: Manifest, cfg: PriorConfig, device: str, log: Log = print) -> Dict:
-    """Stage 1: raw prior maps of every image (reused when SCENE/priors/NAME is a complete run of this network)."""
+    """Stage 1: raw prior maps of every image, keyed by the network's identity and the images' content (a finished
+    SCENE/priors/NAME of the same network over the same images is reused without loading the network)."""
+    from reliable_depth.prior import network_identity, prior_key, reusable_prior_key, run_prior
+
     name = cfg.folder_name()
     folder = scene.prior_dir(name)
-
-    def fn():
-        record_path = folder / "prior.json"
-        reusable = False
-        if record_path.exists():
-            record = read_json(record_path)
-            reusable = record.get("status") == "complete" and (
-                cfg.backend == "precomputed" or record.get("backend") == cfg.backend
-            )
-            if reusable and cfg.backend == "depth-anything-v2":
-                # another model or checkpoint under the same name is not the same prior
-                wanted = cfg.checkpoint or cfg.model
-                reusable = str(wanted) in str(record.get("checkpoint")) or (
-                    cfg.checkpoint is not None and str(Path(cfg.checkpoint).resolve()) == record.get("checkpoint")
-                )
-        if not reusable:
-            from reliable_depth.prior import run_prior
-
-            backend = cfg.setup(device)
-            run_prior(scene.root, backend, name, overwrite=record_path.exists())
-            record = read_json(record_path)
-        return {"outputs": {"folder": _rel(folder, manifest.base), "sense": record["sense"]}, "paths": [folder]}
-
-    images = [scene.root / "images"] if (scene.root / "images").exists() else [scene.transforms]
-    return run_stage(
-        manifest, "prior", {"prior": cfg.identity(), "images": fingerprint(images), "scene": str(scene.root)}, fn, log
-    )
+    if cfg.backend == "precomputed":
+        key = prior_key(scene.root, name)  # maps another tool wrote: they must be a complete, current run
+    else:
+        key = reusable_prior_key(scene.root, name, network_identity(cfg.backend, cfg.checkpoint, cfg.model))
+        if key is None:
+            log(f"[run ] prior ({cfg.backend} into {folder})")
+            run_prior(scene.root, cfg.setup(device), name, overwrite=(folder / "prior.json").exists())
+            key = prior_key(scene.root, name)
+    record = read_json(folder / "prior.json")
+    return {"folder": _rel(folder, manifest.base), "sense": record["sense"], "key": key}
 
 
 def align_stage(scene: Scene, manifest: Manifest, cfg: AlignConfig, prior: Dict, pcfg: PriorConfig, log=print) -> Dict:
@@ -624,6 +621,8 @@ def align_stage(scene: Scene, manifest: Manifest, cfg: AlignConfig, prior: Dict,
             anchors_dir=cfg.anchors,
         )
         o = rec["overall"]
+        if not o["frames_ok"]:
+            raise DataError(f"{scene.root}: no frame could be aligned (see {scene.root / folder_name}/alignment.json)")
         log(f"       alignment ({o['space']} space, {o['fit']}): MAE {o['mae']:.2f} over {o['frames_ok']} frames")
         outputs = {k: o.get(k) for k in ("space", "fit", "mae", "abs_rel", "rmse", "frames_ok")}
         return {"outputs": {**outputs, "depth_dir": folder_name}, "paths": [scene.root / folder_name]}
@@ -722,7 +721,11 @@ def auto_tau(
     def finite(x):
         return x is not None and math.isfinite(x)
 
-    ok = [r for r in rows if r["mask_fraction"] >= min_coverage and finite(r["ratio"]) and r["ratio"] > 1]
+    ok = [
+        r
+        for r in rows
+        if finite(r["mask_fraction"]) and r["mask_fraction"] >= min_coverage and finite(r["ratio"]) and r["ratio"] > 1
+    ]
     best = max(ok, key=lambda r: r["ratio"]) if ok else None
     return {
         "tau": best["tau"] if best else 1.0,
@@ -980,7 +983,9 @@ def _ensure_writable(folder: Path) -> None:
     folder = Path(folder)
     for parent in [folder, *folder.parents]:
         if parent.exists() and not parent.is_dir():
-            raise DataError(f"output: {parent} is a file" + ("" if parent == folder else f", {folder} would be below it"))
+            raise DataError(
+                f"output: {parent} is a file" + ("" if parent == folder else f", {folder} would be below it")
+            )
     folder.mkdir(parents=True, exist_ok=True)
     if not os.access(folder, os.W_OK):
         raise DataError(f"output: {folder} is not writable")

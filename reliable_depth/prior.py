@@ -2,12 +2,15 @@
 
 Backends share one small interface (`PriorBackend.predict`: RGB uint8 images -> float32 maps at image resolution)
 and say whether their output grows with disparity ("disparity") or with depth ("depth"); alignment uses that to
-pick its space. Raw maps go to SCENE/priors/NAME/<stem>.npy with prior.json recording backend, checkpoint, input
-size and sense. The run is resumable: finished frames are skipped.
+pick its space. Raw maps go to SCENE/priors/NAME/<stem>.npy with prior.json recording the network's identity
+(backend, model, checkpoint path and content id, input size, sense) and the sha1 of each image a map came from.
+The run is resumable: a finished map is skipped while its network and its image are unchanged.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from reliable_depth.io import DataError, read_image, read_json, write_json, write_npy
+from reliable_depth.io import DataError, ensure_writable_dir, read_image, read_json, sha1_file, write_json, write_npy
 
 Sense = Literal["disparity", "depth"]
 ASSETS = Path(__file__).resolve().parent / "assets"
@@ -25,12 +28,33 @@ PYDNET_KITTI = ASSETS / "models" / "pydnet_kitti" / "mobile_pydnet_pruned35.tfli
 PRIORS_DIR = "priors"
 
 
+IDENTITY_KEYS = ("backend", "model", "checkpoint", "checkpoint_id", "input_size", "sense")
+"""What makes two prior runs the same network: a map is reused only when these match and its image is unchanged."""
+
+
+def checkpoint_identity(path: Path, hash_limit: int = 64 << 20) -> str:
+    """Content identity of a weights file or folder: sha1 of each file's bytes up to `hash_limit` bytes (the
+    shipped PyDNet is 2 MB), size and modification time above it (hashing a 1.3 GB DA-V2-Large on every run would
+    cost seconds); a folder combines its files' names and identities."""
+    path = Path(path)
+    files = sorted(f for f in path.rglob("*") if f.is_file()) if path.is_dir() else [path]
+    digest = hashlib.sha1()
+    for f in files:
+        st = f.stat()
+        part = sha1_file(f) if st.st_size <= hash_limit else f"size={st.st_size}:mtime_ns={st.st_mtime_ns}"
+        digest.update(f"{f.relative_to(path) if path.is_dir() else f.name}:{part}\n".encode())
+    return digest.hexdigest()
+
+
 class PriorBackend:
-    """A monocular network. Subclasses set `name`, `sense`, `checkpoint` and `input_size` and implement `predict`."""
+    """A monocular network. Subclasses set `name`, `model_name`, `sense`, `checkpoint`, `checkpoint_id` and `input_size`
+    and implement `predict`."""
 
     name: str = ""
+    model_name: str = ""
     sense: Sense = "disparity"
     checkpoint: str = ""
+    checkpoint_id: str = ""
     input_size: Sequence[int] = ()
     batch_size: int = 1
 
@@ -38,10 +62,16 @@ class PriorBackend:
         """Relative maps (float32, H x W of each input) for a batch of RGB uint8 images."""
         raise NotImplementedError
 
+    def frame_key(self, image: Path) -> str:
+        """What one map depends on besides the network: the sha1 of its image file."""
+        return sha1_file(image)
+
     def record(self) -> Dict:
         return {
             "backend": self.name,
+            "model": self.model_name,
             "checkpoint": self.checkpoint,
+            "checkpoint_id": self.checkpoint_id,
             "input_size": list(self.input_size),
             "sense": self.sense,
         }
@@ -80,6 +110,8 @@ class PyDNetBackend(PriorBackend):
         else:
             raise DataError(f"{path}: unexpected PyDNet input shape {shape}")
         self.checkpoint = str(path)
+        self.model_name = path.stem
+        self.checkpoint_id = checkpoint_identity(path)
 
     def raw_output(self, image: np.ndarray) -> np.ndarray:
         """The network's map at its own output resolution, with the sense normalised (see the class doc)."""
@@ -107,6 +139,21 @@ DA_V2_MODELS = {
     "metric-outdoor-base": "depth-anything/Depth-Anything-V2-Metric-Outdoor-Base-hf",
     "metric-outdoor-large": "depth-anything/Depth-Anything-V2-Metric-Outdoor-Large-hf",
 }
+
+
+def resolve_device(device: Optional[str]) -> str:
+    """The torch device a backend runs on: `device` as given, or cuda when one is visible else cpu (None, "auto")."""
+    import torch
+
+    if device in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise DataError(f"--device {device!r}: not a torch device ({err})") from err
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise DataError(f"--device {device}: no CUDA device is visible")
+    return str(device)
 
 
 def resolve_hf_checkpoint(checkpoint: Optional[Path], model: str) -> Path:
@@ -143,21 +190,29 @@ class DepthAnythingV2Backend(PriorBackend):
     name = "depth-anything-v2"
 
     def __init__(
-        self, checkpoint: Optional[Path] = None, model: str = "small", batch_size: int = 4, device: str = "cpu"
+        self,
+        checkpoint: Optional[Path] = None,
+        model: str = "small",
+        batch_size: int = 4,
+        device: Optional[str] = None,
     ) -> None:
         import torch
         from transformers import AutoImageProcessor, AutoModelForDepthEstimation
 
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise DataError(f"--batch-size must be an integer >= 1, got {batch_size!r}")
+        device = resolve_device(device)
         path = resolve_hf_checkpoint(checkpoint, model)
         self.processor = AutoImageProcessor.from_pretrained(path, local_files_only=True)
         self.model = AutoModelForDepthEstimation.from_pretrained(path, local_files_only=True).to(device).eval()
         self.torch, self.device = torch, device
-        self.sense = (
-            "depth" if getattr(self.model.config, "depth_estimation_type", "relative") == "metric" else "disparity"
-        )
+        config = self.model.config
+        self.sense = "depth" if getattr(config, "depth_estimation_type", "relative") == "metric" else "disparity"
         size = getattr(self.processor, "size", None) or {}
         self.input_size = (size.get("height", 0), size.get("width", 0))
         self.checkpoint = str(path)
+        self.model_name = DA_V2_MODELS.get(model, model) if checkpoint is None else Path(path).name
+        self.checkpoint_id = checkpoint_identity(path)
         self.batch_size = batch_size
 
     def predict(self, images: List[np.ndarray]) -> List[np.ndarray]:
@@ -180,9 +235,23 @@ class PrecomputedBackend(PriorBackend):
         self.maps = Path(maps)
         if not self.maps.is_dir():
             raise DataError(f"{self.maps}: folder of precomputed maps not found")
+        if sense not in ("disparity", "depth"):
+            raise DataError(f"--sense must be disparity or depth, got {sense!r}")
         self.sense = sense
         self.checkpoint = str(self.maps)
         self.input_size = ()
+
+    def source(self, stem: str) -> Path:
+        npy, png = self.maps / f"{stem}.npy", self.maps / f"{stem}.png"
+        if npy.exists():
+            return npy
+        if png.exists():
+            return png
+        raise DataError(f"{self.maps}: no map for image {stem} ({stem}.npy or {stem}.png)")
+
+    def frame_key(self, image: Path) -> str:
+        """The image's sha1 and the source map's: a replaced map file is recomputed too."""
+        return f"{sha1_file(image)}+{sha1_file(self.source(image.stem))}"
 
     def load(self, stem: str, height: int, width: int) -> np.ndarray:
         npy, png = self.maps / f"{stem}.npy", self.maps / f"{stem}.png"
@@ -219,28 +288,54 @@ class PriorRun:
     skipped: List[str] = field(default_factory=list)
 
 
+def image_inputs(scene: Path, backend: Optional[PriorBackend] = None) -> Dict[str, str]:
+    """Per image stem, the key its map depends on (the image file's sha1; `backend.frame_key` when given)."""
+    keys = {}
+    for path in scene_images(scene):
+        if not path.is_file():
+            raise DataError(f"{path}: image not found (listed in {Path(scene) / 'transforms.json'})")
+        keys[path.stem] = backend.frame_key(path) if backend is not None else sha1_file(path)
+    return keys
+
+
 def run_prior(scene: Path, backend: PriorBackend, name: Optional[str] = None, overwrite: bool = False) -> PriorRun:
-    """Run `backend` over every image of `scene`; maps to SCENE/priors/NAME/<stem>.npy, record to prior.json."""
+    """Run `backend` over every image of `scene`; maps to SCENE/priors/NAME/<stem>.npy, record to prior.json.
+
+    A map is reused only when prior.json says it came from this network (IDENTITY_KEYS) and from the same image
+    content (its sha1, recorded per stem under "inputs"); maps of changed images are recomputed. Another network
+    under the same name is refused unless `overwrite`.
+    """
     scene = Path(scene)
     folder = scene / PRIORS_DIR / (name or backend.name)
     record_path = folder / "prior.json"
     record = backend.record()
+    done: Dict[str, str] = {}
     if record_path.exists() and not overwrite:
         old = read_json(record_path)
-        if {k: old.get(k) for k in record} != record:
+        if {k: old.get(k) for k in IDENTITY_KEYS} != {k: record[k] for k in IDENTITY_KEYS}:
+            changed = [k for k in IDENTITY_KEYS if old.get(k) != record[k]]
             raise DataError(
-                f"{record_path}: these maps came from {old.get('backend')} ({old.get('checkpoint')}); "
-                "pass --overwrite to replace them or --name to keep both"
+                f"{record_path}: these maps came from {old.get('backend')} ({old.get('checkpoint')}), not this "
+                f"{backend.name} ({backend.checkpoint}; differs in {', '.join(changed)}); pass --overwrite to "
+                "replace them or --name to keep both"
             )
+        done = old.get("inputs") or {}
+    inputs = image_inputs(scene, backend)
+    ensure_writable_dir(folder, "prior folder")
     images = scene_images(scene)
     run = PriorRun(folder)
     todo = []
     for path in images:
-        if (folder / f"{path.stem}.npy").exists() and not overwrite:
+        if (folder / f"{path.stem}.npy").exists() and done.get(path.stem) == inputs[path.stem]:
             run.skipped.append(path.stem)
         else:
             todo.append(path)
-    write_json(record_path, {**record, "status": "running", "frames": run.skipped})
+    finished = {s: inputs[s] for s in run.skipped}
+
+    def save(status: str) -> None:
+        write_json(record_path, {**record, "status": status, "frames": list(finished), "inputs": finished})
+
+    save("running")
     progress = tqdm(total=len(todo), desc=f"prior {backend.name}", unit="img")
     for start in range(0, len(todo), max(1, backend.batch_size)):
         batch = todo[start : start + max(1, backend.batch_size)]
@@ -256,9 +351,12 @@ def run_prior(scene: Path, backend: PriorBackend, name: Optional[str] = None, ov
                 )
             write_npy(folder / f"{path.stem}.npy", depth_map.astype(np.float32))
             run.computed.append(path.stem)
+            finished[path.stem] = inputs[path.stem]
+        save("running")  # a resumed run keeps what this batch finished
         progress.update(len(batch))
     progress.close()
-    write_json(record_path, {**record, "status": "complete", "frames": [p.stem for p in images]})
+    finished = {p.stem: inputs[p.stem] for p in images}  # scene order
+    save("complete")
     return run
 
 
@@ -267,3 +365,73 @@ def load_prior_record(folder: Path) -> Dict:
     if record.get("status") != "complete":
         raise DataError(f"{folder / 'prior.json'}: prior run did not finish; rerun `reliable-depth prior` to resume")
     return record
+
+
+def prior_key(scene: Path, name: str) -> str:
+    """Content key of a finished prior run: a hash of its network identity and of the image content its maps came
+    from. DataError when the run is unfinished, predates image keys, or any image changed since (stale maps)."""
+    scene = Path(scene)
+    folder = scene / PRIORS_DIR / name
+    record = load_prior_record(folder)
+    recorded = record.get("inputs")
+    if not isinstance(recorded, dict):
+        raise DataError(
+            f"{folder / 'prior.json'}: records no image hashes (an older or hand-made record); "
+            "rerun `reliable-depth prior --overwrite`"
+        )
+    for stem, sha in image_inputs(scene).items():
+        if str(recorded.get(stem, "")).split("+")[0] != sha:
+            raise DataError(
+                f"{folder / (stem + '.npy')}: stale map, its image {stem} changed since the prior ran (or was never "
+                "predicted); rerun `reliable-depth prior`"
+            )
+    identity = {k: record.get(k) for k in IDENTITY_KEYS}
+    blob = json.dumps({"identity": identity, "inputs": recorded}, sort_keys=True)
+    return hashlib.sha1(blob.encode()).hexdigest()
+
+
+def network_identity(
+    backend: str, checkpoint: Optional[Path] = None, model: str = "small", maps: Optional[Path] = None
+) -> Dict:
+    """The identity fields a backend would record (backend, model, checkpoint, checkpoint_id), without building
+    the network: what a resuming caller compares with prior.json before paying for a model load."""
+    if backend == "pydnet":
+        path = Path(checkpoint) if checkpoint is not None else PYDNET_KITTI
+        if not path.is_file():
+            raise DataError(f"{path}: PyDNet TFLite file not found")
+        return {
+            "backend": "pydnet",
+            "model": path.stem,
+            "checkpoint": str(path),
+            "checkpoint_id": checkpoint_identity(path),
+        }
+    if backend == "depth-anything-v2":
+        path = resolve_hf_checkpoint(checkpoint, model)
+        name = DA_V2_MODELS.get(model, model) if checkpoint is None else Path(path).name
+        return {"backend": backend, "model": name, "checkpoint": str(path), "checkpoint_id": checkpoint_identity(path)}
+    if backend == "precomputed":
+        if maps is None:
+            raise DataError("--backend precomputed needs --maps DIR")
+        return {"backend": backend, "model": "", "checkpoint": str(Path(maps)), "checkpoint_id": ""}
+    raise DataError(f"--backend must be pydnet, depth-anything-v2 or precomputed, got {backend!r}")
+
+
+def reusable_prior_key(scene: Path, name: str, identity: Dict) -> Optional[str]:
+    """`prior_key` of SCENE/priors/NAME when it is a finished run of the network `identity` (from
+    `network_identity`) over the scene's current images (and, for precomputed maps, the current source files);
+    None when it must be (re)computed."""
+    try:
+        key = prior_key(scene, name)
+    except DataError:
+        return None
+    record = read_json(Path(scene) / PRIORS_DIR / name / "prior.json")
+    if any(record.get(k) != v for k, v in identity.items()):
+        return None
+    if identity.get("backend") == "precomputed":
+        try:
+            current = image_inputs(scene, PrecomputedBackend(Path(identity["checkpoint"]), record["sense"]))
+        except DataError:
+            return None
+        if current != record.get("inputs"):
+            return None
+    return key

@@ -18,7 +18,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Literal, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Literal, Optional, Tuple, Union
 
 import yaml
 
@@ -260,7 +260,9 @@ def plan(cfg: SweepConfig) -> Tuple[List[Job], List[Job]]:
                     baselines.append(base)
                     cells = []
                     for v in cfg.variants:
-                        cells += [(v.name, tau, lam, "low", 0) for tau in cfg.taus for lam in (v.lambdas or cfg.lambdas)]
+                        cells += [
+                            (v.name, tau, lam, "low", 0) for tau in cfg.taus for lam in (v.lambdas or cfg.lambdas)
+                        ]
                     if cfg.ablation is not None:
                         a = cfg.ablation
                         vname = a.variant or cfg.variants[0].name
@@ -462,11 +464,19 @@ def _spawn(cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple) -> T
     return proc, log_file, log_path
 
 
-def run_local(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=print) -> Dict:
+def run_local(
+    cfg: SweepConfig,
+    baselines: List[Job],
+    supervised: List[Job],
+    log=print,
+    deadline: Optional[float] = None,
+    on_done: Optional[Callable[[Job, bool], None]] = None,
+) -> Dict:
     """jobs_per_gpu processes on each visible GPU (or jobs_per_gpu CPU processes), fed from one queue.
 
     Baselines are queued first and a supervised job starts only after its group's baseline succeeded; a failed job
-    is reported and the others go on. Returns per-job wall times (for the throughput benchmark).
+    is reported and the others go on. No job starts after `deadline` (time.time()); `on_done(job, ok)` is called as
+    each job ends. Returns wall time, per-job wall times and the slot count (for the throughput benchmark).
     """
     devices = _visible_devices()
     per_gpu = cfg.jobs_per_gpu
@@ -491,10 +501,15 @@ def run_local(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log
                 per_gpu = auto_jobs_per_gpu(peak, free_gpu_memory(devices[0]))
                 log(f"[auto] peak {peak / 2**30 if peak else float('nan'):.2f} GiB -> jobs_per_gpu {per_gpu}")
             update_table(cfg)
+            if on_done is not None:
+                on_done(first, ok)
     slots = [(d, i) for d in devices for i in range(int(per_gpu))]
     log(f"[local] {len(slots)} slot(s): {len(devices)} device(s) x {per_gpu}")
     t_start = time.perf_counter()
     while queue or running:
+        if deadline is not None and time.time() > deadline and queue:
+            log(f"[stop] deadline reached: {len(queue)} job(s) not started")
+            queue.clear()
         for slot in [s for s in slots if s not in running]:
             ready = next(
                 (j for j in queue if j.kind == "baseline" or done_groups.get(j.group()) is True),
@@ -527,6 +542,8 @@ def run_local(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log
             else:
                 log(f"[done] {job.label()} in {times[job.label()]:.1f} s")
             update_table(cfg)
+            if on_done is not None:
+                on_done(job, ok)
         if not running and queue and all(j.kind == "supervised" and j.group() not in done_groups for j in queue):
             break  # nothing can start: should not happen (baselines come first)
     wall = time.perf_counter() - t_start

@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import random
 import signal
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Type
@@ -23,8 +24,6 @@ import numpy as np
 import torch
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
-
-from reliable_depth.io import atomic_path
 
 KILL_ENV = "RELIABLE_DEPTH_KILL_AT"
 
@@ -98,15 +97,27 @@ class ReliableTrainer(Trainer):
         ckpt_path: Path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
         state = {
             "step": step,
-            "pipeline": self.pipeline.module.state_dict() if hasattr(self.pipeline, "module") else self.pipeline.state_dict(),
+            "pipeline": self.pipeline.module.state_dict()
+            if hasattr(self.pipeline, "module")
+            else self.pipeline.state_dict(),
             "optimizers": {k: v.state_dict() for (k, v) in self.optimizers.optimizers.items()},
             "schedulers": {k: v.state_dict() for (k, v) in self.optimizers.schedulers.items()},
             "scalers": self.grad_scaler.state_dict(),
             "reliable_depth": self._extra_state(),
         }
-        with atomic_path(ckpt_path) as tmp:
+        # The temporary file lives beside nerfstudio_models/, not in it (nerfstudio parses every name there as a
+        # step); same filesystem, so the rename is atomic.
+        tmp_dir = self.checkpoint_dir.parent / ".checkpoint_tmp"
+        tmp_dir.mkdir(exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f"{ckpt_path.stem}.", suffix=".tmp", dir=tmp_dir)
+        os.close(fd)
+        try:
             torch.save(state, tmp)
             _kill_point("during", step)  # the temporary file is complete but not yet renamed
+            os.replace(tmp, ckpt_path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         _kill_point("after", step)
         keep = 1 if self.config.save_only_latest_checkpoint else max(1, self.config.keep_checkpoints)
         for old in checkpoint_steps(self.checkpoint_dir)[:-keep]:

@@ -13,6 +13,7 @@ The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carrie
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import time
 from pathlib import Path
@@ -75,10 +76,41 @@ def main() -> None:
         raw[path.stem] = backend.raw_output(image)
         times.append(time.perf_counter() - t)
     np.savez_compressed(
-        scene / "pydnet_raw.npz", seconds_per_frame=np.median(times), record=str(backend.record()), **raw
+        scene / "pydnet_raw.npz", seconds_per_frame=np.median(times), record=json.dumps(backend.record()), **raw
     )
     total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"{out}: {total / 2**20:.1f} MiB")
+
+
+def unpack_scene(packed: Path, work: Path) -> Path:
+    """The inverse of main(), on the GPU machine: lidar_depth/*.npy and priors/pydnet/*.npy rebuilt from the pack."""
+    from reliable_depth.io import write_json, write_npy
+
+    scene = work / "scene"
+    if scene.exists():
+        shutil.rmtree(scene)
+    shutil.copytree(packed, scene)
+    lid = np.load(scene / "lidar_sparse.npz")
+    shape = tuple(int(x) for x in lid["shape"])
+    offsets = np.concatenate([[0], np.cumsum(lid["counts"])])
+    for i, stem in enumerate(lid["stems"]):
+        d = np.zeros(shape, np.float32)
+        sl = slice(offsets[i], offsets[i + 1])
+        d[lid["rows"][sl], lid["cols"][sl]] = lid["vals"][sl]
+        write_npy(scene / "lidar_depth" / f"{stem}.npy", d)
+    raw = np.load(scene / "pydnet_raw.npz")
+    record = json.loads(str(raw["record"]))
+    stems = []
+    for key in raw.files:
+        if key in ("seconds_per_frame", "record"):
+            continue
+        write_npy(scene / "priors" / "pydnet" / f"{key}.npy", PyDNetBackend.upsample(raw[key], *shape))
+        stems.append(key)
+    write_json(
+        scene / "priors" / "pydnet" / "prior.json",
+        {**record, "status": "complete", "frames": stems, "note": "raw output computed on the CPU machine"},
+    )
+    return scene
 
 
 if __name__ == "__main__":

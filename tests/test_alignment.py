@@ -5,13 +5,14 @@ from __future__ import annotations
 import inspect
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 from reliable_depth import alignment
 from reliable_depth.alignment import align_scene, apply_fit, fit_frames
-from reliable_depth.io import write_json, write_npy
-from reliable_depth.prior import PRIORS_DIR
+from reliable_depth.io import write_image, write_json, write_npy
+from reliable_depth.prior import PRIORS_DIR, image_inputs
 
 
 def synthetic(n_frames=4, shape=(40, 60), seed=0):
@@ -81,7 +82,7 @@ def test_degenerate_frames_are_flagged():
     preds[1] = np.full_like(preds[1], 0.3)  # constant prediction
     preds[2] = -preds[2]  # a depth-like map that falls with depth: wrong sign
     fits = fit_frames(preds, anchors, "depth", "lsq", "depth")
-    assert fits[0].status.startswith("fewer than 2 anchors")
+    assert fits[0].status.startswith(f"fewer than {alignment.MIN_FIT_ANCHORS} anchors (1)")
     assert fits[1].status.startswith("constant prediction")
     assert fits[2].status.startswith("fit of the wrong sign")
     assert fits[3].status == "ok"
@@ -106,17 +107,29 @@ def test_alignment_of_all_frames_is_vectorised():
 
 
 def make_scene_with_prior(tmp_path, preds, anchors, sense="depth"):
+    """A scene with random images, anchor maps and a finished raw prior run keyed to those images."""
     scene = tmp_path / "scene"
     frames = []
+    rng = np.random.default_rng(0)
     for i, (p, a) in enumerate(zip(preds, anchors)):
         stem = f"{i:06d}"
+        write_image(scene / "images" / f"{stem}.png", rng.integers(0, 256, (*p.shape, 3), dtype=np.uint8))
         write_npy(scene / PRIORS_DIR / "synthetic" / f"{stem}.npy", p.astype(np.float32))
         write_npy(scene / "lidar_depth" / f"{stem}.npy", a.astype(np.float32))
         frames.append({"file_path": f"images/{stem}.png"})
     write_json(scene / "transforms.json", {"frames": frames})
+    inputs = image_inputs(scene)
     write_json(
         scene / PRIORS_DIR / "synthetic" / "prior.json",
-        {"backend": "precomputed", "checkpoint": "", "input_size": [], "sense": sense, "status": "complete"},
+        {
+            "backend": "precomputed",
+            "checkpoint": "",
+            "input_size": [],
+            "sense": sense,
+            "status": "complete",
+            "frames": list(inputs),
+            "inputs": inputs,
+        },
     )
     return scene
 
@@ -154,3 +167,28 @@ def test_sky_after_inversion_is_marked_invalid():
     out = apply_fit(pred, FrameFit(0.1, -0.05, "ok"), "disparity", 80.0)  # 1/d = 0.1 r - 0.05
     assert out[0, 0] == 0.0  # non-positive disparity: undefined, not a huge depth
     assert out[0, 1] == pytest.approx(20.0) and out[0, 2] == pytest.approx(1 / 0.15)
+
+
+def test_clip_record_marks_the_pixels_cut_at_max_depth(tmp_path):
+    depths, anchors = synthetic(n_frames=3)
+    preds = [(d - 1.0) / 2.0 for d in depths]
+    preds[2] = np.full_like(preds[2], 0.5)  # a failed frame: all-invalid map, nothing clipped
+    scene = make_scene_with_prior(tmp_path, preds, anchors)
+    rec = align_scene(scene, max_depth=30.0)
+    total = 0
+    for i, stem in enumerate(["000000", "000001", "000002"]):
+        clipped = cv2.imread(str(scene / "depth_prior" / "clipped" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        assert clipped.dtype == np.uint8 and set(np.unique(clipped)) <= {0, 255}
+        f = rec["frames"][stem]
+        if f["status"] == "ok":
+            expected = f["scale"] * preds[i].astype(np.float64) + f["shift"] >= 30.0  # the fitted depth, unclipped
+            assert expected.any() and not expected.all()
+        else:
+            expected = np.zeros(preds[i].shape, bool)
+        assert np.array_equal(clipped == 255, expected)
+        aligned = np.load(scene / "depth_prior" / f"{stem}.npy")
+        assert np.all(aligned[clipped == 255] == 30.0) and np.all(aligned[clipped == 0] < 30.0)
+        assert f["clipped_fraction"] == pytest.approx(expected.mean())
+        total += expected.sum()
+    assert rec["overall"]["clipped_fraction"] == pytest.approx(total / (3 * preds[0].size))
+    assert json.loads((scene / "depth_prior" / "alignment.json").read_text())["overall"]["clipped_dir"] == "clipped"

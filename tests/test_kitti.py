@@ -117,5 +117,5 @@ def test_image_without_scan(tmp_path, kitti_copy):
     (kitti_copy / "sequences" / BUNDLED_SEQUENCE / "velodyne" / "000002.bin").unlink()
     out = tmp_path / "s"
     with pytest.raises(DataError, match=r"000002.bin: LiDAR scan not found for image .*000002.png"):
-        prepare_kitti(kitti_copy, BUNDLED_SEQUENCE, out)
+        prepare_kitti(kitti_copy, BUNDLED_SEQUENCE, out, SplitSpec(subsample=1, test_every=3))
     assert not out.exists()  # checked before anything is written

@@ -102,3 +102,30 @@ def test_statistics_agree_with_scipy_on_hand_made_samples():
     assert out["wilcoxon_p"] == pytest.approx(stats.wilcoxon(f_in, f_out).pvalue)
     sd = np.sqrt((34 * inside.var(ddof=1) + 23 * outside.var(ddof=1)) / 57)
     assert out["cohens_d"] == pytest.approx((outside.mean() - inside.mean()) / sd)
+
+
+def test_mask_record_works_from_any_directory(scene, rgb_run, tmp_path, monkeypatch):
+    """mask.json stores its paths relative to its own folder, so a mask built with a relative --load-config
+    validates (and renders the test views through that config) from another working directory."""
+    import json
+    import os
+    import shutil
+    from pathlib import Path
+
+    from reliable_depth.masks import mask_record
+
+    monkeypatch.chdir(rgb_run.parent.parent)
+    build_mask(Path(rgb_run.parent.name) / "config.yml", 0.18, "relpaths")
+    folder = scene / "masks" / "relpaths"
+    saved = json.loads((folder / "mask.json").read_text())
+    for key in ("config", "checkpoint", "renders"):
+        assert not os.path.isabs(saved[key]) and (folder / saved[key]).exists()
+    monkeypatch.chdir(tmp_path)
+    record = mask_record(scene, "relpaths")
+    assert Path(record["config"]).samefile(rgb_run)
+    shutil.rmtree(Path(record["renders"]) / "test", ignore_errors=True)  # force a render through the config
+    result = validate_masks(scene, "relpaths", split="test", taus=(0.18, 1.0))
+    assert result["frames"] == 3
+    full = result["taus"][-1]
+    assert full["n_outside"] == 0 and full["ratio"] is None and full["welch_p"] is None  # n/a, not NaN
+    json.dumps(result, allow_nan=False)

@@ -1,52 +1,49 @@
-"""The three-stage pipeline: resume after a kill between stages and mid-stage; nothing finished is redone."""
+"""The protocol: resumes after kills at chosen points (between stages, before / inside / after a checkpoint save),
+stage keys that see every setting and input, resumes that continue the same training exactly."""
 
 from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from reliable_depth.io import DataError
-from reliable_depth.pipeline import PipelineSettings, run_pipeline
+from reliable_depth.pipeline import (
+    PipelineConfig,
+    SupervisionConfig,
+    TrainConfig,
+    TrainSettings,
+    run_pipeline,
+    train,
+)
 
 BIN = Path(sys.executable).parent
 
 
-def start(scene, out, iters=40, save_every=10):
+def settings(scene, out, iters=16, lam=0.05, save_every=8, **train_kw):
+    return PipelineConfig(
+        data=scene,
+        output=out,
+        train=TrainConfig(iters=iters, save_every=save_every, device="cpu", **train_kw),
+        supervision=SupervisionConfig(lam=lam),
+    )
+
+
+def cli(scene, out, *extra, kill_at=None, iters=16, lam=0.05):
     env = dict(os.environ, TORCHDYNAMO_DISABLE="1", PYTHONUNBUFFERED="1")
-    cmd = [
-        str(BIN / "reliable-depth"),
-        "pipeline",
-        "--data",
-        str(scene),
-        "--output",
-        str(out),
-        "--iters",
-        str(iters),
-        "--save-every",
-        str(save_every),
-        "--device",
-        "cpu",
-        "--lam",
-        "0.05",
-    ]
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def wait_for(pred, proc, timeout=400):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if pred():
-            return
-        assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
-        time.sleep(0.2)
-    raise TimeoutError
+    env.pop("RELIABLE_DEPTH_KILL_AT", None)
+    if kill_at:
+        env["RELIABLE_DEPTH_KILL_AT"] = kill_at
+    cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
+    cmd += ["--train.iters", str(iters), "--train.save-every", "8", "--train.device", "cpu"]
+    cmd += ["--supervision.lam", str(lam), *extra]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True)
 
 
 def stages(out):
@@ -54,75 +51,153 @@ def stages(out):
     return json.loads(path.read_text())["stages"] if path.exists() else {}
 
 
-def kill(proc):
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+def quiet(*_):
+    pass
 
 
-def test_resume_after_kills(scene, tmp_path):
+def test_resume_after_kills_at_chosen_points(scene, tmp_path):
+    """SIGKILL inside the supervised model's step-7 checkpoint save (the temporary file complete, not renamed): the
+    rerun finds no torn checkpoint, resumes from scratch of that stage's folder, and skips every finished stage."""
     out = tmp_path / "run"
-    # 1. Killed between stages: right after the RGB-only model finished.
-    proc = start(scene, out)
-    wait_for(lambda: "train_rgb" in stages(out), proc)
-    kill(proc)
-    done_before = stages(out)
-    rgb_ckpt = Path(done_before["train_rgb"]["outputs"]["checkpoint"])
-    rgb_mtime = rgb_ckpt.stat().st_mtime_ns
-    # 2. Killed mid-stage: once the masked model has written a checkpoint but not finished.
-    proc = start(scene, out)
-    masked_ckpts = out / "masked" / "splatfacto-masked" / "run" / "nerfstudio_models"
-    wait_for(lambda: masked_ckpts.is_dir() and any(masked_ckpts.glob("step-*.ckpt")), proc)
-    kill(proc)
-    assert "train_masked" not in stages(out)
-    partial = sorted(masked_ckpts.glob("step-*.ckpt"))[-1]
-    assert int(partial.stem[5:]) < 39
-    # 3. The rerun finishes and redoes nothing already complete.
+    proc = cli(scene, out, kill_at="during:7")
+    # the first training to save at step 7 is the RGB-only one
+    assert proc.returncode == -9, proc.stdout[-2000:] + proc.stderr[-2000:]
+    ckpts = out / "rgb" / "model" / "splatfacto-masked" / "run" / "nerfstudio_models"
+    assert not list(ckpts.glob("*"))  # nothing in nerfstudio_models/, the temporary file beside it
+    assert list((ckpts.parent / ".checkpoint_tmp").glob("step-000000007.*.tmp"))
+    proc = cli(scene, out, kill_at="after:15")  # now: the RGB-only model finishes its final save, then dies
+    assert proc.returncode == -9
+    rgb_final = ckpts / "step-000000015.ckpt"
+    assert rgb_final.exists() and "train_rgb" not in json.loads((out / "rgb" / "manifest.json").read_text())["stages"]
+    mtime = rgb_final.stat().st_mtime_ns
     logs = []
-    summary = run_pipeline(
-        PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05), log=logs.append
-    )
+    summary = run_pipeline(settings(scene, out), log=logs.append)
     text = "\n".join(logs)
-    for stage in ("prior", "align", "train_rgb", "mask"):
-        assert f"[skip] {stage}:" in text
-    assert "[run ] train_masked" in text and "[run ] eval_masked" in text
-    final = stages(out)
-    for stage in ("prior", "align", "train_rgb", "mask"):
-        assert final[stage] == done_before.get(stage, final[stage])
-    assert rgb_ckpt.stat().st_mtime_ns == rgb_mtime  # the finished model was not retrained
-    assert (masked_ckpts / "step-000000039.ckpt").exists()
-    assert summary["masked"]["psnr"] > 5 and (out / "validation" / "mask_validation.md").exists()
-    # A second rerun does nothing at all.
+    assert "[run ] train_rgb" in text and rgb_final.stat().st_mtime_ns == mtime  # recorded, not retrained
+    assert "[run ] train_masked" in text and summary["masked"]["psnr"] > 5
+    assert (out / "validation" / "mask_validation.md").exists()
     logs.clear()
-    run_pipeline(
-        PipelineSettings(data=scene, output=out, iters=40, save_every=10, device="cpu", lam=0.05), log=logs.append
-    )
+    run_pipeline(settings(scene, out), log=logs.append)  # a second rerun does nothing
     assert all(line.startswith("[skip]") for line in logs if line.startswith("["))
+
+
+def test_torn_latest_checkpoint_falls_back_to_the_previous_one(scene, tmp_path):
+    s = TrainSettings("splatfacto-masked", scene, 16, 0.0, None, 0, depth_dir="lidar_depth", device="cpu", save_every=4)
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:11")
+    code = (
+        "import sys; from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
+        f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.0, None, 0, depth_dir='lidar_depth', "
+        f"device='cpu', save_every=4), Path({str(tmp_path / 'm')!r}))"
+    )
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == -9
+    ckpts = tmp_path / "m" / "splatfacto-masked" / "run" / "nerfstudio_models"
+    assert [p.name for p in sorted(ckpts.glob("step-*.ckpt"))] == ["step-000000007.ckpt", "step-000000011.ckpt"]
+    latest = ckpts / "step-000000011.ckpt"
+    latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])  # a torn file, as an old save could leave
+    logs = []
+    train(s, tmp_path / "m", log=logs.append)
+    assert any("step-000000011.ckpt is torn or unreadable" in line for line in logs)
+    assert any("resuming" in line and "from step 7" in line for line in logs)
+    assert (ckpts / "step-000000015.ckpt").exists() and (ckpts.parent / "torn_checkpoints" / latest.name).exists()
+
+
+def _gaussians(run: Path) -> dict:
+    ckpt = sorted((run / "splatfacto-masked" / "run" / "nerfstudio_models").glob("step-*.ckpt"))[-1]
+    state = torch.load(ckpt, map_location="cpu")["pipeline"]
+    return {k.split(".")[-1]: v for k, v in state.items() if "gauss_params" in k}
+
+
+def test_a_resumed_training_continues_exactly(scene, tmp_path):
+    """Killed right after the step-7 save and resumed: the parameters move after the resume and the final model is
+    the uninterrupted run's (Splatfacto's load used to leave the optimizers on orphaned tensors: nothing moved)."""
+    s = TrainSettings(
+        "splatfacto-masked", scene, 16, 0.05, None, 0, depth_dir="lidar_depth", device="cpu", save_every=8
+    )
+    train(s, tmp_path / "straight", log=quiet)
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:7")
+    code = (
+        "from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
+        f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.05, None, 0, depth_dir='lidar_depth', "
+        f"device='cpu', save_every=8), Path({str(tmp_path / 'resumed')!r}))"
+    )
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == -9
+    at_kill = _gaussians(tmp_path / "resumed")
+    train(s, tmp_path / "resumed", log=quiet)
+    final, straight = _gaussians(tmp_path / "resumed"), _gaussians(tmp_path / "straight")
+    for name in ("means", "scales", "opacities", "features_dc"):
+        assert not torch.equal(final[name], at_kill[name]), f"{name} did not change after the resume"
+        np.testing.assert_allclose(final[name].numpy(), straight[name].numpy(), rtol=1e-4, atol=1e-5, err_msg=name)
 
 
 def test_changed_settings_rerun_only_what_depends_on_them(scene, tmp_path):
     out = tmp_path / "run"
-    run_pipeline(PipelineSettings(data=scene, output=out, iters=20, device="cpu", lam=0.05), log=lambda *_: None)
+    run_pipeline(settings(scene, out, lam=0.05), log=quiet)
     logs = []
-    run_pipeline(PipelineSettings(data=scene, output=out, iters=20, device="cpu", lam=0.1), log=logs.append)
+    summary = run_pipeline(settings(scene, out, lam=0.1), log=logs.append)
     text = "\n".join(logs)
     assert "[skip] train_rgb" in text and "[skip] mask" in text and "[run ] train_masked" in text
+    # the model of lambda 0.1 is a fresh training in its own folder; the 0.05 one was moved aside, not relabelled
+    config = (out / "masked" / "model" / "splatfacto-masked" / "run" / "config.yml").read_text()
+    assert "depth_lambda: 0.1" in config
+    assert list((out / "masked").glob("model.stale-*"))
+    result = json.loads((out / "masked" / "result.json").read_text())
+    assert result["lambda"] == 0.1 and result["metrics"] == summary["masked"]
+    # a new seed retrains both models
+    logs.clear()
+    run_pipeline(settings(scene, out, lam=0.1, seed=1), log=logs.append)
+    text = "\n".join(logs)
+    assert "[run ] train_rgb" in text and "[run ] train_masked" in text
+    assert "seed: 1" in (out / "rgb" / "model" / "splatfacto-masked" / "run" / "config.yml").read_text()
+
+
+def test_changed_inputs_rerun_and_alignments_do_not_overwrite_each_other(scene, tmp_path):
+    out = tmp_path / "run"
+    run_pipeline(settings(scene, out, iters=8), log=quiet)
+    rgb = json.loads((out / "rgb" / "manifest.json").read_text())["stages"]
+    aligned = scene / rgb["align"]["outputs"]["depth_dir"]
+    # A file of the aligned prior changed under the manifest (by hand, another tool): alignment and the supervised
+    # model run again; the RGB-only model does not read the prior and is kept.
+    f = sorted(aligned.glob("*.npy"))[0]
+    np.save(f, np.load(f) * 0.5)
+    logs = []
+    run_pipeline(settings(scene, out, iters=8), log=logs.append)
+    text = "\n".join(logs)
+    assert "[run ] align (outputs changed)" in text and "[skip] train_rgb" in text and "[run ] train_masked" in text
+    # Another alignment setting writes its own folder: the first one is untouched.
+    before = {p.name: p.stat().st_mtime_ns for p in aligned.glob("*.npy")}
+    cfg = settings(scene, tmp_path / "robust", iters=8)
+    cfg.align.fit = "robust"
+    run_pipeline(cfg, log=quiet)
+    other = json.loads((tmp_path / "robust" / "rgb" / "manifest.json").read_text())["stages"]["align"]
+    assert other["outputs"]["depth_dir"] != rgb["align"]["outputs"]["depth_dir"]
+    assert {p.name: p.stat().st_mtime_ns for p in aligned.glob("*.npy")} == before
 
 
 @pytest.mark.parametrize(
-    "field,value,message",
+    "edit,message",
     [
-        ("tau", 1.5, "tau: must be in"),
-        ("lam", -1.0, "lam: must be"),
-        ("iters", 0, "iters: must be"),
-        ("method", "nerfacto", "unknown method"),
+        (("mask", "tau", 1.5), "mask.tau: must be in"),
+        (("supervision", "lam", -1.0), "supervision.lam: must be"),
+        (("train", "iters", 0), "train.iters: must be a positive integer"),
+        (("train", "method", "nerfacto"), "unknown method"),
+        (("train", "device", "tpu"), "train.device: 'tpu' is not cpu or cuda"),
+        (("align", "max_depth", float("nan")), "align.max_depth: must be a finite number > 0"),
+        (("supervision", "model", {"depth_lozz": "l1"}), "has no model setting 'depth_lozz'"),
     ],
 )
-def test_impossible_settings_stop_before_training(scene, tmp_path, field, value, message):
-    settings = PipelineSettings(data=scene, output=tmp_path / "run", iters=20, device="cpu")
-    setattr(settings, field, value)
+def test_impossible_settings_stop_before_training(scene, tmp_path, edit, message):
+    cfg = settings(scene, tmp_path / "run")
+    group, name, value = edit
+    setattr(getattr(cfg, group), name, value)
     with pytest.raises(DataError, match=message):
-        run_pipeline(settings)
+        run_pipeline(cfg)
     assert not (tmp_path / "run").exists()
+
+
+def test_output_that_is_a_file_is_refused(scene, tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DataError, match="file"):
+        run_pipeline(settings(scene, tmp_path / "file" / "run"))
 
 
 def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path, monkeypatch):
@@ -135,23 +210,24 @@ def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path, monkeyp
     real_setup = eval_utils.eval_setup
 
     def counted(config_path, *args, **kwargs):
-        loads.append(Path(config_path).parts[-4])  # rgb / masked
+        loads.append(Path(config_path).parts[-5])  # rgb / masked
         return real_setup(config_path, *args, **kwargs)
 
     monkeypatch.setattr(eval_utils, "eval_setup", counted)
     out = tmp_path / "auto"
-    summary = run_pipeline(
-        PipelineSettings(data=scene, output=out, iters=20, device="cpu", tau="auto", lam=0.05), log=lambda *_: None
-    )
+    cfg = settings(scene, out, iters=12)
+    cfg.mask.tau = "auto"
+    summary = run_pipeline(cfg, log=quiet)
     # Auto tau, the mask, the RGB-only evaluation and the validation read one load of the RGB-only model; a fresh
     # evaluation of it outside the pipeline gives the same metrics.
     assert sorted(loads) == ["masked", "rgb"]
-    rgb_config = out / "rgb" / "splatfacto-masked" / "run" / "config.yml"
+    rgb_config = out / "rgb" / "model" / "splatfacto-masked" / "run" / "config.yml"
     fresh = evaluate(rgb_config, tmp_path / "fresh_eval.json")["results"]
     speed = ("fps", "fps_std", "num_rays_per_sec", "num_rays_per_sec_std")
     quality = {k: v for k, v in fresh.items() if k not in speed}
-    assert len(quality) >= 8 and quality == {k: summary["rgb_only"][k] for k in quality} and loads[-1] == "rgb"
+    assert len(quality) >= 8 and quality == {k: summary["rgb_only"][k] for k in quality}
     grid = summary["auto_tau"]["grid"]
+    assert "training views" in summary["auto_tau"]["criterion"]
     eligible = [r for r in grid if r["mask_fraction"] >= 0.9 and r["ratio"] is not None and r["ratio"] > 1]
     expected = max(eligible, key=lambda r: r["ratio"])["tau"] if eligible else 1.0
     assert summary["tau"] == expected == summary["mask"]["tau"]
@@ -163,27 +239,15 @@ def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
     import nerfstudio.configs.base_config  # noqa: F401  (before writer: the two import each other)
     from nerfstudio.utils import writer
 
-    from reliable_depth.pipeline import TrainSettings, train
-
-    def settings(lam):
-        return TrainSettings(
-            method="splatfacto-masked",
-            scene=scene,
-            iters=12,
-            depth_lambda=lam,
-            mask_name=None,
-            seed=0,
-            depth_dir="lidar_depth",
-            device="cpu",
-            save_every=100,
-        )
+    def s(lam):
+        return TrainSettings("splatfacto-masked", scene, 12, lam, None, 0, depth_dir="lidar_depth", device="cpu")
 
     before = list(writer.EVENT_WRITERS)  # other tests' trainers may have left theirs
-    first = train(settings(0.0), tmp_path / "first").parent
+    first = train(s(0.0), tmp_path / "first", log=quiet).parent
     events = sorted(first.glob("events.out.tfevents.*"))
     assert events and writer.EVENT_WRITERS == before
     size = events[0].stat().st_size
-    second = train(settings(0.1), tmp_path / "second").parent
+    second = train(s(0.1), tmp_path / "second", log=quiet).parent
     assert events[0].stat().st_size == size  # the second run wrote nothing into the first run's log
     assert sorted(first.glob("events.out.tfevents.*")) == events and list(second.glob("events.out.tfevents.*"))
     assert json.loads((second / "timing.json").read_text())["iterations"] == 12

@@ -134,3 +134,80 @@ def test_depth_anything_without_weights_says_where_to_put_them(tmp_path, monkeyp
         resolve_hf_checkpoint(None, "small")
     with pytest.raises(DataError, match="not a Hugging Face checkpoint folder"):
         resolve_hf_checkpoint(tmp_path, "small")
+
+
+def test_maps_are_keyed_by_image_content(scene, tmp_path):
+    """A changed image gets a new map; unchanged ones are reused; prior_key follows the content."""
+    import shutil
+
+    from reliable_depth.io import read_image, sha1_file, write_image
+    from reliable_depth.prior import network_identity, prior_key, reusable_prior_key
+
+    copy = tmp_path / "scene"
+    shutil.copytree(scene, copy, ignore=shutil.ignore_patterns("priors", "masks", "renders", "depth_prior"))
+    first = run_prior(copy, PyDNetBackend(threads=1))
+    record = json.loads((first.folder / "prior.json").read_text())
+    paths = scene_images(copy)
+    assert record["inputs"] == {p.stem: sha1_file(p) for p in paths}
+    assert record["model"] == "mobile_pydnet_pruned35" and record["checkpoint_id"] == sha1_file_id()
+    key = prior_key(copy, "pydnet")
+    assert key == prior_key(copy, "pydnet")  # deterministic
+    assert reusable_prior_key(copy, "pydnet", network_identity("pydnet")) == key
+    assert reusable_prior_key(copy, "pydnet", network_identity("precomputed", maps=tmp_path)) is None
+    changed = paths[4]
+    write_image(changed, read_image(changed)[:, ::-1].copy())  # mirrored: another image under the same name
+    with pytest.raises(DataError, match=f"{changed.stem}.npy: stale map"):
+        prior_key(copy, "pydnet")
+    assert reusable_prior_key(copy, "pydnet", network_identity("pydnet")) is None
+    old_map = np.load(first.folder / f"{changed.stem}.npy")
+    again = run_prior(copy, PyDNetBackend(threads=1))
+    assert again.computed == [changed.stem] and len(again.skipped) == len(paths) - 1
+    new_map = np.load(first.folder / f"{changed.stem}.npy")
+    assert not np.allclose(new_map, old_map)
+    assert np.allclose(new_map, PyDNetBackend(threads=1).predict([read_image(changed)])[0])
+    assert prior_key(copy, "pydnet") != key
+
+
+def sha1_file_id():
+    from reliable_depth.prior import PYDNET_KITTI, checkpoint_identity
+
+    return checkpoint_identity(PYDNET_KITTI)
+
+
+def test_a_replaced_precomputed_map_is_recomputed(scene, tmp_path):
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    paths = scene_images(scene)
+    for path in paths:
+        np.save(maps / f"{path.stem}.npy", np.ones((93, 310), np.float32))
+    run_prior(scene, PrecomputedBackend(maps, "depth"), name="pre-replaced")
+    np.save(maps / f"{paths[2].stem}.npy", np.full((93, 310), 7.0, np.float32))
+    again = run_prior(scene, PrecomputedBackend(maps, "depth"), name="pre-replaced")
+    assert again.computed == [paths[2].stem]
+    assert np.load(again.folder / f"{paths[2].stem}.npy")[0, 0] == 7.0
+
+
+def test_depth_anything_device_and_checkpoint_identity(scene, tmp_path, tiny_depth_anything):
+    import shutil
+
+    import torch
+    from transformers import DepthAnythingForDepthEstimation
+
+    backend = DepthAnythingV2Backend(tiny_depth_anything)
+    assert backend.device == ("cuda" if torch.cuda.is_available() else "cpu")  # the run's device by default
+    assert DepthAnythingV2Backend(tiny_depth_anything, device="cpu").device == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(DataError, match="--device cuda: no CUDA device is visible"):
+            DepthAnythingV2Backend(tiny_depth_anything, device="cuda")
+    folder = tmp_path / "tiny"
+    shutil.copytree(tiny_depth_anything, folder)
+    run_prior(scene, DepthAnythingV2Backend(folder, device="cpu"), name="tiny-id")
+    # Other weights under the same path and name: not the same prior, so the old maps are not reused.
+    torch.manual_seed(1)
+    DepthAnythingForDepthEstimation(
+        DepthAnythingForDepthEstimation.config_class.from_pretrained(folder)
+    ).save_pretrained(folder)
+    with pytest.raises(DataError, match=r"differs in checkpoint_id\); pass --overwrite"):
+        run_prior(scene, DepthAnythingV2Backend(folder, device="cpu"), name="tiny-id")
+    rerun = run_prior(scene, DepthAnythingV2Backend(folder, device="cpu"), name="tiny-id", overwrite=True)
+    assert len(rerun.computed) == len(scene_images(scene))

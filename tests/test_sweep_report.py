@@ -22,9 +22,9 @@ methods: [splatfacto-masked]
 taus: [0.5, 1.0]
 lambdas: [0.05]
 seeds: [0]
-iters: 12
+train: {{iters: 12, device: cpu}}
 executor: {executor}
-device: cpu
+jobs_per_gpu: {jobs}
 overrides:
   splatfacto-masked: {{pipeline.model.num_downscales: 0}}
 """
@@ -40,17 +40,29 @@ def test_shipped_configs_parse(path):
 @pytest.mark.parametrize(
     "edit,message",
     [
-        (("iters: 12", "iterations: 12"), "unknown key 'iterations'"),
+        (("train: {iters: 12", "train: {iterations: 12"), r"train: unknown key 'iterations'"),
         (("    data:", "    dta:"), r"scenes\[0\]: unknown key 'dta'"),
         (("taus: [0.5, 1.0]", "taus: [0.5, 1.5]"), r"taus\[1\]: 1.5 is not a threshold in \(0, 1\]"),
         (("lambdas: [0.05]", "lambdas: [-0.1]"), r"lambdas\[0\]: -0.1 is not a positive depth weight"),
         (("methods: [splatfacto-masked]", "methods: [nerfacto]"), r"methods\[0\]: unknown method 'nerfacto'"),
-        (("iters: 12", "iters: 0"), "iters: 0 is not a positive integer"),
+        (("iters: 12", "iters: 0"), "train.iters: must be a positive integer, got 0"),
+        (("iters: 12", "iters: true"), r"train.iters: True is not an integer"),
+        (("jobs_per_gpu: 1", "jobs_per_gpu: 0"), "jobs_per_gpu: 0 is not a positive integer or auto"),
+        (("jobs_per_gpu: 1", "jobs_per_gpu: many"), "jobs_per_gpu: 'many' fits none"),
+        (("executor: sequential", "executor: tpu"), "executor: 'tpu' is not one of"),
+        (
+            ("train: {iters: 12, device: cpu}", "train: {iters: 12, device: tpu}"),
+            r"train.device: 'tpu' is not cpu or cuda",
+        ),
+        (("seeds: [0]", "seeds: [0]\nprior: {backend: foo}"), r"prior.backend: 'foo' is not one of pydnet"),
+        (("seeds: [0]", "seeds: [0]\nalign: {max_depth: -5}"), r"align.max_depth: must be a finite number > 0"),
+        (("seeds: [0]", "seeds: [0]\nablation: {mask_seeds: [-3]}"), r"ablation.mask_seeds\[0\]: -3 is not a non"),
+        (("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_loss_typo: l1}}]"), "has no model setting"),
         (("num_downscales: 0", "num_downscalez: 0"), "override 'pipeline.model.num_downscalez'"),
     ],
 )
 def test_bad_configs_stop_before_any_training(tmp_path, scene, edit, message):
-    text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential").replace(*edit)
+    text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential", jobs=1).replace(*edit)
     path = tmp_path / "bad.yaml"
     path.write_text(text)
     with pytest.raises(DataError, match=message):
@@ -112,21 +124,106 @@ def test_report_reproduces_hand_checked_tables(tmp_path):
     assert (tmp_path / "report" / "psnr_heatmap_02_splatfacto-masked.png").stat().st_size > 1000
 
 
+def _results(out: Path):
+    return sorted((out / "runs").rglob("result.json"))
+
+
 def test_sweep_with_submitit_local_executor_reuses_the_baseline(tmp_path, scene):
     path = tmp_path / "sweep.yaml"
-    path.write_text(GOOD.format(out=tmp_path / "out", scene=scene, executor="submitit-local"))
+    path.write_text(GOOD.format(out=tmp_path / "out", scene=scene, executor="submitit-local", jobs=1))
     jobs = run_sweep(path, log=lambda *_: None)
-    assert [j.kind for j in jobs] == ["baseline", "masked", "masked"]
-    results = sorted((tmp_path / "out" / "runs").rglob("result.json"))
+    assert [j.kind for j in jobs] == ["baseline", "supervised", "supervised"]
+    results = _results(tmp_path / "out")
     assert len(results) == 3
-    rgb_configs = {
-        json.loads((Path(r).parent / "manifest.json").read_text())["stages"]["train_rgb"]["outputs"]["config"]
-        for r in results
-        if (Path(r).parent / "manifest.json").exists()
-        and "train_rgb" in json.loads((Path(r).parent / "manifest.json").read_text())["stages"]
-    }
-    assert len(rgb_configs) == 1  # one RGB-only model, reused by every tau
+    # One RGB-only model, trained once, reused by every tau: the supervised jobs' masks come from its key.
+    base = json.loads((Path(jobs[0].baseline) / "result.json").read_text())
+    masks = [json.loads(Path(r).read_text())["mask_name"] for r in results if "rgb" not in Path(r).parts]
+    assert len(masks) == 2 and all(base["key"][:8] in m for m in masks)
     table = (tmp_path / "out" / "results.md").read_text()
     assert table.count("\n") == 2 + 3 and "RGB-only" in table
-    again = run_sweep(path, log=lambda *_: None)  # a rerun skips finished runs
-    assert len(again) == 3 and len(sorted((tmp_path / "out" / "runs").rglob("result.json"))) == 3
+    before = {r: r.stat().st_mtime_ns for r in results}
+    logs = []
+    again = run_sweep(path, log=logs.append)  # a rerun redoes nothing: every stage is skipped
+    assert len(again) == 3 and {r: r.stat().st_mtime_ns for r in _results(tmp_path / "out")} == before
+    assert not any(line.startswith("[run ]") for line in logs)
+
+
+def test_changed_sweep_config_reruns_what_it_changes(tmp_path, scene):
+    """iters 12 -> 14: every model is retrained (the old sweep skipped finished jobs and kept the 12-step results)."""
+    path = tmp_path / "sweep.yaml"
+    text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential", jobs=1)
+    path.write_text(text.replace("taus: [0.5, 1.0]", "taus: [1.0]"))
+    run_sweep(path, log=lambda *_: None)
+    path.write_text(text.replace("taus: [0.5, 1.0]", "taus: [1.0]").replace("iters: 12", "iters: 14"))
+    logs = []
+    run_sweep(path, log=logs.append)
+    assert sum("[run ] train_" in line for line in logs) == 2
+    for r in _results(tmp_path / "out"):
+        assert json.loads(r.read_text())["iters"] == 14
+
+
+def test_local_executor_runs_jobs_side_by_side_on_the_cpu(tmp_path, scene):
+    """executor local-gpus with jobs_per_gpu 2 on a CPU-only machine: two worker processes at once, the same
+    results as the sequential executor's, the baseline before its supervised jobs."""
+    import re
+
+    from reliable_depth.sweep import load_sweep_config, plan, run_local
+
+    out = tmp_path / "par"
+    path = tmp_path / "sweep.yaml"
+    path.write_text(GOOD.format(out=out, scene=scene, executor="local-gpus", jobs=2))
+    cfg = load_sweep_config(path)
+    (out).mkdir()
+    from reliable_depth.decode import to_plain
+    from reliable_depth.io import write_json as wj
+
+    wj(out / "sweep.json", to_plain(cfg))
+    baselines, supervised = plan(cfg)
+    logs = []
+    stats = run_local(cfg, baselines, supervised, log=logs.append)
+    assert stats["slots"] == 2 and len(_results(out)) == 3
+    starts = [i for i, line in enumerate(logs) if re.match(r"\[cpu\.\d\]", line)]
+    done_base = next(
+        i for i, line in enumerate(logs) if line.startswith("[done]") and line.endswith("s") and "/rgb" in line
+    )
+    assert all(i > done_base for i in starts[1:])  # no supervised job before its baseline finished
+    # both supervised jobs were running at once
+    assert any("[cpu.1]" in line for line in logs)
+    seq = tmp_path / "seq.yaml"
+    seq.write_text(GOOD.format(out=tmp_path / "seq", scene=scene, executor="sequential", jobs=1))
+    run_sweep(seq, log=lambda *_: None)
+    par = {json.loads(r.read_text())["tau"]: json.loads(r.read_text())["metrics"]["psnr"] for r in _results(out)}
+    ser = {
+        json.loads(r.read_text())["tau"]: json.loads(r.read_text())["metrics"]["psnr"]
+        for r in _results(tmp_path / "seq")
+    }
+    assert par.keys() == ser.keys()
+    for k, v in par.items():
+        assert abs(v - ser[k]) < 1e-3, (k, v, ser[k])
+
+
+def test_a_failed_job_does_not_stop_the_others(tmp_path, scene):
+    from reliable_depth.sweep import JobFailures
+
+    path = tmp_path / "sweep.yaml"
+    text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential", jobs=1)
+    # a mask kind 'dim' needs the aligned prior: fine; break one job by a tau the mask cannot use
+    path.write_text(text)
+    from reliable_depth import pipeline
+
+    real = pipeline.mask_stage
+    calls = []
+
+    def flaky(scene_, manifest, stage, method, rgb, tau, *a, **k):
+        calls.append(tau)
+        if stage == "mask" and tau == 0.5:
+            raise RuntimeError("boom")
+        return real(scene_, manifest, stage, method, rgb, tau, *a, **k)
+
+    pipeline.mask_stage = flaky
+    try:
+        with pytest.raises(JobFailures, match=r"1 job\(s\) failed:\n.*tau0.5.*boom"):
+            run_sweep(path, log=lambda *_: None)
+    finally:
+        pipeline.mask_stage = real
+    assert len(_results(tmp_path / "out")) == 2  # the baseline and the tau 1 job finished

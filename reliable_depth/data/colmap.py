@@ -12,7 +12,7 @@ from typing import Dict, Optional
 import numpy as np
 from tqdm import tqdm
 
-from reliable_depth.io import DataError, read_json, write_json, write_npy
+from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_json, write_json, write_npy
 
 COLMAP_ANCHORS_DIR = "colmap_depth"
 
@@ -32,11 +32,15 @@ def colmap_anchor_maps(scene: Path, colmap_dir: Optional[Path] = None, output: s
         raise DataError(f"{model_dir}: not a readable COLMAP model ({err})") from err
     by_name = {Path(im.name).name: im for im in images.values()}
     meta = read_json(scene / "transforms.json")
+    missing = [Path(f["file_path"]).name for f in meta["frames"] if Path(f["file_path"]).name not in by_name]
+    if missing:  # checked for every image before any map is written
+        raise DataError(f"{model_dir}: image {missing[0]} of the scene is not in the COLMAP model")
+    if output == "images" or Path(output).is_absolute():
+        raise DataError(f"--output {output!r}: must be a new folder name inside the scene")
+    out = ensure_writable_dir(scene / output, "anchor folder")
     counts = {}
     for frame in tqdm(meta["frames"], desc="colmap anchors", unit="img"):
         name = Path(frame["file_path"]).name
-        if name not in by_name:
-            raise DataError(f"{model_dir}: image {name} of the scene is not in the COLMAP model")
         im = by_name[name]
         cam = cameras[im.camera_id]
         seen = im.point3D_ids >= 0
@@ -49,8 +53,9 @@ def colmap_anchor_maps(scene: Path, colmap_dir: Optional[Path] = None, output: s
         depth = np.full(cam.height * cam.width, np.inf)
         np.minimum.at(depth, v[keep] * cam.width + u[keep], z[keep])
         depth[np.isinf(depth)] = 0.0
-        write_npy(scene / output / f"{Path(name).stem}.npy", depth.reshape(cam.height, cam.width).astype(np.float32))
+        write_npy(out / f"{Path(name).stem}.npy", depth.reshape(cam.height, cam.width).astype(np.float32))
         counts[Path(name).stem] = int(keep.sum())
-    summary = {"model": str(model_dir), "anchors_per_image": counts, "mean": float(np.mean(list(counts.values())))}
-    write_json(scene / output / "anchors.json", summary)
+    mean = json_number(np.mean(list(counts.values()))) if counts else None
+    summary = {"model": str(model_dir), "anchors_per_image": counts, "mean": mean}
+    write_json(out / "anchors.json", summary)
     return summary

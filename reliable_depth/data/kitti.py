@@ -1,7 +1,9 @@
 """KITTI odometry -> a nerfstudio scene with the paper's sparse split, projected LiDAR depth and LiDAR seed points.
 
-Layout read (pykitti's): ROOT/sequences/SEQ/{image_2/*.png, velodyne/*.bin, calib.txt} and ROOT/poses/SEQ.txt
-(T_w_cam0 per frame, 3x4 row-major). Layout written (SCENE):
+Layout read (pykitti's): ROOT/sequences/SEQ/{image_2/*.png, velodyne/*.bin, calib.txt, times.txt} and
+ROOT/poses/SEQ.txt (T_w_cam0 per frame, 3x4 row-major). Calibration and poses are parsed and checked here (pykitti's
+own parsers turn a NaN, a garbage row or a singular matrix into a traceback or a silent NaN); images and scans are
+read with pykitti's readers after each selected file has been checked. Layout written (SCENE):
 
     images/NNNNNN.png          camera-2 images (optionally downscaled)
     lidar_depth/NNNNNN.npy     float32 z-depth in metres in image_2, nearest return per pixel, 0 = no return
@@ -17,14 +19,26 @@ from typing import Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
-import pykitti
 import tyro
+from PIL import Image
+from pykitti.utils import load_image, load_velo_scan
 from tqdm import tqdm
 from typing_extensions import Annotated
 
-from reliable_depth.io import DataError, write_image, write_json, write_npy, write_ply_points
+from reliable_depth.io import DataError, ensure_writable_dir, write_image, write_json, write_npy, write_ply_points
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _check_int(flag: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise DataError(f"{flag} must be an integer >= {minimum}, got {value!r}")
+
+
+def _check_number(flag: str, value, minimum: float, strict: bool) -> None:
+    ok = not isinstance(value, bool) and isinstance(value, (int, float, np.number)) and np.isfinite(value)
+    if not ok or (value <= minimum if strict else value < minimum):
+        raise DataError(f"{flag} must be a finite number {'>' if strict else '>='} {minimum:g}, got {value!r}")
 
 
 @dataclass
@@ -41,6 +55,18 @@ class SplitSpec:
     """Of the kept frames, every `test_every`-th (1-based: positions test_every-1, 2*test_every-1, ...) is a test
     frame, the rest train. 88 kept frames give 8 test frames, as in the paper's fragment 034."""
 
+    def __post_init__(self) -> None:
+        check_split(self)
+
+
+def check_split(spec: SplitSpec) -> None:
+    """DataError naming the flag when a split field is out of range (tyro and the sweep loader report it)."""
+    _check_int("--first", spec.first, 0)
+    if spec.num_frames is not None:
+        _check_int("--num-frames", spec.num_frames, 1)
+    _check_int("--subsample", spec.subsample, 1)
+    _check_int("--test-every", spec.test_every, 2)
+
 
 @dataclass(kw_only=True)
 class KittiFragment(SplitSpec):
@@ -53,11 +79,15 @@ class KittiFragment(SplitSpec):
     downscale: int = 1
     """Integer image downscale (intrinsics and LiDAR depth follow)."""
     voxel_size: float = 0.1
-    """Voxel size in metres for the accumulated LiDAR seed points."""
+    """Voxel size in metres for the accumulated LiDAR seed points (0: no voxel merge)."""
     max_points: int = 300_000
     """Random subset of at most this many seed points."""
     far_points_per_frame: int = 400
     """Seed points per frame on pixels above the LiDAR's coverage (sky, tall far structure), placed at 80 m."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_scene_settings(self.downscale, self.voxel_size, self.max_points, self.far_points_per_frame)
 
     def prepare(self, output: Path) -> Dict:
         # A plain SplitSpec: transforms.json records the split fields alone.
@@ -74,49 +104,107 @@ class KittiFragment(SplitSpec):
         )
 
 
+def check_scene_settings(downscale, voxel_size, max_points, far_points_per_frame, max_depth: float = 80.0) -> None:
+    _check_int("--downscale", downscale, 1)
+    _check_number("--voxel-size", voxel_size, 0.0, strict=False)
+    _check_int("--max-points", max_points, 1)
+    _check_int("--far-points-per-frame", far_points_per_frame, 0)
+    _check_number("max_depth", max_depth, 0.0, strict=True)
+
+
 def split_frames(n_raw: int, spec: SplitSpec) -> Tuple[List[int], List[int]]:
-    """Raw frame indices of the train and test frames under `spec`."""
-    if spec.subsample < 1 or spec.test_every < 2:
-        raise ValueError("subsample must be >= 1 and test_every >= 2")
+    """Raw frame indices of the train and test frames under `spec`; at least one of each, or a DataError."""
+    check_split(spec)
     last = n_raw if spec.num_frames is None else min(n_raw, spec.first + spec.num_frames)
     kept = list(range(spec.first, last, spec.subsample))
     if not kept:
-        raise DataError(f"no frames selected: first={spec.first} num_frames={spec.num_frames} of {n_raw} frames")
+        raise DataError(
+            f"--first {spec.first} / --num-frames {spec.num_frames}: no frames selected of the {n_raw} frames"
+        )
     test = [f for i, f in enumerate(kept) if (i + 1) % spec.test_every == 0]
     train = [f for i, f in enumerate(kept) if (i + 1) % spec.test_every != 0]
+    if not test:
+        raise DataError(
+            f"--test-every {spec.test_every}: no test frame among the {len(kept)} kept frames "
+            f"(--test-every must be at most {len(kept)}, or select more frames)"
+        )
+    if not train:
+        raise DataError(f"--test-every {spec.test_every}: no training frame among the {len(kept)} kept frames")
     return train, test
 
 
+CALIB_KEYS = ("P2", "Tr")
+
+
 def read_calib(path: Path) -> Dict[str, np.ndarray]:
-    """P0..P3 (3x4) and Tr (4x4, velodyne -> rectified cam0) from a KITTI odometry calib.txt."""
-    if not path.exists():
+    """P2 (3x4) and Tr (4x4, velodyne -> rectified cam0) from a KITTI odometry calib.txt, checked: 12 finite
+    numbers each, invertible intrinsics and rotation. Other keys (P0, P1, P3) are not used and not checked."""
+    path = Path(path)
+    if not path.is_file():
         raise DataError(f"{path}: calibration file not found")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: not a readable text file ({err})") from err
     calib: Dict[str, np.ndarray] = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), 1):
+    lines: Dict[str, int] = {}
+    for line_no, line in enumerate(text.splitlines(), 1):
         if ":" not in line:
             continue
-        key, values = line.split(":", 1)
+        key, values = (part.strip() for part in line.split(":", 1))
+        if key not in CALIB_KEYS:
+            continue
         try:
-            calib[key.strip()] = np.array([float(v) for v in values.split()])
+            calib[key] = np.array([float(v) for v in values.split()])
         except ValueError as err:
-            raise DataError(f"{path}:{line_no}: not a row of numbers ({err})") from err
-    for key in ("P2", "Tr"):
-        if key not in calib or calib[key].size != 12:
+            raise DataError(f"{path}:{line_no}: {key} is not a row of numbers ({err})") from err
+        lines[key] = line_no
+    for key in CALIB_KEYS:
+        if key not in calib:
             raise DataError(f"{path}: missing or malformed {key} (need 12 numbers)")
+        where = f"{path}:{lines[key]}"
+        if calib[key].size != 12:
+            raise DataError(f"{where}: missing or malformed {key} (need 12 numbers, got {calib[key].size})")
+        if not np.isfinite(calib[key]).all():
+            raise DataError(f"{where}: {key} holds NaN or inf")
+    P2 = calib["P2"].reshape(3, 4)
     Tr = np.eye(4)
     Tr[:3] = calib["Tr"].reshape(3, 4)
-    return {"P2": calib["P2"].reshape(3, 4), "Tr": Tr}
+    if np.linalg.matrix_rank(P2[:, :3]) < 3 or P2[0, 0] <= 0 or P2[1, 1] <= 0:
+        raise DataError(f"{path}:{lines['P2']}: P2's intrinsics (its left 3x3 block) are singular or not positive")
+    if np.linalg.matrix_rank(Tr[:3, :3]) < 3:
+        raise DataError(f"{path}:{lines['Tr']}: Tr's rotation (its left 3x3 block) is singular")
+    return {"P2": P2, "Tr": Tr}
 
 
 def read_poses(path: Path) -> np.ndarray:
-    """(F, 4, 4) T_w_cam0 from a KITTI poses file."""
-    if not path.exists():
+    """(F, 4, 4) T_w_cam0 from a KITTI poses file; every row checked (12 finite numbers, a rotation)."""
+    path = Path(path)
+    if not path.is_file():
         raise DataError(f"{path}: poses file not found (KITTI ships poses for sequences 00-10 only)")
-    rows = np.loadtxt(path, ndmin=2)
-    if rows.shape[1] != 12:
-        raise DataError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3] = rows.reshape(-1, 3, 4)
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DataError(f"{path}: not a readable text file ({err})") from err
+    while lines and not lines[-1].strip():
+        lines.pop()
+    poses = np.tile(np.eye(4), (len(lines), 1, 1))
+    for i, line in enumerate(lines):
+        where = f"{path}:{i + 1}"
+        try:
+            values = np.array([float(v) for v in line.split()])
+        except ValueError:
+            raise DataError(f"{where}: not a row of numbers ({line.strip()[:60]!r})") from None
+        if values.size != 12:  # an empty line included: poses pair with frames by line
+            raise DataError(f"{where}: expected 12 numbers per line, got {values.size}")
+        if not np.isfinite(values).all():
+            raise DataError(f"{where}: pose holds NaN or inf")
+        poses[i, :3] = values.reshape(3, 4)
+        R = poses[i, :3, :3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-2:
+            raise DataError(f"{where}: the pose's left 3x3 block is not a rotation")
+    if not len(poses):
+        raise DataError(f"{path}: no poses")
     return poses
 
 
@@ -162,6 +250,24 @@ def lidar_depth_image(rows, cols, z, width: int, height: int) -> np.ndarray:
     return depth.reshape(height, width).astype(np.float32)
 
 
+def _image_size(path: Path) -> Tuple[int, int]:
+    """(width, height) of a fully decoded image: a truncated or corrupt file fails here, before any output."""
+    try:
+        with Image.open(path) as image:
+            image.load()
+            return image.size
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise DataError(f"{path}: not a readable image ({err})") from err
+
+
+def _check_scan(path: Path) -> None:
+    size = path.stat().st_size
+    if size == 0 or size % 16:
+        raise DataError(
+            f"{path}: {size} bytes is not a whole number of Velodyne points (4 float32 each: x, y, z, reflectance)"
+        )
+
+
 def prepare_kitti(
     kitti_root: Path,
     sequence: str,
@@ -174,65 +280,84 @@ def prepare_kitti(
     far_points_per_frame: int = 400,
     seed: int = 0,
 ) -> Dict:
-    """Write a nerfstudio scene for a KITTI odometry sequence; returns the scene summary written to transforms.json."""
+    """Write a nerfstudio scene for a KITTI odometry sequence; returns the scene summary written to transforms.json.
+
+    Every input the selected frames need (arguments, calibration, poses, images, scans, the output folder) is
+    checked before anything is written; a problem is a DataError naming the file (and line) or the flag.
+    """
     kitti_root, output = Path(kitti_root), Path(output)
+    check_split(split)
+    check_scene_settings(downscale, voxel_size, max_points, far_points_per_frame, max_depth)
     seq_dir = kitti_root / "sequences" / sequence
     if not seq_dir.is_dir():
         known = (
             sorted(p.name for p in (kitti_root / "sequences").glob("*")) if (kitti_root / "sequences").is_dir() else []
         )
         raise DataError(f"{seq_dir}: unknown sequence {sequence!r} (sequences found: {known or 'none'})")
-    read_calib(seq_dir / "calib.txt")  # validate first: pykitti raises a bare KeyError on a malformed file
-    n_poses = len(read_poses(kitti_root / "poses" / f"{sequence}.txt"))  # pykitti only prints if it is missing
-    image_files = sorted((seq_dir / "image_2").glob("*.png"))
+    calib = read_calib(seq_dir / "calib.txt")
+    poses_file = kitti_root / "poses" / f"{sequence}.txt"
+    poses = read_poses(poses_file)
+    image_dir = seq_dir / "image_2"
+    image_files = sorted(image_dir.glob("*.png"))
     if not image_files:
-        raise DataError(f"{seq_dir / 'image_2'}: no PNG images")
-    if n_poses < len(image_files):
-        raise DataError(f"{kitti_root / 'poses' / (sequence + '.txt')}: {n_poses} poses for {len(image_files)} images")
+        raise DataError(f"{image_dir}: no PNG images")
+    # Poses pair with images by position (line i = image i); a hole in the numbering would shift every later pose.
+    for i, path in enumerate(image_files):
+        if path.stem.isdigit() and int(path.stem) != i:
+            raise DataError(
+                f"{image_dir / (f'{i:0{len(path.stem)}d}' + path.suffix)}: image missing "
+                f"(found {path.name} in its place; images pair with poses by position)"
+            )
+    if len(poses) < len(image_files):
+        raise DataError(f"{poses_file}: {len(poses)} poses for {len(image_files)} images")
     if not (seq_dir / "times.txt").exists():
-        raise DataError(f"{seq_dir / 'times.txt'}: timestamps file not found (pykitti needs it)")
+        raise DataError(f"{seq_dir / 'times.txt'}: timestamps file not found")
     train, test = split_frames(len(image_files), split)
     frames = sorted(train + test)
-    for f in frames:  # pykitti pairs images and scans by sorted position, so check names before reading
+    scan_files = {}
+    width = height = None
+    for f in frames:
         scan = seq_dir / "velodyne" / f"{image_files[f].stem}.bin"
         if not scan.exists():
             raise DataError(f"{scan}: LiDAR scan not found for image {image_files[f]}")
-    kitti = pykitti.odometry(str(kitti_root), sequence, frames=frames)
-    if [Path(p).stem for p in kitti.velo_files] != [image_files[f].stem for f in frames]:
-        raise DataError(f"{seq_dir / 'velodyne'}: scans do not match image_2 one to one (a scan is missing)")
+        _check_scan(scan)
+        scan_files[f] = scan
+        size = _image_size(image_files[f])
+        if width is None:
+            width, height = size
+        elif size != (width, height):
+            raise DataError(f"{image_files[f]}: size {size[0]}x{size[1]} differs from {width}x{height}")
+    if width < downscale or height < downscale:
+        raise DataError(f"--downscale {downscale}: larger than the {width}x{height} images")
+    ensure_writable_dir(output, "scene folder")
 
-    P2_full = kitti.calib.P_rect_20
-    Tr = kitti.calib.T_cam0_velo
+    P2_full, Tr = calib["P2"], calib["Tr"]
     P2 = scale_projection(P2_full, downscale)
     K = P2[:, :3]
     # Camera 2 sits at K^-1 P2[:, 3] in rectified cam0 coordinates (rectified cameras share R = I).
     T_cam2_cam0 = np.eye(4)
     T_cam2_cam0[:3, 3] = np.linalg.solve(P2_full[:, :3], P2_full[:, 3])
     T_cam0_cam2 = np.linalg.inv(T_cam2_cam0)
+    width, height = width // downscale, height // downscale
 
     rng = np.random.default_rng(seed)
     points_world, colors = [], []
     out_frames = []
-    height = width = None
-    for i, f in enumerate(tqdm(frames, desc=f"prepare-kitti {sequence}", unit="frame")):
+    for f in tqdm(frames, desc=f"prepare-kitti {sequence}", unit="frame"):
         stem = image_files[f].stem
-        image = downscale_image(np.asarray(kitti.get_cam2(i).convert("RGB")), downscale)
-        if height is None:
-            height, width = image.shape[:2]
-        elif image.shape[:2] != (height, width):
-            raise DataError(f"{image_files[f]}: size {image.shape[1]}x{image.shape[0]} differs from {width}x{height}")
-        scan = kitti.get_velo(i)
+        image = downscale_image(np.asarray(load_image(image_files[f], "RGB")), downscale)
+        scan = load_velo_scan(scan_files[f])
         rows, cols, z, idx = project_lidar(scan, P2, Tr, width, height)
         write_image(output / "images" / f"{stem}.png", image)
         write_npy(output / "lidar_depth" / f"{stem}.npy", lidar_depth_image(rows, cols, z, width, height))
         near = z <= max_depth
         xyz_cam0 = np.concatenate([scan[idx[near], :3], np.ones((near.sum(), 1))], 1) @ Tr.T
-        points_world.append((xyz_cam0 @ kitti.poses[i].T)[:, :3])
+        points_world.append((xyz_cam0 @ poses[f].T)[:, :3])
         colors.append(image[rows[near], cols[near]])
         far_xyz, far_rgb = _far_seed_points(image, rows, cols, K, max_depth, far_points_per_frame, rng)
-        points_world.append((far_xyz @ T_cam0_cam2.T @ kitti.poses[i].T)[:, :3])
+        points_world.append((far_xyz @ T_cam0_cam2.T @ poses[f].T)[:, :3])
         colors.append(far_rgb)
-        c2w = kitti.poses[i] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
+        c2w = poses[f] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
         out_frames.append({"file_path": f"images/{stem}.png", "transform_matrix": c2w.tolist(), "kitti_frame": f})
 
     xyz, rgb = _voxel_downsample(np.concatenate(points_world), np.concatenate(colors), voxel_size)
