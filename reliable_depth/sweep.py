@@ -366,7 +366,7 @@ def run_sweep_config(cfg: SweepConfig, log=print) -> List[Job]:
     check_inputs(cfg)
     out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "sweep.json", to_plain(cfg))  # what the worker processes decode
+    write_json(out / "sweep.json", to_plain(cfg))  # what worker processes (local-gpus, submitit) decode
     prepare_scenes(cfg, log)
     baselines, supervised = plan(cfg)
     log(f"sweep {cfg.name}: {len(baselines)} baselines, {len(supervised)} supervised runs, executor {cfg.executor}")
@@ -478,6 +478,8 @@ def run_local(
     is reported and the others go on. No job starts after `deadline` (time.time()); `on_done(job, ok)` is called as
     each job ends. Returns wall time, per-job wall times and the slot count (for the throughput benchmark).
     """
+    Path(cfg.output).mkdir(parents=True, exist_ok=True)
+    write_json(Path(cfg.output) / "sweep.json", to_plain(cfg))  # what the worker processes decode
     devices = _visible_devices()
     per_gpu = cfg.jobs_per_gpu
     queue = list(baselines) + list(supervised)

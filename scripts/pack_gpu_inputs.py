@@ -106,9 +106,19 @@ def unpack_scene(packed: Path, work: Path) -> Path:
             continue
         write_npy(scene / "priors" / "pydnet" / f"{key}.npy", PyDNetBackend.upsample(raw[key], *shape))
         stems.append(key)
+    # This machine's path of the same weights (the identity is compared field by field; the content hash matches).
+    from reliable_depth.prior import image_inputs, network_identity
+
+    record = {**record, **network_identity("pydnet")}
     write_json(
         scene / "priors" / "pydnet" / "prior.json",
-        {**record, "status": "complete", "frames": stems, "note": "raw output computed on the CPU machine"},
+        {
+            **record,
+            "status": "complete",
+            "frames": stems,
+            "inputs": image_inputs(scene),
+            "note": "raw output computed on the CPU machine",
+        },
     )
     return scene
 

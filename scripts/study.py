@@ -40,12 +40,16 @@ def load_study(path: Path = STUDY) -> Dict:
     return yaml.safe_load(Path(path).read_text())
 
 
-def finished(stage: str, results: Path = RESULTS) -> Dict[str, Dict]:
-    p = results / f"study_{stage}.json"
-    return read_json(p)["jobs"] if p.exists() else {}
+def finished(stage: str, results=RESULTS) -> Dict[str, Dict]:
+    """Finished jobs of a stage: from the first of `results` (a folder or a list, newest first) that has them."""
+    for folder in [results] if isinstance(results, (str, Path)) else results:
+        p = Path(folder) / f"study_{stage}.json"
+        if p.exists():
+            return read_json(p)["jobs"]
+    return {}
 
 
-def selection(results: Path = RESULTS, study: Optional[Dict] = None) -> Dict:
+def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
     """The stated rules applied to the validation stages' results (never the test views)."""
     study = study or load_study()
     screen = finished("screen", results)
@@ -75,7 +79,16 @@ def selection(results: Path = RESULTS, study: Optional[Dict] = None) -> Dict:
     return out
 
 
-def stage_sweep(study: Dict, stage: str, scene: Path, output: Path, sel: Dict, iters: Optional[int] = None):
+def stage_sweep(
+    study: Dict,
+    stage: str,
+    scene: Path,
+    output: Path,
+    sel: Dict,
+    iters: Optional[int] = None,
+    train_extra: Optional[Dict] = None,
+    max_variants: Optional[int] = None,
+):
     from reliable_depth.sweep import SweepConfig
 
     spec = dict(study["stages"][stage])
@@ -95,6 +108,7 @@ def stage_sweep(study: Dict, stage: str, scene: Path, output: Path, sel: Dict, i
             variants.append({**forms[recipe["variant"]], "lambdas": [recipe["lambda"]]})
         else:
             variants.append(v)
+    variants = variants[:max_variants] if max_variants else variants
     if spec.get("taus") == ["recipe"]:
         spec["taus"] = sorted({1.0, recipe["tau"]}, key=lambda t: (t == "auto", t))
     data = {
@@ -103,7 +117,7 @@ def stage_sweep(study: Dict, stage: str, scene: Path, output: Path, sel: Dict, i
         "scenes": [{"name": "sfnd_full" if stage not in VALIDATION_STAGES else "sfnd_full_val", "data": str(scene)}],
         "variants": variants,
         "lambdas": [1.0],  # unused: every variant has its own lambdas
-        "train": {**study.get("train", {}), "iters": iters or study["iters"]},
+        "train": {**study.get("train", {}), "iters": iters or study["iters"], **(train_extra or {})},
         "executor": study.get("executor", "local-gpus"),
         "jobs_per_gpu": study.get("jobs_per_gpu", "auto"),
         **spec,
@@ -155,17 +169,18 @@ def run(args) -> None:
     out.mkdir(parents=True, exist_ok=True)
     device = card()
     for stage in args.stages:
-        sel = selection(Path(args.results), study)
+        sel = selection([out, Path(args.results)], study)
         cfg = stage_sweep(
             study, stage, val_scene if stage in VALIDATION_STAGES else scene, work / stage, sel, args.iters
         )
         prepare_scenes(cfg)
         baselines, supervised = plan(cfg)
-        have = finished(stage, Path(args.results))
+        have = finished(stage, [out, Path(args.results)])
         out_file = out / f"study_{stage}.json"
         record = {"stage": stage, "card": device, "iters": study["iters"], "jobs": dict(have), "calls": []}
-        if out_file.exists():
-            record = read_json(out_file)
+        earlier = next((f for f in (out_file, Path(args.results) / out_file.name) if f.exists()), None)
+        if earlier is not None:
+            record = read_json(earlier)  # finished jobs and the history of earlier calls
         todo = [j for j in supervised if j.label() not in record["jobs"]]
         groups = {j.group() for j in todo}
         base_todo = [b for b in baselines if b.group() in groups or b.label() not in record["jobs"]]
@@ -180,6 +195,7 @@ def run(args) -> None:
             if ok and (folder / "result.json").exists():
                 r = read_json(folder / "result.json")
                 r["job_wall_seconds"] = None
+                r["card"] = device
                 record["jobs"][job.label()] = r
             else:
                 call.setdefault("failed", []).append(job.label())
@@ -201,7 +217,7 @@ def run(args) -> None:
         ).exists() else None
         if time.time() > deadline - args.job_s:
             break
-    print(json.dumps(selection(out if any(out.glob("study_*.json")) else Path(args.results), study), indent=1))
+    print(json.dumps(selection([out, Path(args.results)], study), indent=1))
 
 
 def show(args) -> None:
@@ -246,6 +262,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--study", type=Path, default=STUDY)
     r.add_argument("--results", type=Path, default=RESULTS)
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
+    r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
     s = sub.add_parser("show")
     s.add_argument("--study", type=Path, default=STUDY)
     s.add_argument("--results", type=Path, default=RESULTS)

@@ -173,11 +173,6 @@ def test_local_executor_runs_jobs_side_by_side_on_the_cpu(tmp_path, scene):
     path = tmp_path / "sweep.yaml"
     path.write_text(GOOD.format(out=out, scene=scene, executor="local-gpus", jobs=2))
     cfg = load_sweep_config(path)
-    (out).mkdir()
-    from reliable_depth.decode import to_plain
-    from reliable_depth.io import write_json as wj
-
-    wj(out / "sweep.json", to_plain(cfg))
     baselines, supervised = plan(cfg)
     logs = []
     stats = run_local(cfg, baselines, supervised, log=logs.append)
