@@ -11,6 +11,9 @@
 #   worse than global MSE's best; its mask (tau 0.18, auto or none) from the `validate` stage by validation PSNR.
 name: study_depth
 iters: 10000
+# half: the bundled 621x187 frames (reliable_depth/assets, the same 30 frames; what one GPU call can screen with
+# several trainings at once, each launch-bound); full: the 1242x375 frames of ../shared/data/kitti_odom_sfnd.
+resolution: half
 stages:
   screen:
     inits: [random]

@@ -780,6 +780,8 @@ class RunResult:
     metrics: Dict
     mask_fraction: Optional[float] = None
     mask_name: Optional[str] = None
+    tau_setting: Optional[str] = None
+    """"auto" when tau was chosen by --mask.tau auto (tau holds the choice)."""
     variant: Optional[str] = None
     model: Dict = field(default_factory=dict)
     key: Optional[str] = None
@@ -930,6 +932,7 @@ def run_protocol(
         metrics=result.supervised_eval["results"],
         mask_fraction=result.mask["fraction"],
         mask_name=result.mask["name"],
+        tau_setting="auto" if cfg.mask.tau == "auto" else None,
         variant=variant,
         model=options,
         key=result.supervised["key"],

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
 from reliable_depth.data.kitti import SplitSpec, prepare_kitti
 from reliable_depth.io import read_image
 from reliable_depth.prior import PyDNetBackend, scene_images
@@ -78,13 +79,14 @@ def main() -> None:
     np.savez_compressed(
         scene / "pydnet_raw.npz", seconds_per_frame=np.median(times), record=json.dumps(backend.record()), **raw
     )
+    pack_half_prior(out)
     total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"{out}: {total / 2**20:.1f} MiB")
 
 
 def unpack_scene(packed: Path, work: Path) -> Path:
     """The inverse of main(), on the GPU machine: lidar_depth/*.npy and priors/pydnet/*.npy rebuilt from the pack."""
-    from reliable_depth.io import write_json, write_npy
+    from reliable_depth.io import write_npy
 
     scene = work / "scene"
     if scene.exists():
@@ -98,7 +100,17 @@ def unpack_scene(packed: Path, work: Path) -> Path:
         sl = slice(offsets[i], offsets[i + 1])
         d[lid["rows"][sl], lid["cols"][sl]] = lid["vals"][sl]
         write_npy(scene / "lidar_depth" / f"{stem}.npy", d)
-    raw = np.load(scene / "pydnet_raw.npz")
+    write_prior_from_raw(scene, scene / "pydnet_raw.npz", shape)
+    return scene
+
+
+def write_prior_from_raw(scene: Path, raw_npz: Path, shape) -> None:
+    """SCENE/priors/pydnet/ from PyDNet's raw outputs computed on the CPU machine (TFLite is a CPU runtime), upsampled
+    as the pydnet backend does, with a prior.json keyed on this machine's weights path and the scene's images."""
+    from reliable_depth.io import write_json, write_npy
+    from reliable_depth.prior import image_inputs, network_identity
+
+    raw = np.load(raw_npz)
     record = json.loads(str(raw["record"]))
     stems = []
     for key in raw.files:
@@ -106,10 +118,7 @@ def unpack_scene(packed: Path, work: Path) -> Path:
             continue
         write_npy(scene / "priors" / "pydnet" / f"{key}.npy", PyDNetBackend.upsample(raw[key], *shape))
         stems.append(key)
-    # This machine's path of the same weights (the identity is compared field by field; the content hash matches).
-    from reliable_depth.prior import image_inputs, network_identity
-
-    record = {**record, **network_identity("pydnet")}
+    record = {**record, **network_identity("pydnet")}  # the content hash matches; the path is this machine's
     write_json(
         scene / "priors" / "pydnet" / "prior.json",
         {
@@ -120,6 +129,33 @@ def unpack_scene(packed: Path, work: Path) -> Path:
             "note": "raw output computed on the CPU machine",
         },
     )
+
+
+HALF_SPLIT = SplitSpec(subsample=2, test_every=5)
+
+
+def pack_half_prior(out: Path) -> None:
+    """PyDNet's raw output for the bundled half-resolution frames (reliable_depth/assets, 621x187) under the paper's
+    split: on the GPU machine `prepare_half_scene` rebuilds that scene from the checkout and adds this prior."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = Path(tmp) / "half"
+        prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, HALF_SPLIT, downscale=1, max_points=60_000)
+        backend = PyDNetBackend()
+        raw = {path.stem: backend.raw_output(read_image(path)) for path in scene_images(scene)}
+        np.savez_compressed(
+            out / "pydnet_raw_half.npz", seconds_per_frame=0.0, record=json.dumps(backend.record()), **raw
+        )
+
+
+def prepare_half_scene(packed_root: Path, work: Path) -> Path:
+    """The bundled frames at 621x187 (paper split, 60k LiDAR seeds) with the packed PyDNet prior."""
+    scene = work / "scene_half"
+    if scene.exists():
+        shutil.rmtree(scene)
+    meta = prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, HALF_SPLIT, downscale=1, max_points=60_000)
+    write_prior_from_raw(scene, Path(packed_root) / "pydnet_raw_half.npz", (meta["h"], meta["w"]))
     return scene
 
 

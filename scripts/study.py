@@ -114,7 +114,7 @@ def stage_sweep(
     data = {
         "name": f"{study['name']}_{stage}",
         "output": str(output),
-        "scenes": [{"name": "sfnd_full" if stage not in VALIDATION_STAGES else "sfnd_full_val", "data": str(scene)}],
+        "scenes": [{"name": Path(scene).name, "data": str(scene)}],
         "variants": variants,
         "lambdas": [1.0],  # unused: every variant has its own lambdas
         "train": {**study.get("train", {}), "iters": iters or study["iters"], **(train_extra or {})},
@@ -155,7 +155,7 @@ def card() -> str:
 
 
 def run(args) -> None:
-    from pack_gpu_inputs import unpack_scene  # scripts/ is on sys.path when run as a script
+    from pack_gpu_inputs import prepare_half_scene, unpack_scene  # scripts/ is sys.path[0] when run as a script
 
     from reliable_depth.sweep import JobFailures, plan, prepare_scenes, run_local
 
@@ -163,21 +163,36 @@ def run(args) -> None:
     deadline = t_start + args.budget_s
     study = load_study(args.study)
     work = Path(args.work)
-    scene = unpack_scene(Path(args.packed), work) if not (work / "scene").exists() else work / "scene"
-    val_scene = validation_scene(scene, work / "scene_val")
+    resolution = args.resolution or study.get("resolution", "full")
+    if resolution == "half":
+        scene = work / "scene_half"
+        if not scene.exists():
+            scene = prepare_half_scene(Path(args.packed).parent, work)
+    else:
+        scene = unpack_scene(Path(args.packed), work) if not (work / "scene").exists() else work / "scene"
+    val_scene = validation_scene(scene, work / f"scene_{resolution}_val")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     device = card()
     for stage in args.stages:
         sel = selection([out, Path(args.results)], study)
-        cfg = stage_sweep(
-            study, stage, val_scene if stage in VALIDATION_STAGES else scene, work / stage, sel, args.iters
-        )
+        smoke = {"random_points": 2000, "device": "cpu"} if args.smoke else None
+        scene_of = val_scene if stage in VALIDATION_STAGES else scene
+        # stages on one scene share one sweep folder, so their common RGB-only baseline is trained once per call
+        folder = work / ("val" if stage in VALIDATION_STAGES else "test")
+        cfg = stage_sweep(study, stage, scene_of, folder, sel, args.iters, smoke, 2 if args.smoke else None)
         prepare_scenes(cfg)
         baselines, supervised = plan(cfg)
         have = finished(stage, [out, Path(args.results)])
         out_file = out / f"study_{stage}.json"
-        record = {"stage": stage, "card": device, "iters": study["iters"], "jobs": dict(have), "calls": []}
+        record = {
+            "stage": stage,
+            "card": device,
+            "iters": study["iters"],
+            "resolution": resolution,
+            "jobs": dict(have),
+            "calls": [],
+        }
         earlier = next((f for f in (out_file, Path(args.results) / out_file.name) if f.exists()), None)
         if earlier is not None:
             record = read_json(earlier)  # finished jobs and the history of earlier calls
@@ -232,7 +247,8 @@ def show(args) -> None:
             {
                 "init": r.get("init"),
                 "variant": r.get("variant") or "RGB-only",
-                "tau": r.get("tau"),
+                "tau": ("auto: " if r.get("tau_setting") == "auto" else "")
+                + (f"{r['tau']:.2f}" if r.get("tau") is not None else "n/a"),
                 "lambda": r.get("lambda"),
                 "psnr": r["metrics"].get("psnr"),
                 "ssim": r["metrics"].get("ssim"),
@@ -262,6 +278,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--study", type=Path, default=STUDY)
     r.add_argument("--results", type=Path, default=RESULTS)
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
+    r.add_argument("--resolution", choices=["half", "full"], default=None, help="default: the study's `resolution`")
     r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
     s = sub.add_parser("show")
     s.add_argument("--study", type=Path, default=STUDY)

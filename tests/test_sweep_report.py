@@ -30,11 +30,34 @@ overrides:
 """
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
+SWEEP_CONFIGS = [p for p in sorted(CONFIGS.glob("*.yaml")) if p.name not in ("study_depth.yaml", "recommended.yaml")]
+
+
+@pytest.mark.parametrize("path", SWEEP_CONFIGS, ids=lambda p: p.name)
 def test_shipped_configs_parse(path):
     cfg = load_sweep_config(path)
     baselines, masked = plan(cfg)
     assert baselines and masked
+
+
+def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
+    """configs/study_depth.yaml: every stage decodes into a sweep once a selection exists (the screen's lambdas)."""
+    import sys
+
+    sys.path.insert(0, str(CONFIGS.parent / "scripts"))
+    import study
+
+    spec = study.load_study(CONFIGS / "study_depth.yaml")
+    forms = [v["name"] for v in spec["stages"]["screen"]["variants"]]
+    sel = {"lambda": {f: 0.01 for f in forms}, "recipe": {"variant": forms[-1], "lambda": 0.01, "tau": 0.18}}
+    sizes = {}
+    for stage in spec["stages"]:
+        cfg = study.stage_sweep(spec, stage, tmp_path, tmp_path / stage, sel)
+        baselines, supervised = plan(cfg)
+        sizes[stage] = len(supervised)
+        assert cfg.train.iters == spec["iters"] >= 10000
+    assert sizes["screen"] == 2 * len(forms) and sizes["final"] == 2 * len(forms)
+    assert sizes["seeds"] == 2 * 2  # seeds 1 and 2 x (global, the recipe's tau)
 
 
 @pytest.mark.parametrize(
@@ -44,7 +67,7 @@ def test_shipped_configs_parse(path):
         (("    data:", "    dta:"), r"scenes\[0\]: unknown key 'dta'"),
         (("taus: [0.5, 1.0]", "taus: [0.5, 1.5]"), r"taus\[1\]: 1.5 is not a threshold in \(0, 1\]"),
         (("lambdas: [0.05]", "lambdas: [-0.1]"), r"lambdas\[0\]: -0.1 is not a positive depth weight"),
-        (("methods: [splatfacto-masked]", "methods: [nerfacto]"), r"methods\[0\]: unknown method 'nerfacto'"),
+        (("methods: [splatfacto-masked]", "methods: [nerfacto]"), r"methods\[0\]: 'nerfacto' is not one of splatfacto-masked"),
         (("iters: 12", "iters: 0"), "train.iters: must be a positive integer, got 0"),
         (("iters: 12", "iters: true"), r"train.iters: True is not an integer"),
         (("jobs_per_gpu: 1", "jobs_per_gpu: 0"), "jobs_per_gpu: 0 is not a positive integer or auto"),
