@@ -924,6 +924,9 @@ def run_protocol(
     upstream = {"align": align["key"], "mask": result.mask["key"]}
     result.supervised = train_stage(manifest, "train_masked", sup, sup_dir / "model", upstream, log)
     result.supervised_eval = eval_stage(manifest, "eval_masked", result.supervised, sup_dir, log)
+    written = sup_dir / "result.json"
+    if written.exists() and read_json(written).get("key") == result.supervised["key"]:
+        return result  # the record of this model is there already (a rerun rewrites nothing)
     RunResult(
         tau=result.tau,
         lam=cfg.supervision.lam,

@@ -1,4 +1,7 @@
-"""Parity of two rasterizers, and a per-pixel account of where they differ (used by gpu_bench.py).
+"""Parity of two rasterizers, and a per-pixel account of where they differ (the benchmark's parity phases).
+
+`compare_renders` / `compare_gradients` run two rasterizers with gsplat's interface on the same inputs (a random
+scene from `random_scene`, or a trained model's Gaussians from `view_params`) and summarise the differences.
 
 gsplat's kernel and the torch rasterizer make the same discrete decisions in float32 (a Gaussian is skipped below
 alpha = 1/255, compositing stops where transmittance would fall to 1e-4, a Gaussian reaches only the tiles its
@@ -15,7 +18,8 @@ as explained when one decision set reproduces gsplat's value and another the tor
 from __future__ import annotations
 
 import itertools
-from typing import Dict, List, Optional, Sequence
+import time
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
@@ -224,3 +228,94 @@ def explain_pixels(
         "worst": rows[:5],
         "unexplained_examples": unexplained[:5],
     }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Two rasterizers on the same inputs
+
+Rasterizer = Callable[..., Tuple[Tensor, Tensor, Dict]]
+"""A function with gsplat.rendering.rasterization's interface."""
+
+
+def random_scene(n: int, width: int, height: int, device: str, seed: int = 0) -> List[Tensor]:
+    """The 7 rasterizer inputs of n random Gaussians in front of one pinhole camera (SH degree 3)."""
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    means = torch.randn(n, 3, generator=g) * torch.tensor([2.0, 1.0, 1.5])
+    means[:, 2] += 7.0
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.rand(n, 3, generator=g) * 0.15 + 0.01
+    opac = torch.rand(n, generator=g) * 0.9 + 0.05
+    sh = torch.randn(n, 16, 3, generator=g) * 0.3
+    f = 0.8 * width
+    Ks = torch.tensor([[[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]]])
+    return [t.to(device) for t in (means, quats, scales, opac, sh, torch.eye(4)[None], Ks)]
+
+
+def compare_renders(
+    params: Sequence[Tensor], width: int, height: int, fn_a: Rasterizer, fn_b: Rasterizer, sh_degree: int = 3
+) -> Dict:
+    """Render one camera with both rasterizers (no grad): error summaries and the per-pixel account of colours."""
+    with torch.no_grad():
+        a_c, a_a, a_m = fn_a(*params, width, height, sh_degree=sh_degree, render_mode="RGB+ED", packed=False)
+        b_c, b_a, b_m = fn_b(*params, width, height, sh_degree=sh_degree, render_mode="RGB+ED", packed=False)
+    seen = (a_a > 0.05).expand_as(a_c[..., 3:])
+    t = time.perf_counter()
+    account = explain_pixels(
+        params, width, height, sh_degree, a_c[0, ..., :3], a_a[0], a_m, b_c[0, ..., :3], b_a[0], b_m
+    )
+    depth_diff = (a_c[..., 3:] - b_c[..., 3:]).abs()[seen]
+    return {
+        "rgb": error_summary(a_c[..., :3], b_c[..., :3]),
+        "alpha": error_summary(a_a, b_a),
+        "depth_where_alpha_over_0.05": {
+            "max_abs": depth_diff.max().item() if depth_diff.numel() else None,
+            "mean_abs": depth_diff.mean().item() if depth_diff.numel() else None,
+        },
+        "rgb_over_1e-3_explained": account,
+        "explain_seconds": time.perf_counter() - t,
+    }
+
+
+def compare_gradients(params: Sequence[Tensor], width: int, height: int, fn_a: Rasterizer, fn_b: Rasterizer) -> Dict:
+    """Gradients of a fixed weighting of both rasterizers' outputs w.r.t. the Gaussians (params: the 7 rasterizer
+    inputs, camera last): max, mean and 99.99th percentile of the absolute difference, and A's largest gradient."""
+    grads = {}
+    for name, fn in (("a", fn_a), ("b", fn_b)):
+        leaves = [t.detach().clone().requires_grad_(True) for t in params[:5]]
+        colors, alphas, _ = fn(*leaves, *params[5:], width, height, sh_degree=3, render_mode="RGB+ED", packed=False)
+        w = torch.linspace(0, 1, colors.numel(), device=colors.device).reshape(colors.shape)
+        ((colors * w).sum() + alphas.sum()).backward()
+        grads[name] = [t.grad for t in leaves]
+    res = {}
+    for key, ga, gb in zip(("means", "quats", "scales", "opacities", "sh"), grads["a"], grads["b"]):
+        d = (ga - gb).abs()
+        res[f"grad_{key}"] = {
+            "max_abs": d.max().item(),
+            "mean_abs": d.mean().item(),
+            "ref_max_abs": ga.abs().max().item(),
+            "p99.99_abs": torch.quantile(d.reshape(-1).float()[: 1 << 24].cpu(), 0.9999).item(),
+        }
+    return res
+
+
+def random_parity(width: int, height: int, n: int, seed: int, device: str, fn_a: Rasterizer, fn_b: Rasterizer) -> Dict:
+    """Rasterizer A (gsplat CUDA) vs B (torch) on one random scene: outputs, per-pixel account, gradients."""
+    scene = random_scene(n, width, height, device, seed)
+    return {**compare_renders(scene, width, height, fn_a, fn_b), **compare_gradients(scene, width, height, fn_a, fn_b)}
+
+
+def view_params(model, cameras, i: int) -> Tuple[List[Tensor], int, int]:
+    """The rasterizer inputs of a trained Splatfacto model's Gaussians seen from camera i, and its width and height."""
+    from nerfstudio.models.splatfacto import get_viewmat
+
+    cam = cameras[i : i + 1].to(model.device)
+    params = [
+        model.means.detach(),
+        model.quats.detach(),
+        torch.exp(model.scales).detach(),
+        torch.sigmoid(model.opacities).squeeze(-1).detach(),
+        torch.cat((model.features_dc[:, None, :], model.features_rest), dim=1).detach(),
+        get_viewmat(cam.camera_to_worlds),
+        cam.get_intrinsics_matrices().to(model.device),
+    ]
+    return params, int(cam.width.item()), int(cam.height.item())

@@ -1,0 +1,239 @@
+"""CPU smoke tests of the benchmark scripts (scripts/gpu_bench.py with its phases, gpu_bench.sh, bench_throughput.py)
+on the bundled frames at 155x46, packed the way scripts/pack_gpu_inputs.py packs the GPU scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "scripts"
+RUN3 = ROOT / "docs" / "results" / "gpu_bench_run3_h100.json"
+
+
+@pytest.fixture(autouse=True)
+def scripts_importable(monkeypatch):
+    """The scripts import their siblings as plain modules (scripts/ is sys.path[0] when one runs as a script)."""
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+
+
+@pytest.fixture(scope="session")
+def packed(tmp_path_factory) -> Path:
+    """The paper's sparse split of the bundled frames in pack_gpu_inputs.py's format: LiDAR depth stored sparsely,
+    PyDNet-KITTI's raw output at network resolution."""
+    from reliable_depth.io import read_image
+    from reliable_depth.prior import PyDNetBackend, scene_images
+
+    scene = tmp_path_factory.mktemp("packed") / "scene"
+    prepare_kitti(
+        BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), downscale=4, max_points=800
+    )
+    stems, rows, cols, vals, counts = [], [], [], [], []
+    for npy in sorted((scene / "lidar_depth").glob("*.npy")):
+        d = np.load(npy)
+        r, c = np.nonzero(d)
+        stems.append(npy.stem)
+        rows.append(r.astype(np.uint16))
+        cols.append(c.astype(np.uint16))
+        vals.append(d[r, c])
+        counts.append(len(r))
+        npy.unlink()
+    (scene / "lidar_depth").rmdir()
+    np.savez_compressed(
+        scene / "lidar_sparse.npz",
+        stems=np.array(stems),
+        shape=np.array(d.shape),
+        counts=np.array(counts),
+        rows=np.concatenate(rows),
+        cols=np.concatenate(cols),
+        vals=np.concatenate(vals),
+    )
+    backend = PyDNetBackend()
+    raw = {p.stem: backend.raw_output(read_image(p)) for p in scene_images(scene)}
+    np.savez_compressed(scene / "pydnet_raw.npz", seconds_per_frame=0.05, record=json.dumps(backend.record()), **raw)
+    return scene
+
+
+def key_paths(d, depth: int, prefix: str = "") -> set:
+    """Dotted key paths of nested dicts down to `depth` levels."""
+    out = set()
+    for k, v in d.items():
+        out.add(prefix + k)
+        if depth > 1 and isinstance(v, dict):
+            out |= key_paths(v, depth - 1, prefix + k + ".")
+    return out
+
+
+def test_compare_renders_finds_and_accounts_a_real_difference():
+    """The parity summary reports a difference injected into one pixel (not a threshold flip: left unexplained),
+    and exactly nothing between a rasterizer and itself."""
+    import torch
+    from parity import compare_gradients, compare_renders, random_scene
+
+    from reliable_depth.rasterizer import rasterization_torch
+
+    def shifted(*args, **kwargs):
+        colors, alphas, meta = rasterization_torch(*args, **kwargs)
+        colors = colors.clone()
+        colors[0, 5, 7, 1] += 0.01
+        return colors, alphas, meta
+
+    scene = random_scene(200, 48, 32, "cpu", seed=3)
+    same = compare_renders(scene, 48, 32, rasterization_torch, rasterization_torch)
+    assert same["rgb"]["max_abs"] == 0 and same["rgb_over_1e-3_explained"]["pixels_over"] == 0
+    diff = compare_renders(scene, 48, 32, rasterization_torch, shifted)
+    assert diff["rgb"]["max_abs"] == pytest.approx(0.01, rel=1e-5)
+    assert diff["rgb"]["pixels_over_0.001"] == 1
+    account = diff["rgb_over_1e-3_explained"]
+    assert (account["pixels_over"], account["explained"]) == (1, 0)
+    assert account["worst"][0]["pixel"] == [7, 5]
+    assert account["max_abs_unexplained"] == pytest.approx(0.01, rel=1e-5)
+    grads = compare_gradients(scene, 48, 32, rasterization_torch, rasterization_torch)
+    assert all(g["max_abs"] == 0 and g["ref_max_abs"] > 0 for g in grads.values())
+    assert torch.is_tensor(scene[0])
+
+
+def test_parity_align_pipeline_phases_keep_the_recorded_keys(packed, tmp_path):
+    """parity_random, align, pipeline and parity_checkpoint in smoke mode: each writes its record, the merged
+    gpu_bench.json has run 3's keys, at least (so later runs stay comparable) and the numbers agree with the files behind them."""
+    import gpu_bench
+
+    from reliable_depth.io import read_json
+
+    work, out = tmp_path / "work", tmp_path / "out"
+    phases = ["parity_random", "align", "pipeline", "parity_checkpoint"]
+    rc = gpu_bench.main(["--smoke", "--scene", str(packed), "--work", str(work), "--out", str(out), *phases, "merge"])
+    assert rc == 0
+    for p in phases:
+        rec = read_json(out / f"{p}.json")
+        assert rec["status"] == "ok" and rec["device"] == "cpu" and rec["smoke"]
+    merged = read_json(out / "gpu_bench.json")
+    run3 = read_json(RUN3)
+    for key in ("parity_random", "align", "pipeline", "parity_checkpoint", "align_seconds_15_frames", "warmup_seconds"):
+        assert key in merged, key
+    assert key_paths(run3["pipeline"], 1) <= key_paths(merged["pipeline"], 1)
+    assert key_paths(run3["align"], 1) == key_paths(merged["align"], 1)
+    assert set(run3["pipeline"]["stage_seconds"]) - {"prior"} <= set(merged["pipeline"]["stage_seconds"])
+    random_run3 = next(iter(run3["parity_random"].values()))
+    assert key_paths(random_run3, 2) <= key_paths(next(iter(merged["parity_random"].values())), 2)
+    assert key_paths(run3["parity_checkpoint"]["views"][0], 2) <= key_paths(merged["parity_checkpoint"]["views"][0], 2)
+    assert set(merged["parity_checkpoint_gradients"]) >= {"grad_means", "grad_sh", "gaussians"}
+    # The numbers are the pipeline's own records.
+    pipe = merged["pipeline"]
+    summary = read_json(work / "pipeline" / "summary.json")
+    assert pipe["rgb_only"] == summary["rgb_only"] and pipe["masked_tau0.18"] == summary["masked"]
+    assert pipe["end_to_end_over_rgb_training"] == pytest.approx(
+        pipe["end_to_end_seconds"] / pipe["stage_seconds"]["train_rgb"]
+    )
+    assert pipe["global_tau1"] == read_json(work / "global" / "eval.json")["results"]
+    assert merged["align"]["mae"] == read_json(work / "scene" / "depth_prior" / "alignment.json")["overall"]["mae"]
+    assert merged["parity_checkpoint"]["source"] == "pipeline phase"
+    assert len(merged["parity_checkpoint"]["views"]) == 3  # the 3 test views
+    # Training on the CPU goes through the torch rasterizer, counted by the dispatcher's BACKEND_CALLS.
+    assert merged["phases"]["pipeline"]["rasterizer_calls"].get("torch", 0) > 0
+    assert merged["phases"]["parity_random"]["rasterizer_calls"] == {}  # the parity calls both directly
+    assert merged["rasterizer_calls_total"]["torch"] == sum(
+        p["rasterizer_calls"].get("torch", 0) for p in merged["phases"].values()
+    )
+
+
+def test_timing_and_depth_term_phases_without_the_pipeline(packed, tmp_path):
+    """depth_term and timing train their own short models when no pipeline ran, and count one rasterizer call per
+    timed iteration and variant."""
+    import gpu_bench
+    from bench_phases import timing
+
+    from reliable_depth.io import read_json
+
+    work, out = tmp_path / "work", tmp_path / "out"
+    rc = gpu_bench.main(
+        ["--smoke", "--scene", str(packed), "--work", str(work), "--out", str(out), "depth_term", "timing"]
+    )
+    assert rc == 0
+    dt = read_json(out / "depth_term.json")["results"]["depth_term_cost"]
+    assert dt["source"].startswith("short trainings") and dt["reps"] == 5
+    assert set(key_paths(read_json(RUN3)["timing"]["densification_on"]["splatfacto (stock)"], 1)) <= set(
+        read_json(out / "timing.json")["results"]["timing"]["densification_on"]["splatfacto-masked lambda=0"]
+    )
+    results = read_json(out / "timing.json")["results"]
+    assert results["timing_mask"]["name"] == "timing_tau0.18"
+    for key, (_, (iters, warmup)) in timing.PHASES.items():
+        t = results["timing"][key]
+        variants = [n for n in t if not n.startswith("_")]
+        assert len(variants) == 3  # stock Splatfacto needs CUDA
+        assert t["_rasterizer_calls_timed_steps_per_variant"] == {n: {"torch": iters - warmup} for n in variants}
+        assert t["_rasterizer_calls_timed_steps"] == {"torch": 3 * (iters - warmup)}
+        assert all(t[n]["vs_first"] is not None for n in variants[1:])
+    assert timing.MASKED in results["profile"]
+
+
+def test_shell_runs_the_named_phases_and_reports_a_failing_one(packed, tmp_path):
+    """gpu_bench.sh sequences the phases it is given, merges their records and exits non-zero when one failed."""
+    env = {
+        **os.environ,
+        "PYTHON": sys.executable,
+        "RD_BENCH_INSTALL": "0",
+        "OUT": str(tmp_path / "out"),
+        "RD_BENCH_WORK": str(tmp_path / "work"),
+        "RD_BENCH_SCENE": str(packed),
+    }
+    ok = subprocess.run(
+        ["bash", str(SCRIPTS / "gpu_bench.sh"), "--smoke", "parity_random"], env=env, capture_output=True, text=True
+    )
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    merged = json.loads((tmp_path / "out" / "gpu_bench.json").read_text())
+    assert list(merged["phases"]) == ["parity_random"] and "64x48_n300" in merged["parity_random"]
+    bad = subprocess.run(
+        ["bash", str(SCRIPTS / "gpu_bench.sh"), "--smoke", "no_such_phase"], env=env, capture_output=True, text=True
+    )
+    assert bad.returncode != 0 and "no_such_phase" in bad.stderr
+
+
+def test_throughput_budget_skips_what_cannot_finish():
+    from bench_throughput import skip_reason
+
+    last = {"complete": True, "wall_seconds": 100.0, "jobs": [{}] * 8}
+    assert skip_reason(None, 8, 0.0, 10.0) is None  # N = 1 always starts
+    assert skip_reason(last, 8, 0.0, None) is None  # no budget
+    assert skip_reason(last, 8, 0.0, 150.0) is None
+    assert skip_reason(last, 8, 60.0, 150.0).startswith("budget")  # 60 + 100 > 150
+    assert skip_reason(last, 2, 60.0, 150.0) is None  # the 2-job repeat: 25 s
+    assert skip_reason({**last, "complete": False}, 8, 0.0, 1e9).startswith("budget")
+
+
+def test_throughput_smoke(packed, tmp_path):
+    """bench_throughput.py --smoke: 2 jobs at N = 1 and 2 plus one N = 1 repeat, through the sweep's executor; the
+    PSNR differences and throughput are those of the jobs' own result.json files."""
+    out, work = tmp_path / "out", tmp_path / "work"
+    cmd = [sys.executable, str(SCRIPTS / "bench_throughput.py"), "--smoke", "--scene", str(packed)]
+    proc = subprocess.run([*cmd, "--work", str(work), "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads((out / "throughput.json").read_text())
+    assert [m["label"] for m in res["measurements"]] == ["N=1", "N=1 repeat", "N=2"]
+    by = {m["label"]: m for m in res["measurements"]}
+    assert by["N=2"]["slots"] == 2 and by["N=1"]["slots"] == 1
+    psnr_n1 = {}
+    for m in res["measurements"]:
+        assert m["complete"], m
+        assert m["trainings_per_hour"] == pytest.approx(3600 * len(m["jobs"]) / m["wall_seconds"])
+        for j in m["jobs"]:
+            rec = json.loads(Path(j["result"]).read_text())
+            assert rec["seed"] == j["seed"] and rec["iters"] == 10 and j["psnr"] == rec["metrics"]["psnr"]
+            assert j["seconds_per_iteration"] == rec["seconds_per_iteration"] > 0
+            if m["label"] == "N=1":
+                psnr_n1[j["seed"]] = rec["metrics"]["psnr"]
+            assert j["psnr_minus_n1"] == pytest.approx(rec["metrics"]["psnr"] - psnr_n1[j["seed"]])
+    assert by["N=2"]["throughput_vs_n1"] == pytest.approx(
+        by["N=2"]["trainings_per_hour"] / by["N=1"]["trainings_per_hour"]
+    )
+    md = (out / "throughput.md").read_text()
+    assert "| N=2 | 2 |" in md and "trainings / h" in md
