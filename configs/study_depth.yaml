@@ -6,9 +6,9 @@
 # Selection never sees the test views. Stages `screen` and `validate` train on 10 of the 12 training views and score
 # on the 2 held out (kept positions 3 and 8: the views between training views); `final` and `seeds` train on all
 # 12 and report the 3 test views. The rules, fixed before any final run:
-#   lambda per loss form: the screen lambda with the higher validation PSNR (global supervision, tau 1);
-#   recipe: among the screened forms, the (form, lambda) with the best validation PSNR whose validation AbsRel is no
-#   worse than global MSE's best; its mask (tau 0.18, auto or none) from the `validate` stage by validation PSNR.
+#   lambda per loss form: the screen lambda with the higher validation PSNR, over global (tau 1) and masked (0.18) runs;
+#   recipe: the screened (form, lambda, tau) with the best validation PSNR among those whose validation AbsRel is no
+#   worse than the best global MSE run's; tau auto (the `validate` stage) replaces its tau if it scores higher.
 name: study_depth
 iters: 10000
 # half: the bundled 621x187 frames (reliable_depth/assets, the same 30 frames; what one GPU call can screen with
@@ -16,8 +16,9 @@ iters: 10000
 resolution: half
 stages:
   screen:
+    iters: 3000   # a screening: 24 short trainings; every reported (final, seeds) training runs the study's 10000
     inits: [random]
-    taus: [1.0]
+    taus: [1.0, 0.18]
     seeds: [0]
     variants:
       - {name: mse, model: {depth_loss: mse}, lambdas: [0.01, 0.1]}
@@ -27,9 +28,10 @@ stages:
       - {name: pearson, model: {depth_loss: pearson}, lambdas: [0.05, 0.5]}
       - {name: patch-pearson, model: {depth_loss: patch-pearson}, lambdas: [0.05, 0.5]}
   validate:
-    # the recipe's form at its lambda with the mask (filled in by scripts/study.py from the screen)
+    # the recipe's form at its lambda with tau auto (filled in by scripts/study.py from the screen)
+    iters: 3000
     inits: [random]
-    taus: [0.18, auto]
+    taus: [auto]
     seeds: [0]
     variants: [recipe]
   final:
@@ -50,4 +52,4 @@ stages:
     variants: [recipe]
 train: {save_every: 5000}
 executor: local-gpus
-jobs_per_gpu: auto
+jobs_per_gpu: 8

@@ -3,7 +3,10 @@
 Built explicitly rather than copied from `nerfstudio.configs.method_configs`: importing that module from a plugin
 is circular. `splatfacto_masked_config(iterations)` stretches Splatfacto's iteration-dependent schedule (stock
 splatfacto hard-codes 30k) so a 50k run decays its learning rate and stops densifying where a 30k run would,
-proportionally.
+proportionally. Both set the model's `depth_schedule_steps` (the span of the exponential depth-weight schedule) to
+`iterations`: a caller that changes `max_num_iterations` for a different run length must set
+`pipeline.model.depth_schedule_steps` too (a resumed run keeps the total: nerfstudio counts max_num_iterations from the
+checkpoint, the schedule counts absolute steps).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> Trainer
         sh_degree_interval=steps(1000),
         stop_screen_size_at=steps(4000),
         stop_split_at=steps(15000),
+        depth_schedule_steps=iterations,
     )
     return TrainerConfig(
         method_name="splatfacto-masked",
@@ -104,7 +108,7 @@ def mipnerf360_masked_config(iterations: int = MIPNERF360_ITERATIONS) -> Trainer
                 train_num_rays_per_batch=4096,
                 eval_num_rays_per_batch=4096,
             ),
-            model=MipNerf360MaskedModelConfig(eval_num_rays_per_chunk=1 << 13),
+            model=MipNerf360MaskedModelConfig(eval_num_rays_per_chunk=1 << 13, depth_schedule_steps=iterations),
         ),
         optimizers={
             group: {

@@ -1,27 +1,51 @@
-"""Gaussian rasterization with gsplat's interface: gsplat's CUDA kernels on a GPU, a tiled pure-torch path on the CPU.
+"""Gaussian rasterization with gsplat's interface: gsplat's CUDA kernels on a GPU, a tiled CPU path otherwise.
 
 `rasterization` takes and returns what `gsplat.rendering.rasterization` does for the calls Splatfacto makes
 (non-packed, pinhole, RGB / RGB+ED / ED / D modes, classic or antialiased), so a model can call it unconditionally.
 Tensors on a CUDA device go to gsplat; anything else goes to `rasterization_torch`, which never touches gsplat's CUDA
 backend (importing it on a CPU machine with nvcc would start a JIT build).
 
-The torch path follows gsplat 1.4.0's kernels (`rasterize_to_pixels_fwd.cu`): projection and SH from gsplat's own
-torch reference (`gsplat/cuda/_torch_impl.py`), tile intersection as in `_isect_tiles`, front-to-back compositing with
-alpha = min(0.999, o * exp(-sigma)), contributions below 1/255 skipped and termination when transmittance would fall
-to 1e-4 or below. Gaussians are culled per 16x16 tile and only the Gaussians touching a tile are composited there;
-tiles are processed in chunks of similar depth complexity so memory stays bounded.
+Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
+- `gsplat/rendering.py::_rasterization` (the torch reference pipeline): `rasterization_torch` makes the same steps
+  (covariances, projection, SH colours clamped at -0.5, depth appended as an extra channel, ED = D / alpha).
+- `gsplat/cuda/_torch_impl.py`: `_quat_scale_to_covar_preci`, `_fully_fused_projection` and `_spherical_harmonics`
+  are called as they are (through `reliable_depth.compat.gsplat_torch_impl`); `intersect_tiles` reproduces
+  `_isect_tiles`' intersections and order.
+- `gsplat/cuda/csrc/rasterize_to_pixels_fwd.cu` / `rasterize_to_pixels_bwd.cu`: the compositing rules (alpha =
+  min(0.999, o * exp(-sigma)), contributions with sigma < 0 or alpha < 1/255 skipped, a pixel stops when its
+  transmittance would fall to 1e-4 or below) and the analytic backward (final transmittance and last contributing
+  Gaussian saved per pixel, then a back-to-front walk), in `_raster_kernels/composite.cpp` and `_TorchComposite`.
+
+Compositing (`composite_tiles`) is a `torch.autograd.Function` with that analytic backward, so no per-pair autograd
+graph is kept. Two kernels implement it: a compiled C++ one (`reliable_depth/_raster_kernels`, built on first use
+with the system compiler in about a second and cached; threads take 16x16 tiles, and visit only the pixels inside
+each Gaussian's footprint) and a
+pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
+Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` is the earlier compositing whose
+backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel.
 """
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
-from typing import Dict, Optional, Tuple
+import os
+import sys
+from typing import Dict, List, Optional, Tuple
 
 import torch
-from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
+
+from reliable_depth.compat import gsplat_torch_impl
+
+_fully_fused_projection = gsplat_torch_impl("_fully_fused_projection")
+_quat_scale_to_covar_preci = gsplat_torch_impl("_quat_scale_to_covar_preci")
+_spherical_harmonics = gsplat_torch_impl("_spherical_harmonics")
+
+BACKEND_CALLS: collections.Counter = collections.Counter()
+"""Calls of `rasterization` per backend ("gsplat" on CUDA tensors, "torch" otherwise), for benchmarks and tests."""
 
 ALPHA_THRESHOLD = 1.0 / 255.0
 MAX_ALPHA = 0.999
@@ -48,7 +72,9 @@ def rasterization(
     if means.is_cuda:
         from gsplat.rendering import rasterization as gsplat_rasterization
 
+        BACKEND_CALLS["gsplat"] += 1
         return gsplat_rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
+    BACKEND_CALLS["torch"] += 1
     return rasterization_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height, **kwargs)
 
 
@@ -137,7 +163,7 @@ def rasterization_torch(
             backgrounds = backgrounds.new_zeros(C, 1)
 
     if absgrad:
-        # Filled during backward by hooks in composite_tiles: sum over pixels of |dL/dmean2d|, as gsplat does.
+        # Filled during composite_tiles' backward: sum over pixels of |dL/dmean2d|, as gsplat does.
         means2d.absgrad = torch.zeros_like(means2d)  # type: ignore[attr-defined]
 
     render_colors, render_alphas = [], []
@@ -226,7 +252,326 @@ def intersect_tiles(
     return tile_ids[order], gaussian_ids[order]
 
 
+_KERNEL_ANNOUNCED = False
+
+
+def composite_kernel() -> str:
+    """The compositing kernel that runs here: "cpp" when the compiled kernel builds or loads, else "torch".
+
+    `RELIABLE_DEPTH_RASTER_KERNEL=torch` forces the pure-torch kernel; `=cpp` makes a failed build an error.
+    The first call prints one line saying which kernel runs (and why the compiled one does not, if it does not).
+    """
+    global _KERNEL_ANNOUNCED
+    forced = os.environ.get("RELIABLE_DEPTH_RASTER_KERNEL", "").strip().lower()
+    if forced not in ("", "torch", "cpp"):
+        raise ValueError(f"RELIABLE_DEPTH_RASTER_KERNEL={forced!r}: expected 'torch' or 'cpp'")
+    if forced == "torch":
+        kernel, why = "torch", "RELIABLE_DEPTH_RASTER_KERNEL=torch"
+    else:
+        from reliable_depth import _raster_kernels
+
+        kernel = "cpp" if _raster_kernels.load_composite_kernel() is not None else "torch"
+        why = _raster_kernels.LOAD_ERROR
+        if forced == "cpp" and kernel != "cpp":
+            raise RuntimeError(f"RELIABLE_DEPTH_RASTER_KERNEL=cpp but the C++ compositing kernel is unavailable: {why}")
+    if not _KERNEL_ANNOUNCED:
+        _KERNEL_ANNOUNCED = True
+        detail = "compiled C++ kernel" if kernel == "cpp" else f"pure-torch kernel ({why})"
+        print(f"reliable_depth.rasterizer: CPU compositing with the {detail}", file=sys.stderr)
+    return kernel
+
+
 def composite_tiles(
+    means2d: Tensor,  # [N, 2]
+    conics: Tensor,  # [N, 3]
+    colors: Tensor,  # [N, D]
+    opacities: Tensor,  # [N]
+    radii: Tensor,  # [N]
+    depths: Tensor,  # [N]
+    width: int,
+    height: int,
+    tile_size: int = 16,
+    background: Optional[Tensor] = None,  # [D]
+    absgrad_out: Optional[Tensor] = None,  # [N, 2], accumulated during backward
+    max_chunk_elements: int = 1 << 22,
+    depth_block: int = 64,
+    kernel: Optional[str] = None,
+) -> Tuple[Tensor, Tensor]:
+    """Front-to-back alpha compositing of one camera's projected Gaussians, tile by tile, with an analytic backward.
+
+    Returns render_colors [H, W, D] and render_alphas [H, W, 1]. Gradients reach means2d, conics, colors, opacities
+    (and background through autograd); `absgrad_out` receives the sum over pixels of |dL/dmeans2d| per Gaussian, as
+    gsplat's `absgrad`. `kernel` is "cpp" or "torch" (default: `composite_kernel()`); `max_chunk_elements` (pixels x
+    Gaussians per chunk) and `depth_block` only shape the torch kernel's work.
+    """
+    kernel = kernel or composite_kernel()
+    if kernel not in ("cpp", "torch"):
+        raise ValueError(f"Unknown compositing kernel {kernel!r} (expected 'cpp' or 'torch')")
+    tile_width = math.ceil(width / tile_size)
+    tile_height = math.ceil(height / tile_size)
+    with torch.no_grad():
+        tile_ids, gauss_ids = intersect_tiles(
+            means2d, footprint(conics, opacities, radii), depths, tile_size, tile_width, tile_height
+        )
+        tile_counts = torch.bincount(tile_ids, minlength=tile_width * tile_height)
+    geometry = (width, height, tile_size, tile_counts, gauss_ids, absgrad_out)
+    if kernel == "cpp":
+        from reliable_depth._raster_kernels import load_composite_kernel
+
+        module = load_composite_kernel()
+        if module is None:
+            raise RuntimeError("composite_tiles(kernel='cpp'): the C++ compositing kernel is unavailable")
+        extents = pixel_extents(conics.detach(), opacities.detach(), radii)
+        out_colors, out_alpha = _CppComposite.apply(means2d, conics, colors, opacities, extents, geometry, module)
+    else:
+        out_colors, out_alpha = _TorchComposite.apply(
+            means2d, conics, colors, opacities, geometry, max_chunk_elements, depth_block
+        )
+    if background is not None:
+        out_colors = out_colors + (1.0 - out_alpha) * background
+    return out_colors, out_alpha
+
+
+@torch.no_grad()
+def pixel_extents(conics: Tensor, opacities: Tensor, radii: Tensor) -> Tensor:
+    """Half extents [N, 2] beyond which a Gaussian's alpha is below 1/255 (`footprint` before its radius clip).
+
+    Inside a tile the compiled kernel visits only these pixels of a Gaussian: the others are skipped by the rules.
+    Not clipped to gsplat's radius, which only decides the tiles: within a tile gsplat evaluates every pixel.
+    """
+    return footprint(conics, opacities, radii, clip_to_radius=False)
+
+
+def _accumulate(
+    per_isect: Tensor, gauss_ids: Tensor, n: int, d: int, absgrad_out: Optional[Tensor]
+) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-intersection gradients [M, 8 + D] (xy, conic, colour, opacity, |xy|) summed per Gaussian."""
+    total = per_isect.new_zeros(n, per_isect.shape[1]).index_add_(0, gauss_ids, per_isect)
+    if absgrad_out is not None:
+        absgrad_out.add_(total[:, 6 + d : 8 + d].to(absgrad_out.dtype))
+    return total[:, :2], total[:, 2:5], total[:, 5 : 5 + d], total[:, 5 + d]
+
+
+def _busiest_first(tile_counts: Tensor) -> Tensor:
+    """The tiles with Gaussians, most intersections first: the kernel's threads take them one at a time in this
+    order, so the longest tiles start early and the threads finish together."""
+    busy = torch.nonzero(tile_counts).squeeze(-1)
+    return busy[torch.argsort(tile_counts[busy], descending=True, stable=True)].contiguous()
+
+
+class _CppComposite(torch.autograd.Function):
+    """The compiled kernel: forward saves T_final and last ids per pixel; backward is gsplat's reverse walk."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, extents, geometry, module):
+        width, height, tile_size, tile_counts, gauss_ids, absgrad_out = geometry
+        offsets = torch.cat([tile_counts.new_zeros(1), torch.cumsum(tile_counts, 0)])
+        order = _busiest_first(tile_counts)
+        dtype = means2d.dtype
+        inputs = [t.detach().to(dtype).contiguous() for t in (means2d, conics, colors, opacities, extents)]
+        out_colors, T_final, last_ids = module.forward(
+            *inputs, offsets.contiguous(), gauss_ids.contiguous(), order, width, height, tile_size
+        )
+        ctx.save_for_backward(*inputs, offsets, gauss_ids, order, T_final, last_ids)
+        ctx.geometry = (width, height, tile_size, absgrad_out, module)
+        return out_colors, (1.0 - T_final)[..., None]
+
+    @staticmethod
+    def backward(ctx, v_colors, v_alpha):
+        means2d, conics, colors, opacities, extents, offsets, gauss_ids, order, T_final, last_ids = ctx.saved_tensors
+        width, height, tile_size, absgrad_out, module = ctx.geometry
+        per_isect = module.backward(
+            means2d, conics, colors, opacities, extents, offsets, gauss_ids, order, width, height, tile_size,
+            T_final, last_ids, v_colors.to(colors.dtype).contiguous(), v_alpha[..., 0].to(colors.dtype).contiguous(),
+        )  # fmt: skip
+        v_xy, v_conic, v_col, v_op = _accumulate(per_isect, gauss_ids, len(means2d), colors.shape[1], absgrad_out)
+        return v_xy, v_conic, v_col, v_op, None, None, None
+
+
+class _TorchComposite(torch.autograd.Function):
+    """The pure-torch kernel: vectorised over tiles x pixels x a depth block, with the same analytic backward.
+
+    Forward runs without autograd and keeps, per depth block, only the block's Gaussian ids and the log
+    transmittance in front of it; backward visits the blocks back to front, recomputes their alphas and carries the
+    colour behind each pixel (gsplat's `buffer`), so its memory is one block's, like the forward's.
+    """
+
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, geometry, max_chunk_elements, depth_block):
+        width, height, tile_size, tile_counts, gauss_ids, absgrad_out = geometry
+        means2d, conics, colors, opacities = (t.detach() for t in (means2d, conics, colors, opacities))
+        out_colors, out_alpha, log_t_final, chunks = _torch_composite_forward(
+            means2d, conics, colors, opacities, tile_counts, gauss_ids, tile_size, width, max_chunk_elements,
+            depth_block,
+        )  # fmt: skip
+        ctx.save_for_backward(means2d, conics, colors, opacities, log_t_final)
+        ctx.chunks = chunks
+        ctx.geometry = (width, height, tile_size, absgrad_out)
+        return _tiles_to_image(out_colors, width, height, tile_size), _tiles_to_image(
+            out_alpha, width, height, tile_size
+        )
+
+    @staticmethod
+    def backward(ctx, v_colors, v_alpha):
+        means2d, conics, colors, opacities, log_t_final = ctx.saved_tensors
+        width, height, tile_size, absgrad_out = ctx.geometry
+        v_colors = _image_to_tiles(v_colors.to(colors.dtype), tile_size)
+        v_alpha = _image_to_tiles(v_alpha.to(colors.dtype), tile_size)[..., 0]
+        grads = [torch.zeros_like(t) for t in (means2d, conics, colors, opacities)]
+        v_abs = torch.zeros_like(means2d) if absgrad_out is not None else None
+        for tiles, pix, blocks in ctx.chunks:
+            gc_tiles, ga_tiles, t_final = v_colors[tiles], v_alpha[tiles], torch.exp(log_t_final[tiles])
+            behind = torch.zeros_like(ga_tiles)  # sum over the Gaussians behind of w_j (c_j . dL/dC), per pixel
+            for active, g, valid, log_t in reversed(blocks):
+                behind[active] = _torch_block_backward(
+                    means2d, conics, colors, opacities, g, valid, pix[active], log_t, gc_tiles[active],
+                    ga_tiles[active], t_final[active], behind[active], grads, v_abs,
+                )  # fmt: skip
+        if v_abs is not None:
+            absgrad_out.add_(v_abs.to(absgrad_out.dtype))
+        return (*grads, None, None, None)
+
+
+def _image_to_tiles(t: Tensor, tile_size: int) -> Tensor:
+    """[H, W, D] -> [tiles_y * tiles_x, tile_size * tile_size, D], zero padded."""
+    H, W, D = t.shape
+    th, tw = math.ceil(H / tile_size), math.ceil(W / tile_size)
+    t = torch.nn.functional.pad(t, (0, 0, 0, tw * tile_size - W, 0, th * tile_size - H))
+    t = t.reshape(th, tile_size, tw, tile_size, D).permute(0, 2, 1, 3, 4)
+    return t.reshape(th * tw, tile_size * tile_size, D)
+
+
+def _tiles_to_image(t: Tensor, width: int, height: int, tile_size: int) -> Tensor:
+    """[tiles_y * tiles_x, tile_size * tile_size, D] -> [H, W, D]."""
+    tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
+    t = t.reshape(th, tw, tile_size, tile_size, t.shape[-1]).permute(0, 2, 1, 3, 4)
+    return t.reshape(th * tile_size, tw * tile_size, -1)[:height, :width]
+
+
+def _block_alphas(means2d, conics, opacities, g, valid, pix, log_t):
+    """One depth block's per-pair quantities [A, P, B], with the arithmetic of `_composite_block`."""
+    mean = means2d[g]  # [A, B, 2]
+    dx = mean[:, None, :, 0] - pix[:, :, None, 0]  # [A, P, B], mean - pixel as in gsplat
+    dy = mean[:, None, :, 1] - pix[:, :, None, 1]
+    conic = conics[g][:, None]  # [A, 1, B, 3]
+    sigma = 0.5 * (conic[..., 0] * dx * dx + conic[..., 2] * dy * dy) + conic[..., 1] * dx * dy
+    vis = torch.exp(-sigma)
+    raw = opacities[g][:, None, :] * vis
+    alpha = torch.clamp_max(raw, MAX_ALPHA)
+    keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[:, None, :]
+    alpha = torch.where(keep, alpha, 0.0)
+    log_1ma = torch.log1p(-alpha)
+    log_t_incl = log_t[..., None] + torch.cumsum(log_1ma, dim=-1)
+    # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
+    alive = log_t_incl > _LOG_T_EPS
+    T = torch.exp(log_t_incl - log_1ma)
+    weights = torch.where(alive, alpha * T, 0.0)
+    return dx, dy, conic, vis, raw, alpha, keep, alive, log_1ma, log_t_incl, T, weights
+
+
+@torch.no_grad()
+def _torch_composite_forward(
+    means2d, conics, colors, opacities, tile_counts, gauss_ids, tile_size, width, max_chunk_elements, depth_block
+):
+    """Colours [n_tiles, P, D], alpha [n_tiles, P, 1], final log transmittance [n_tiles, P] and the saved blocks."""
+    device, dtype = means2d.device, means2d.dtype
+    D, P, n_tiles = colors.shape[-1], tile_size * tile_size, len(tile_counts)
+    tile_width = math.ceil(width / tile_size)
+    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
+    iy, ix = torch.meshgrid(
+        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
+    )
+    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
+    out_colors = means2d.new_zeros(n_tiles, P, D)
+    out_alpha = means2d.new_zeros(n_tiles, P, 1)
+    log_t_final = means2d.new_zeros(n_tiles, P)  # over the composited Gaussians only: gsplat's T_final
+    chunks: List[Tuple[Tensor, Tensor, list]] = []
+    busy = torch.nonzero(tile_counts).squeeze(-1)
+    busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
+    busy_counts = tile_counts[busy].tolist()
+    i = 0
+    while i < len(busy_counts):
+        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
+        j = i + 1
+        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
+            j += 1
+        tiles = busy[i:j]
+        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
+        pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
+        counts, starts = tile_counts[tiles], tile_starts[tiles]
+        log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block (all Gaussians)
+        log_t_used = means2d.new_zeros(len(tiles), P)  # ... of the composited ones
+        acc_colors = means2d.new_zeros(len(tiles), P, D)
+        acc_alpha = means2d.new_zeros(len(tiles), P, 1)
+        active = torch.arange(len(tiles), device=device)
+        blocks = []
+        for k0 in range(0, busy_counts[j - 1], depth_block):
+            # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
+            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
+            valid = slot[None, :] < counts[active][:, None]  # [A, B]
+            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
+            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
+            blocks.append((active, g, valid, log_t[active]))
+            *_, alive, log_1ma, log_t_incl, _, weights = _block_alphas(
+                means2d, conics, opacities, g, valid, pix[active], log_t[active]
+            )
+            acc_colors[active] += torch.einsum("apb,abd->apd", weights, colors[g] * valid[..., None])
+            acc_alpha[active] += weights.sum(-1, keepdim=True)
+            log_t_used[active] += torch.where(alive, log_1ma, torch.zeros_like(log_1ma)).sum(-1)
+            log_t[active] = log_t_incl[..., -1]
+            still = (log_t_incl[..., -1] > _LOG_T_EPS).any(-1) & (counts[active] > k0 + depth_block)
+            active = active[still]
+            if len(active) == 0:
+                break
+        out_colors[tiles] = acc_colors
+        out_alpha[tiles] = acc_alpha
+        log_t_final[tiles] = log_t_used
+        chunks.append((tiles, pix, blocks))
+        i = j
+    return out_colors, out_alpha, log_t_final, chunks
+
+
+@torch.no_grad()
+def _torch_block_backward(
+    means2d, conics, colors, opacities, g, valid, pix, log_t, v_c, v_a, t_final, behind, grads, v_abs
+) -> Tensor:
+    """Add one depth block's gradients to `grads` (and `v_abs` unless None); returns `behind` including this block.
+
+    dL/dalpha_k = T_k (c_k . v_C) - (behind_k - T_final v_A) / (1 - alpha_k), behind_k = sum_{j > k} w_j (c_j . v_C),
+    as in gsplat's backward (where the background term is folded into v_A by the caller's autograd).
+    """
+    dx, dy, conic, vis, raw, alpha, keep, alive, _, _, T, weights = _block_alphas(
+        means2d, conics, opacities, g, valid, pix, log_t
+    )
+    col = colors[g] * valid[..., None]  # [A, B, D]
+    c_dot = torch.einsum("abd,apd->apb", col, v_c)  # c_k . dL/dC per pair
+    w_dot = weights * c_dot
+    # Exclusive suffix sum within the block, plus everything behind the block.
+    suffix = (behind + w_dot.sum(-1))[..., None] - torch.cumsum(w_dot, -1)
+    v_alpha = T * c_dot - (suffix - (t_final * v_a)[..., None]) / (1.0 - alpha)
+    use = alive & keep & (raw <= MAX_ALPHA)
+    v_sigma = torch.where(use, -raw * v_alpha, 0.0)  # [A, P, B]
+    vs_dx, vs_dy = v_sigma * dx, v_sigma * dy
+    # The conic is constant over a tile's pixels: sum the pixel terms first.
+    s_dx, s_dy = vs_dx.sum(1), vs_dy.sum(1)  # [A, B]
+    ca, cb, cc = conics[g].unbind(-1)
+    v_xy = torch.stack([ca * s_dx + cb * s_dy, cb * s_dx + cc * s_dy], -1)
+    v_conic = torch.stack([0.5 * (vs_dx * dx).sum(1), (vs_dx * dy).sum(1), 0.5 * (vs_dy * dy).sum(1)], -1)
+    v_col = torch.einsum("apb,apd->abd", weights, v_c)
+    v_op = torch.where(use, vis * v_alpha, 0.0).sum(1)
+    flat = g.reshape(-1)
+    grads[0].index_add_(0, flat, v_xy.reshape(-1, 2))
+    grads[1].index_add_(0, flat, v_conic.reshape(-1, 3))
+    grads[2].index_add_(0, flat, v_col.reshape(-1, col.shape[-1]))
+    grads[3].index_add_(0, flat, v_op.reshape(-1))
+    if v_abs is not None:
+        ca, cb, cc = (t[:, None] for t in (ca, cb, cc))
+        abs_xy = torch.stack([(ca * vs_dx + cb * vs_dy).abs().sum(1), (cb * vs_dx + cc * vs_dy).abs().sum(1)], -1)
+        v_abs.index_add_(0, flat, abs_xy.reshape(-1, 2))
+    return behind + w_dot.sum(-1)
+
+
+def composite_tiles_autograd(
     means2d: Tensor,  # [N, 2]
     conics: Tensor,  # [N, 3]
     colors: Tensor,  # [N, D]
@@ -242,7 +587,7 @@ def composite_tiles(
     depth_block: int = 64,
     recompute_above: int = 1 << 25,
 ) -> Tuple[Tensor, Tensor]:
-    """Front-to-back alpha compositing of one camera's projected Gaussians, tile by tile.
+    """Front-to-back alpha compositing with autograd's backward (the earlier implementation, kept as a reference).
 
     Returns render_colors [H, W, D] and render_alphas [H, W, 1].
     """
@@ -323,18 +668,20 @@ def composite_tiles(
 
 
 @torch.no_grad()
-def footprint(conics: Tensor, opacities: Tensor, radii: Tensor) -> Tensor:
+def footprint(conics: Tensor, opacities: Tensor, radii: Tensor, clip_to_radius: bool = True) -> Tensor:
     """Half extents [N, 2] of the pixels a Gaussian can contribute to, within gsplat's 3-sigma radius.
 
     Beyond |dx| = sqrt(2 ln(255 o) Sigma_xx) every pixel has alpha < 1/255, which gsplat skips, so culling tiles
-    there changes no output; it only saves work for faint and elongated Gaussians.
+    there changes no output; it only saves work for faint and elongated Gaussians. `clip_to_radius=False` leaves
+    out the clip to gsplat's radius (see `pixel_extents`).
     """
     a, b, c = conics.unbind(-1)
     det = (a * c - b * b).clamp(min=1e-12)
     cov_diag = torch.stack([c / det, a / det], -1)
     level = torch.log((opacities.clamp(max=MAX_ALPHA) / ALPHA_THRESHOLD).clamp(min=1.0))
     half = torch.sqrt(2.0 * level[:, None] * cov_diag) * 1.001 + 0.01
-    half = torch.minimum(half, radii.to(half.dtype)[:, None])
+    if clip_to_radius:
+        half = torch.minimum(half, radii.to(half.dtype)[:, None])
     return torch.where((radii > 0)[:, None] & (level > 0)[:, None], half, torch.zeros_like(half))
 
 

@@ -62,7 +62,9 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
         if cur is None or r["metrics"]["psnr"] > cur["metrics"]["psnr"]:
             best[r["variant"]] = r
     out: Dict = {"lambda": {k: v["lambda"] for k, v in best.items()}, "complete": set(best) == set(forms)}
-    mse = best.get("mse")
+    # the AbsRel bar: the best global (tau 1) MSE run of the screen
+    mse_global = [r for r in screen.values() if r.get("variant") == "mse" and r.get("tau") == 1.0]
+    mse = max(mse_global, key=lambda r: r["metrics"]["psnr"]) if mse_global else None
     eligible = [
         r
         for r in best.values()
@@ -70,9 +72,9 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
     ]
     if eligible:
         rec = max(eligible, key=lambda r: r["metrics"]["psnr"])
-        out["recipe"] = {"variant": rec["variant"], "lambda": rec["lambda"], "tau": 1.0}
+        out["recipe"] = {"variant": rec["variant"], "lambda": rec["lambda"], "tau": rec["tau"]}
         val = [r for r in finished("validate", results).values() if r.get("variant") == rec["variant"]]
-        candidates = [(rec["metrics"]["psnr"], 1.0)] + [(r["metrics"]["psnr"], r["tau"]) for r in val]
+        candidates = [(rec["metrics"]["psnr"], rec["tau"])] + [(r["metrics"]["psnr"], r["tau"]) for r in val]
         out["recipe"]["tau"] = max(candidates)[1]
         out["recipe"]["tau_candidates"] = [{"psnr": p, "tau": t} for p, t in candidates]
     out["complete"] = bool(out["complete"])
@@ -92,6 +94,7 @@ def stage_sweep(
     from reliable_depth.sweep import SweepConfig
 
     spec = dict(study["stages"][stage])
+    stage_iters = spec.pop("iters", None)
     forms = {v["name"]: v for v in study["stages"]["screen"]["variants"]}
     recipe = sel.get("recipe")
     variants = []
@@ -117,7 +120,7 @@ def stage_sweep(
         "scenes": [{"name": Path(scene).name, "data": str(scene)}],
         "variants": variants,
         "lambdas": [1.0],  # unused: every variant has its own lambdas
-        "train": {**study.get("train", {}), "iters": iters or study["iters"], **(train_extra or {})},
+        "train": {**study.get("train", {}), "iters": iters or stage_iters or study["iters"], **(train_extra or {})},
         "executor": study.get("executor", "local-gpus"),
         "jobs_per_gpu": study.get("jobs_per_gpu", "auto"),
         **spec,
@@ -174,6 +177,7 @@ def run(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     device = card()
+    threads = _prestart_baselines(args, study, scene, val_scene, work) if args.prestart_baselines else []
     for stage in args.stages:
         sel = selection([out, Path(args.results)], study)
         smoke = {"random_points": 2000, "device": "cpu"} if args.smoke else None
@@ -217,6 +221,9 @@ def run(args) -> None:
             write_json(out_file, record)
 
         write_json(out_file, record)
+        alive = sum(t.is_alive() for t in threads)
+        if alive and cfg.jobs_per_gpu != "auto":
+            cfg.jobs_per_gpu = max(1, int(cfg.jobs_per_gpu) - alive)  # slots the prestarted baselines hold
         try:
             stats = run_local(cfg, base_todo, todo, deadline=deadline - args.job_s, on_done=on_done)
         except JobFailures as err:
@@ -227,12 +234,40 @@ def run(args) -> None:
             if label in record["jobs"]:
                 record["jobs"][label]["job_wall_seconds"] = seconds
         write_json(out_file, record)
-        shutil.copy(work / stage / "results.md", out / f"results_{stage}.md") if (
-            work / stage / "results.md"
-        ).exists() else None
+        if (folder / "results.md").exists():
+            shutil.copy(folder / "results.md", out / f"results_{stage}.md")
         if time.time() > deadline - args.job_s:
             break
     print(json.dumps(selection([out, Path(args.results)], study), indent=1))
+
+
+def _prestart_baselines(args, study, scene, val_scene, work) -> list:
+    """Start the RGB-only baselines of the later stages now, one slot each, beside the first stage's jobs: they need no
+    selection, and a supervised job of theirs can then start as soon as the selection exists."""
+    import dataclasses
+    import threading
+
+    from reliable_depth.sweep import plan, run_local
+
+    placeholder = {"lambda": {}, "recipe": None}
+    threads, seen = [], set()
+    for stage in args.stages[1:]:
+        if stage in VALIDATION_STAGES or "recipe" in study["stages"][stage]["variants"]:
+            continue
+        folder = work / "test"
+        spec = {**study["stages"][stage], "variants": [study["stages"]["screen"]["variants"][0]]}
+        cfg = stage_sweep(
+            {**study, "stages": {**study["stages"], stage: spec}}, stage, scene, folder, placeholder, args.iters
+        )
+        cfg = dataclasses.replace(cfg, jobs_per_gpu=1)
+        baselines = [b for b in plan(cfg)[0] if b.label() not in seen]
+        seen.update(b.label() for b in baselines)
+        for b in baselines:
+            t = threading.Thread(target=run_local, args=(cfg, [b], []), kwargs={"log": print}, daemon=True)
+            t.start()
+            threads.append(t)
+            print(f"[pre ] {b.label()} started beside the first stage")
+    return threads
 
 
 def show(args) -> None:
@@ -278,6 +313,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--study", type=Path, default=STUDY)
     r.add_argument("--results", type=Path, default=RESULTS)
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
+    r.add_argument("--prestart-baselines", action="store_true", help="later stages' baselines beside the first stage")
     r.add_argument("--resolution", choices=["half", "full"], default=None, help="default: the study's `resolution`")
     r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
     s = sub.add_parser("show")

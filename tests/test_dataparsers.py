@@ -179,7 +179,6 @@ def test_nerfstudio_data_per_frame_depth_supervises(method, depth, tmp_path, los
     assert all(d["depth_loss"] > 0 for d in losses)  # valid depth everywhere but a corner: the term is live
 
 
-@pytest.mark.xfail(strict=True, reason="needs both models to call check_depth_targets at setup (not yet wired)")
 @pytest.mark.parametrize("method", sorted(METHODS))
 def test_depth_lambda_without_depth_stops_at_setup(method, tmp_path):
     from reliable_depth.io import DataError

@@ -107,3 +107,17 @@ def test_expected_depth_loss_at_empty_pixels_matches_gsplats_clamped_division():
     loss.backward()
     assert loss.item() == (16.0 + 4.0) / 2  # ED = 0 where alpha = 0, as gsplat's D / max(alpha, 1e-10)
     assert alpha.grad[0].item() == 0.0 and torch.isfinite(acc.grad).all()
+
+
+def test_expected_depth_loss_scale_is_a_factor_on_value_and_gradients():
+    g = torch.Generator().manual_seed(1)
+    alpha = (torch.rand(5, 4, 1, generator=g, dtype=torch.float64) * 0.9 + 0.1).requires_grad_(True)
+    acc = (torch.rand(5, 4, 1, generator=g, dtype=torch.float64) * 5 * alpha.detach()).requires_grad_(True)
+    t, w = depth_loss_weights(torch.rand(5, 4, 1, generator=g, dtype=torch.float64) + 1, torch.rand(5, 4, 1) > 0.2)
+    plain = expected_depth_squared_error(acc, alpha, t, w)
+    scaled = expected_depth_squared_error(acc, alpha, t, w, scale=0.3)
+    assert torch.isclose(scaled, 0.3 * plain)
+    grads = torch.autograd.grad(scaled, (acc, alpha))
+    ref = torch.autograd.grad(0.3 * plain, (acc, alpha))
+    assert all(torch.allclose(a, b) for a, b in zip(grads, ref))
+    assert torch.autograd.gradcheck(lambda d, a: expected_depth_squared_error(d, a, t, w, 0.3), (acc, alpha))

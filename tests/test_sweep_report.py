@@ -55,8 +55,10 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
         cfg = study.stage_sweep(spec, stage, tmp_path, tmp_path / stage, sel)
         baselines, supervised = plan(cfg)
         sizes[stage] = len(supervised)
-        assert cfg.train.iters == spec["iters"] >= 10000
-    assert sizes["screen"] == 2 * len(forms) and sizes["final"] == 2 * len(forms)
+        # screening stages may be shorter; every stage whose rows are reported trains the study's iterations
+        expected = spec["stages"][stage].get("iters", spec["iters"])
+        assert cfg.train.iters == expected and (stage in ("screen", "validate") or expected >= 10000)
+    assert sizes["screen"] == 2 * 2 * len(forms) and sizes["final"] == 2 * len(forms)
     assert sizes["seeds"] == 2 * 2  # seeds 1 and 2 x (global, the recipe's tau)
 
 

@@ -9,11 +9,14 @@ Built from nerfstudio parts (nerfstudio has no Mip-NeRF-360; its `mipnerf` is th
   proposal networks positions only, so they encode contracted positions (no IPE), as nerfstudio-internals notes;
 - the interlevel (online distillation) loss and the distortion loss.
 
-Depth: the rendered expected *ray distance* is supervised with the z-depth target times the ray's direction norm.
+Depth: the rendered expected *ray distance* is supervised with the z-depth target times the ray's direction norm
+(pointwise forms); the pearson form correlates z-disparities (1/z) over each image's rays in the batch. Ray batches
+have no image structure, so patch-pearson is rejected at construction.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Dict, List, Literal, Tuple, Type
 
@@ -35,12 +38,24 @@ from pytorch_msssim import SSIM
 from torch.nn import Parameter
 from torchmetrics.image import PeakSignalNoiseRatio
 
-from reliable_depth.losses import masked_depth_mse, valid_depth
+from reliable_depth.data.dataset import check_depth_targets
+from reliable_depth.losses import (
+    DepthLossOptions,
+    check_depth_loss_options,
+    clipped_fallback,
+    depth_lambda_at,
+    inverse_depth,
+    masked_depth_mse,
+    pearson_depth_loss,
+    pointwise_depth_loss,
+    valid_depth,
+    warn_schedule_length,
+)
 from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, OfflineLPIPS, depth_eval_images, depth_metrics
 
 
 @dataclass
-class MipNerf360MaskedModelConfig(ModelConfig):
+class MipNerf360MaskedModelConfig(ModelConfig, DepthLossOptions):
     """Mip-NeRF-360 with an optional masked depth prior loss."""
 
     _target: Type = field(default_factory=lambda: MipNerf360MaskedModel)
@@ -83,7 +98,8 @@ class MipNerf360MaskedModelConfig(ModelConfig):
     depth_lambda: float = 0.1
     """Weight of the masked depth loss (the paper's lambda; 0 trains RGB only)."""
     depth_loss_normalization: Literal["masked", "all"] = "masked"
-    """'masked': mean over the supervised rays M_eff; 'all': sum over M_eff divided by all rays."""
+    """'masked': mean over the supervised rays M_eff; 'all': sum over M_eff divided by all rays. Pearson forms:
+    mean of 1 - r over the valid groups, or sum of n_g (1 - r_g) divided by all rays."""
     max_eval_depth: float = MAX_EVAL_DEPTH
     """Ground-truth depths beyond this many metres are left out of the depth metrics."""
 
@@ -106,7 +122,10 @@ class MipNerf360MaskedModel(Model):
     config: MipNerf360MaskedModelConfig
 
     def populate_modules(self):
+        check_depth_loss_options(self.config, ray_batches=True)
+        check_depth_targets(self.kwargs["metadata"], self.config.depth_lambda)
         super().populate_modules()
+        self.step = 0  # the training step, set before each iteration (the depth weight's schedule reads it)
         cfg = self.config
         contraction = SceneContraction(order=None)  # None: the L2 ball, the only order valid for Gaussians
         self.field = NeRFField(
@@ -171,7 +190,12 @@ class MipNerf360MaskedModel(Model):
             x = np.clip(step / n, 0, 1)
             self.proposal_sampler.set_anneal(slope * x / ((slope - 1) * x + 1))
 
+        def set_step(step):
+            self.step = step
+
+        warn_schedule_length(self.config, training_callback_attributes.trainer)
         return [
+            TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], set_step),
             TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], set_anneal),
             TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.proposal_sampler.step_cb),
         ]
@@ -198,6 +222,8 @@ class MipNerf360MaskedModel(Model):
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         gt = batch["image"].to(self.device)
         metrics = {"psnr": self.psnr(outputs["rgb"], gt[..., :3])}
+        if self.training and self.config.depth_lambda > 0:
+            metrics["depth_lambda"] = self.current_depth_lambda()  # the schedule's weight, for tensorboard
         if self.training:
             metrics["distortion"] = distortion_loss(outputs["weights_list"], outputs["ray_samples_list"])
             metrics["interlevel"] = interlevel_loss(outputs["weights_list"], outputs["ray_samples_list"])
@@ -214,12 +240,58 @@ class MipNerf360MaskedModel(Model):
             loss_dict["interlevel_loss"] = self.config.interlevel_loss_mult * metrics_dict["interlevel"]
             loss_dict["distortion_loss"] = self.config.distortion_loss_mult * metrics_dict["distortion"]
             if self.config.depth_lambda > 0:
-                z = batch["depth_image"].to(self.device)
-                m_eff = batch["reliability_mask"].to(self.device) & valid_depth(z)
-                target = z * outputs["directions_norm"]  # z-depth -> distance along the ray
-                loss = masked_depth_mse(outputs["depth"], target, m_eff, self.config.depth_loss_normalization)
-                loss_dict["depth_loss"] = self.config.depth_lambda * loss
+                loss_dict["depth_loss"] = self.depth_loss(outputs, batch)
         return loss_dict
+
+    def current_depth_lambda(self) -> float:
+        cfg = self.config
+        return depth_lambda_at(
+            self.step, cfg.depth_lambda, cfg.depth_lambda_schedule, cfg.depth_lambda_final, cfg.depth_schedule_steps
+        )
+
+    def depth_loss(self, outputs, batch) -> torch.Tensor:
+        """The configured depth term over the batch's rays, lambda (at the current step) included.
+
+        Pointwise forms compare ray distances (z-depth target x direction norm) in the configured units; trimming
+        and the clip fallback act on the whole batch; pearson groups the rays by their image (batch["indices"]).
+        """
+        cfg = self.config
+        z = batch["depth_image"].to(self.device)
+        valid = valid_depth(z)
+        m_eff = batch["reliability_mask"].to(self.device) & valid
+        if not cfg.supervise_clipped:
+            clipped = batch.get("depth_clipped")
+            if clipped is None:
+                if not self.__dict__.get("_warned_clip_fallback"):
+                    self._warned_clip_fallback = True
+                    warnings.warn(
+                        "supervise_clipped=False but the scene has no depth_clipped masks: leaving out the rays whose "
+                        "target equals the batch's largest target (within 1e-6 relative) instead"
+                    )
+                clipped = clipped_fallback(z, valid)
+            m_eff = m_eff & ~clipped.to(self.device).bool()
+        lam = self.current_depth_lambda()
+        norm = outputs["directions_norm"]
+        if cfg.depth_loss == "pearson":
+            cams = batch["indices"][:, :1].to(self.device).long()
+            loss = pearson_depth_loss(
+                inverse_depth(outputs["depth"] / norm),
+                inverse_depth(torch.where(m_eff, z, torch.zeros_like(z))),
+                m_eff,
+                cams,
+                self.num_train_data,
+                cfg.depth_pearson_min_pixels,
+                cfg.depth_loss_normalization,
+                cfg.depth_trim,
+            )
+            return lam * loss
+        u = 1.0 if cfg.depth_units == "scene" else 1.0 / float(self.kwargs["metadata"]["dataparser_scale"])
+        pred, target = outputs["depth"] * u, z * norm * u  # z-depth -> distance along the ray
+        if cfg.depth_loss == "mse" and cfg.depth_trim == 0:
+            return lam * masked_depth_mse(pred, target, m_eff, cfg.depth_loss_normalization)
+        return lam * pointwise_depth_loss(
+            cfg.depth_loss, pred, target, m_eff, cfg.depth_loss_normalization, cfg.depth_trim
+        )
 
     @torch.no_grad()
     def get_image_metrics_and_images(self, outputs, batch):
