@@ -24,6 +24,7 @@ import json
 import os
 import platform
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -282,30 +283,33 @@ def run_grid(out: Path, repeats: int, budget: float, gaussians, sizes, env, upda
             c for c in previous["cells"] if (c["gaussians"], c["size"]) in redo
         ]
         result["load_average_at_start"] = previous["load_average_at_start"]
-    for n in gaussians:
-        for width, height in sizes:
-            for impl in ("old", "new"):
-                cmd = [
-                    sys.executable,
-                    __file__,
-                    "--child",
-                    "grid-cell",
-                    "--impl",
-                    impl,
-                    "--old-module",
-                    str(old_module),
-                ]
-                cmd += ["--scene", str(scene), "--n", str(n), "--size", f"{width}x{height}"]
-                cmd += ["--repeats", str(repeats), "--budget", str(budget)]
-                proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-                if proc.returncode != 0:
-                    cell = {"impl": impl, "gaussians": n, "size": f"{width}x{height}", "error": proc.stderr[-2000:]}
-                else:
-                    cell = json.loads(proc.stdout.strip().splitlines()[-1])
-                cell["remeasured"] = update
-                result["cells"].append(cell)
-                print(json.dumps(cell), flush=True)
-                (out / "cpu_bench_raster.json").write_text(json.dumps(result, indent=2))
+    try:
+        for n in gaussians:
+            for width, height in sizes:
+                for impl in ("old", "new"):
+                    cmd = [
+                        sys.executable,
+                        __file__,
+                        "--child",
+                        "grid-cell",
+                        "--impl",
+                        impl,
+                        "--old-module",
+                        str(old_module),
+                    ]
+                    cmd += ["--scene", str(scene), "--n", str(n), "--size", f"{width}x{height}"]
+                    cmd += ["--repeats", str(repeats), "--budget", str(budget)]
+                    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        cell = {"impl": impl, "gaussians": n, "size": f"{width}x{height}", "error": proc.stderr[-2000:]}
+                    else:
+                        cell = json.loads(proc.stdout.strip().splitlines()[-1])
+                    cell["remeasured"] = update
+                    result["cells"].append(cell)
+                    print(json.dumps(cell), flush=True)
+                    (out / "cpu_bench_raster.json").write_text(json.dumps(result, indent=2))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)  # the scene copy and the old module
     result["load_average_at_end"] = os.getloadavg()
     (out / "cpu_bench_raster.json").write_text(json.dumps(result, indent=2))
     return result

@@ -41,14 +41,22 @@ def main() -> None:
         if not whl.name.startswith(SKIP_WHEELS):
             shutil.copy(whl, out / "wheels" / whl.name)
     shutil.copy(next((args.shared / "device").glob("gsplat_cuda-*.so")), out / "gsplat_cuda.so")
-    scene = out / "scene"
+    pack_scene(args.shared / "data" / "kitti_odom_sfnd", "2011_09_26_sfnd", out / "scene", args.downscale)
+    pack_half_prior(out)
+    total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"{out}: {total / 2**20:.1f} MiB")
+
+
+def pack_scene(kitti_root: Path, sequence: str, scene: Path, downscale: int = 1, max_points: int = 150_000) -> Path:
+    """The paper's sparse split of a KITTI fragment with its LiDAR depth stored sparsely and PyDNet-KITTI's raw output
+    at network resolution (`unpack_scene` rebuilds the scene from it)."""
     prepare_kitti(
-        args.shared / "data" / "kitti_odom_sfnd",
-        "2011_09_26_sfnd",
+        kitti_root,
+        sequence,
         scene,
         SplitSpec(subsample=2, test_every=5),
-        downscale=args.downscale,
-        max_points=150_000 // args.downscale**2,
+        downscale,
+        max_points=max_points // downscale**2,
     )
     stems, rows, cols, vals, counts = [], [], [], [], []
     for npy in sorted((scene / "lidar_depth").glob("*.npy")):
@@ -79,9 +87,7 @@ def main() -> None:
     np.savez_compressed(
         scene / "pydnet_raw.npz", seconds_per_frame=np.median(times), record=json.dumps(backend.record()), **raw
     )
-    pack_half_prior(out)
-    total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
-    print(f"{out}: {total / 2**20:.1f} MiB")
+    return scene
 
 
 def unpack_scene(packed: Path, work: Path) -> Path:

@@ -9,11 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
-from reliable_depth.data.kitti import SplitSpec, prepare_kitti
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ROOT / "scripts"
@@ -30,36 +28,14 @@ def scripts_importable(monkeypatch):
 def packed(tmp_path_factory) -> Path:
     """The paper's sparse split of the bundled frames in pack_gpu_inputs.py's format: LiDAR depth stored sparsely,
     PyDNet-KITTI's raw output at network resolution."""
-    from reliable_depth.io import read_image
-    from reliable_depth.prior import PyDNetBackend, scene_images
+    import importlib.util
 
+    # session-scoped, so before the autouse sys.path fixture: load the script by its path
+    spec = importlib.util.spec_from_file_location("pack_gpu_inputs", SCRIPTS / "pack_gpu_inputs.py")
+    pack_gpu_inputs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pack_gpu_inputs)
     scene = tmp_path_factory.mktemp("packed") / "scene"
-    prepare_kitti(
-        BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), downscale=4, max_points=800
-    )
-    stems, rows, cols, vals, counts = [], [], [], [], []
-    for npy in sorted((scene / "lidar_depth").glob("*.npy")):
-        d = np.load(npy)
-        r, c = np.nonzero(d)
-        stems.append(npy.stem)
-        rows.append(r.astype(np.uint16))
-        cols.append(c.astype(np.uint16))
-        vals.append(d[r, c])
-        counts.append(len(r))
-        npy.unlink()
-    (scene / "lidar_depth").rmdir()
-    np.savez_compressed(
-        scene / "lidar_sparse.npz",
-        stems=np.array(stems),
-        shape=np.array(d.shape),
-        counts=np.array(counts),
-        rows=np.concatenate(rows),
-        cols=np.concatenate(cols),
-        vals=np.concatenate(vals),
-    )
-    backend = PyDNetBackend()
-    raw = {p.stem: backend.raw_output(read_image(p)) for p in scene_images(scene)}
-    np.savez_compressed(scene / "pydnet_raw.npz", seconds_per_frame=0.05, record=json.dumps(backend.record()), **raw)
+    pack_gpu_inputs.pack_scene(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, downscale=4, max_points=800 * 16)
     return scene
 
 
