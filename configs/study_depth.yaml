@@ -34,6 +34,12 @@ stages:
     taus: [auto]
     seeds: [0]
     variants: [recipe]
+  recipe:
+    # the recipe, its global run and RGB-only on the test views (the first rows to report)
+    inits: [random]
+    taus: [recipe]
+    seeds: [0]
+    variants: [recipe]
   final:
     inits: [random]
     taus: [1.0, 0.18]

@@ -289,7 +289,14 @@ BEST = {"psnr": "max", "ssim": "max", "lpips": "min", "depth_abs_rel": "min", "d
 def collect_results(runs: Path) -> List[Dict]:
     from reliable_depth.io import read_json
 
-    return [read_json(p) for p in sorted(Path(runs).rglob("result.json"))]
+    records = []
+    for p in sorted(Path(runs).rglob("result.json")):
+        r = read_json(p)
+        # paths in a record are relative to its own folder (or absolute): resolve them for the reader
+        r["scene_path"] = str((p.parent / r.get("scene_path", ".")).resolve())
+        r["run"] = str((p.parent / r.get("run", ".")).resolve())
+        records.append(r)
+    return records
 
 
 def _mean_std(values: List[Optional[float]]):
@@ -606,8 +613,9 @@ def auto_tau_table(runs: Path, results: List[Dict], output: Path) -> str:
             digits={"tau": 2, "mae_in": 2, "mae_out": 2, "ratio": 3},
         )
         settings = summary["settings"]
-        meta_scene = [r["scene"] for r in results if r.get("scene_path") == settings["data"]]
-        grid = compact_rows(results, meta_scene[0], settings["method"]) if meta_scene else []
+        data = str(Path(settings["data"]).resolve())
+        meta_scene = [r["scene"] for r in results if r.get("scene_path") == data]
+        grid = compact_rows(results, meta_scene[0], settings["train"]["method"]) if meta_scene else []
         scored = [r for r in grid if r["tau"] != "RGB-only" and r.get("psnr") is not None]
         best = max(scored, key=lambda r: r["psnr"]) if scored else None
         note = (

@@ -118,10 +118,10 @@ class ReliableTrainer(Trainer):
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
-        _kill_point("after", step)
         keep = 1 if self.config.save_only_latest_checkpoint else max(1, self.config.keep_checkpoints)
         for old in checkpoint_steps(self.checkpoint_dir)[:-keep]:
             (self.checkpoint_dir / f"step-{old:09d}.ckpt").unlink(missing_ok=True)
+        _kill_point("after", step)
 
     def _load_checkpoint(self) -> None:
         """nerfstudio's loading (load_dir / load_step or load_checkpoint) plus the run state saved with it."""

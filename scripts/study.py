@@ -167,7 +167,21 @@ def run(args) -> None:
     study = load_study(args.study)
     work = Path(args.work)
     resolution = args.resolution or study.get("resolution", "full")
-    if resolution == "half":
+    if args.screen_taus:
+        study["stages"]["screen"]["taus"] = args.screen_taus
+    if args.jobs_per_gpu:
+        study["jobs_per_gpu"] = args.jobs_per_gpu
+    if resolution == "quarter":
+        # the CPU screening's scene: the bundled frames at 310x93; the protocol's prior stage runs PyDNet here
+        from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+        from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+
+        scene = work / "scene_quarter"
+        if not (scene / "transforms.json").exists():
+            prepare_kitti(
+                BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), 2, max_points=6000
+            )
+    elif resolution == "half":
         scene = work / "scene_half"
         if not scene.exists():
             scene = prepare_half_scene(Path(args.packed).parent, work)
@@ -181,6 +195,8 @@ def run(args) -> None:
     for stage in args.stages:
         sel = selection([out, Path(args.results)], study)
         smoke = {"random_points": 2000, "device": "cpu"} if args.smoke else None
+        if args.random_points:
+            smoke = {**(smoke or {}), "random_points": args.random_points}
         scene_of = val_scene if stage in VALIDATION_STAGES else scene
         # stages on one scene share one sweep folder, so their common RGB-only baseline is trained once per call
         folder = work / ("val" if stage in VALIDATION_STAGES else "test")
@@ -252,10 +268,11 @@ def _prestart_baselines(args, study, scene, val_scene, work) -> list:
     placeholder = {"lambda": {}, "recipe": None}
     threads, seen = [], set()
     for stage in args.stages[1:]:
-        if stage in VALIDATION_STAGES or "recipe" in study["stages"][stage]["variants"]:
+        if stage in VALIDATION_STAGES:
             continue
         folder = work / "test"
-        spec = {**study["stages"][stage], "variants": [study["stages"]["screen"]["variants"][0]]}
+        # the baseline depends on neither variant nor tau: any placeholder plans it
+        spec = {**study["stages"][stage], "variants": [study["stages"]["screen"]["variants"][0]], "taus": [1.0]}
         cfg = stage_sweep(
             {**study, "stages": {**study["stages"], stage: spec}}, stage, scene, folder, placeholder, args.iters
         )
@@ -314,7 +331,10 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--results", type=Path, default=RESULTS)
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
     r.add_argument("--prestart-baselines", action="store_true", help="later stages' baselines beside the first stage")
-    r.add_argument("--resolution", choices=["half", "full"], default=None, help="default: the study's `resolution`")
+    r.add_argument("--resolution", choices=["quarter", "half", "full"], default=None, help="default: the study's")
+    r.add_argument("--screen-taus", type=float, nargs="+", default=None, help="override the screen's taus")
+    r.add_argument("--jobs-per-gpu", type=int, default=None, help="override the study's jobs_per_gpu")
+    r.add_argument("--random-points", type=int, default=None, help="override train.random_points (CPU runs)")
     r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
     s = sub.add_parser("show")
     s.add_argument("--study", type=Path, default=STUDY)

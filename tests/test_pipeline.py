@@ -56,15 +56,15 @@ def quiet(*_):
 
 
 def test_resume_after_kills_at_chosen_points(scene, tmp_path):
-    """SIGKILL inside the supervised model's step-7 checkpoint save (the temporary file complete, not renamed): the
+    """SIGKILL inside the RGB-only model's step-8 checkpoint save (the temporary file complete, not renamed): the
     rerun finds no torn checkpoint, resumes from scratch of that stage's folder, and skips every finished stage."""
     out = tmp_path / "run"
-    proc = cli(scene, out, kill_at="during:7")
-    # the first training to save at step 7 is the RGB-only one
+    proc = cli(scene, out, kill_at="during:8")
+    # nerfstudio saves at multiples of save_every (8) and at the last step (15); the RGB-only model saves first
     assert proc.returncode == -9, proc.stdout[-2000:] + proc.stderr[-2000:]
     ckpts = out / "rgb" / "model" / "splatfacto-masked" / "run" / "nerfstudio_models"
     assert not list(ckpts.glob("*"))  # nothing in nerfstudio_models/, the temporary file beside it
-    assert list((ckpts.parent / ".checkpoint_tmp").glob("step-000000007.*.tmp"))
+    assert list((ckpts.parent / ".checkpoint_tmp").glob("step-000000008.*.tmp"))
     proc = cli(scene, out, kill_at="after:15")  # now: the RGB-only model finishes its final save, then dies
     assert proc.returncode == -9
     rgb_final = ckpts / "step-000000015.ckpt"
@@ -83,7 +83,7 @@ def test_resume_after_kills_at_chosen_points(scene, tmp_path):
 
 def test_torn_latest_checkpoint_falls_back_to_the_previous_one(scene, tmp_path):
     s = TrainSettings("splatfacto-masked", scene, 16, 0.0, None, 0, depth_dir="lidar_depth", device="cpu", save_every=4)
-    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:11")
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:12")
     code = (
         "import sys; from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
         f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.0, None, 0, depth_dir='lidar_depth', "
@@ -91,13 +91,13 @@ def test_torn_latest_checkpoint_falls_back_to_the_previous_one(scene, tmp_path):
     )
     assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == -9
     ckpts = tmp_path / "m" / "splatfacto-masked" / "run" / "nerfstudio_models"
-    assert [p.name for p in sorted(ckpts.glob("step-*.ckpt"))] == ["step-000000007.ckpt", "step-000000011.ckpt"]
-    latest = ckpts / "step-000000011.ckpt"
+    assert [p.name for p in sorted(ckpts.glob("step-*.ckpt"))] == ["step-000000008.ckpt", "step-000000012.ckpt"]
+    latest = ckpts / "step-000000012.ckpt"
     latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])  # a torn file, as an old save could leave
     logs = []
     train(s, tmp_path / "m", log=logs.append)
-    assert any("step-000000011.ckpt is torn or unreadable" in line for line in logs)
-    assert any("resuming" in line and "from step 7" in line for line in logs)
+    assert any("step-000000012.ckpt is torn or unreadable" in line for line in logs)
+    assert any("resuming" in line and "from step 8" in line for line in logs)
     assert (ckpts / "step-000000015.ckpt").exists() and (ckpts.parent / "torn_checkpoints" / latest.name).exists()
 
 
@@ -108,13 +108,13 @@ def _gaussians(run: Path) -> dict:
 
 
 def test_a_resumed_training_continues_exactly(scene, tmp_path):
-    """Killed right after the step-7 save and resumed: the parameters move after the resume and the final model is
+    """Killed right after the step-8 save and resumed: the parameters move after the resume and the final model is
     the uninterrupted run's (Splatfacto's load used to leave the optimizers on orphaned tensors: nothing moved)."""
     s = TrainSettings(
         "splatfacto-masked", scene, 16, 0.05, None, 0, depth_dir="lidar_depth", device="cpu", save_every=8
     )
     train(s, tmp_path / "straight", log=quiet)
-    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:7")
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:8")
     code = (
         "from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
         f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.05, None, 0, depth_dir='lidar_depth', "
@@ -155,22 +155,31 @@ def test_changed_inputs_rerun_and_alignments_do_not_overwrite_each_other(scene, 
     run_pipeline(settings(scene, out, iters=8), log=quiet)
     rgb = json.loads((out / "rgb" / "manifest.json").read_text())["stages"]
     aligned = scene / rgb["align"]["outputs"]["depth_dir"]
-    # A file of the aligned prior changed under the manifest (by hand, another tool): alignment and the supervised
-    # model run again; the RGB-only model does not read the prior and is kept.
+    # A file of the aligned prior changed under the manifest (by hand, another tool): the alignment runs again and
+    # restores it (the old manifest only checked that files existed, and trained on whatever was there).
     f = sorted(aligned.glob("*.npy"))[0]
-    np.save(f, np.load(f) * 0.5)
+    original = np.load(f)
+    np.save(f, original * 0.5)
     logs = []
     run_pipeline(settings(scene, out, iters=8), log=logs.append)
     text = "\n".join(logs)
-    assert "[run ] align (outputs changed)" in text and "[skip] train_rgb" in text and "[run ] train_masked" in text
-    # Another alignment setting writes its own folder: the first one is untouched.
+    assert "[run ] align (outputs changed)" in text and "[skip] train_rgb" in text
+    np.testing.assert_array_equal(np.load(f), original)
+    # The supervised model was trained on exactly this content (same alignment key): kept.
+    assert "[skip] train_masked" in text
+    # Another alignment setting writes its own folder and retrains the supervised model; the first one is untouched.
     before = {p.name: p.stat().st_mtime_ns for p in aligned.glob("*.npy")}
-    cfg = settings(scene, tmp_path / "robust", iters=8)
+    cfg = settings(scene, out, iters=8)
     cfg.align.fit = "robust"
-    run_pipeline(cfg, log=quiet)
-    other = json.loads((tmp_path / "robust" / "rgb" / "manifest.json").read_text())["stages"]["align"]
+    logs.clear()
+    run_pipeline(cfg, log=logs.append)
+    text = "\n".join(logs)
+    assert "[run ] align (settings or inputs changed)" in text and "[run ] train_masked" in text
+    assert "[skip] train_rgb" in text  # the RGB-only model never reads the prior
+    other = json.loads((out / "rgb" / "manifest.json").read_text())["stages"]["align"]
     assert other["outputs"]["depth_dir"] != rgb["align"]["outputs"]["depth_dir"]
     assert {p.name: p.stat().st_mtime_ns for p in aligned.glob("*.npy")} == before
+    assert json.loads((out / "summary.json").read_text())["settings"]["align"]["fit"] == "robust"
 
 
 @pytest.mark.parametrize(
@@ -232,7 +241,9 @@ def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path, monkeyp
     expected = max(eligible, key=lambda r: r["ratio"])["tau"] if eligible else 1.0
     assert summary["tau"] == expected == summary["mask"]["tau"]
     tables = experiment_report(out, tmp_path / "report")
-    assert f"auto tau = {expected:g}" in tables["auto_tau"] and "<- auto" in tables["auto_tau"]
+    assert f"auto tau = {expected:g}" in tables["auto_tau"]
+    # the chosen grid row is marked; tau 1 (no tau separated) is not a grid row
+    assert ("<- auto" in tables["auto_tau"]) == (expected in [r["tau"] for r in grid])
 
 
 def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
