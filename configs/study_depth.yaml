@@ -31,7 +31,7 @@ stages:
     # the recipe's form at its lambda with tau auto (filled in by scripts/study.py from the screen)
     iters: 3000
     inits: [random]
-    taus: [auto]
+    taus: [0.18, auto]   # 0.18 repeats a screen run where the screen had it (skipped: same keys)
     seeds: [0]
     variants: [recipe]
   recipe:

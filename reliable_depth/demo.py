@@ -1,57 +1,70 @@
 """`reliable-depth demo` (`make demo`): the whole protocol on the bundled real KITTI frames, then the report.
 
-On a CPU: 310x93 images, short schedules (about 10 minutes on 2 cores). On a GPU: the bundled 621x187 frames,
-longer schedules and three random-mask seeds; gsplat's CUDA kernels are used automatically.
+It runs the recommended recipe of the depth-supervision study (configs/recommended.yaml, docs/study.md): on a CPU at
+310x93 with its iterations; on a GPU the bundled 621x187 frames, 3000 iterations and three random-mask seeds
+(gsplat's CUDA kernels).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
-from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
-from reliable_depth.data.kitti import KittiFragment
-from reliable_depth.pipeline import PriorConfig, TrainConfig
-from reliable_depth.sweep import AblationSpec, SceneSpec, SweepConfig
+from reliable_depth.sweep import SweepConfig
 
-DEMO_ROWS = (
-    ("RGB-only", {"mask_kind": None}),
-    ("global (tau 1)", {"mask_kind": "low", "tau": 1.0}),
-    ("masked (tau 0.18)", {"mask_kind": "low", "tau": 0.18}),
-    ("high-error (matched)", {"mask_kind": "high", "tau": 0.18}),
-    ("random (matched)", {"mask_kind": "random", "tau": 0.18}),
-)
+RECOMMENDED = Path(__file__).resolve().parent.parent / "configs" / "recommended.yaml"
+"""The recommended recipe (docs/study.md): a sweep config of the bundled scene that the demo runs."""
 
 
 def demo_config(output: Path, gpu: bool) -> SweepConfig:
-    return SweepConfig(
+    """configs/recommended.yaml with the demo's output folder; on a GPU the bundled frames at 621x187, 60k LiDAR
+    seeds, 3000 iterations and three random-mask seeds (gsplat's CUDA kernels)."""
+    from reliable_depth.io import DataError
+    from reliable_depth.sweep import load_sweep_config
+
+    if not RECOMMENDED.exists():
+        raise DataError(f"{RECOMMENDED}: the recommended recipe is not there (run the demo from a repository checkout)")
+    from reliable_depth.data.bundled import BUNDLED_ROOT
+
+    cfg = load_sweep_config(RECOMMENDED)
+    scene = cfg.scenes[0]  # the recipe names the bundled frames from the repository root; any cwd works here
+    scene = dataclasses.replace(scene, kitti=dataclasses.replace(scene.kitti, root=BUNDLED_ROOT))
+    cfg = dataclasses.replace(
+        cfg,
         name="demo-sfnd",
         output=str(output),
-        scenes=[
-            SceneSpec(
-                name="sfnd",
-                kitti=KittiFragment(
-                    root=BUNDLED_ROOT,
-                    sequence=BUNDLED_SEQUENCE,
-                    subsample=2,
-                    test_every=5,
-                    downscale=1 if gpu else 2,
-                    max_points=60_000 if gpu else 6000,
-                ),
-            )
-        ],
-        methods=["splatfacto-masked"],
-        taus=[0.18, 1.0],
-        # The paper's lambda = 0.1 is in its scenes' units (175-frame fragments auto-scaled into the unit box); this
-        # 30-frame scene is ~17x smaller, so the same squared depth error weighs ~300x more. 0.01 keeps the term
-        # from swamping the RGB loss (docs/benchmarks.md shows 0.003 to 0.1).
-        lambdas=[0.01],
-        seeds=[0],
-        prior=PriorConfig(backend="pydnet"),
-        train=TrainConfig(iters=3000 if gpu else 300, device="cuda" if gpu else "cpu"),
-        ablation=AblationSpec(tau=0.18, lam=0.01, kinds=["high", "random"], mask_seeds=[0, 1, 2] if gpu else [0]),
         executor="sequential",
+        scenes=[scene],
+        train=dataclasses.replace(cfg.train, device="cpu"),
     )
+    if gpu:
+        kitti = dataclasses.replace(scene.kitti, downscale=1, max_points=60_000)
+        cfg = dataclasses.replace(
+            cfg,
+            scenes=[dataclasses.replace(scene, kitti=kitti)],
+            train=dataclasses.replace(cfg.train, iters=3000, device="cuda", random_points=50_000),
+            ablation=dataclasses.replace(cfg.ablation, mask_seeds=[0, 1, 2]) if cfg.ablation else None,
+        )
+    return cfg
+
+
+def demo_rows(cfg: SweepConfig):
+    """(label, fields to match) of the demo's table: RGB-only, the recipe's global and masked runs, the ablation."""
+    v = cfg.variants[0].name
+    rows = [("RGB-only", {"mask_kind": None})]
+    for tau in sorted({float(t) for t in cfg.taus if t != "auto"}, reverse=True):
+        label = f"{v}, global (tau 1)" if tau == 1.0 else f"{v}, masked (tau {tau:g})"
+        rows.append((label, {"mask_kind": "low", "tau": tau}))
+    if cfg.ablation is not None:
+        for kind in cfg.ablation.kinds:
+            rows.append(
+                (
+                    f"{v}, {kind}-error (matched)" if kind == "high" else f"{v}, {kind} (matched)",
+                    {"mask_kind": kind, "tau": cfg.ablation.tau},
+                )
+            )
+    return rows
 
 
 def run_demo(output: Path, device: str = "auto") -> str:
@@ -80,14 +93,16 @@ def run_demo(output: Path, device: str = "auto") -> str:
     prior_report(scene, report)
     anchor_density_report(anchor_density(scene), report)
     results = collect_results(output / "runs")
-    # The protocol validated each job's mask on the test views; the demo shows the tau 0.18 one.
-    low = next(j for j in jobs if j.mask_kind == "low" and j.tau == 0.18)
+    # The protocol validated each job's mask on the test views; the demo shows the recipe's masked one.
+    low = next(
+        (j for j in jobs if j.mask_kind == "low" and j.tau != 1.0), next(j for j in jobs if j.kind != "baseline")
+    )
     validation = read_json(Path(low.run) / "validation" / "validation.json")
     write_json(report / "validation.json", validation)
     mask_validation_tables(validation, report)
     experiment_report(output / "runs", report)
     rows = []
-    for label, match in DEMO_ROWS:
+    for label, match in demo_rows(cfg):
         agg = aggregate(results, **match)
         if agg:
             rows.append({"run": label, **agg})

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Dict, List, Optional
 
+import numpy as np
 import yaml
 
 from reliable_depth.decode import decode, to_plain
@@ -317,6 +318,47 @@ def show(args) -> None:
     print(json.dumps(to_plain(selection(Path(args.results), study)), indent=1))
 
 
+def figure(args) -> None:
+    """PSNR and AbsRel per loss form (its selected lambda) for RGB-only, global (tau 1) and masked runs of a stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from reliable_depth.report import save_figure
+
+    study = load_study(args.study)
+    jobs = list(finished(args.stage, Path(args.results)).values())
+    sel = selection(Path(args.results), study)
+    forms = [v["name"] for v in study["stages"]["screen"]["variants"]]
+    rgb = [r for r in jobs if r.get("variant") is None]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    views = "validation" if args.stage in VALIDATION_STAGES else "test"
+    for ax, metric, name in zip(
+        axes, ("psnr", "depth_abs_rel"), (f"PSNR (dB), {views} views", f"AbsRel, {views} views")
+    ):
+        width = 0.38
+        for k, (label, pick) in enumerate(
+            (("global (tau 1)", lambda r: r.get("tau") == 1.0), ("masked (tau < 1)", lambda r: (r.get("tau") or 1) < 1))
+        ):
+            vals = []
+            for f in forms:
+                rs = [r for r in jobs if r.get("variant") == f and pick(r) and r.get("lambda") == sel["lambda"].get(f)]
+                vals.append(np.mean([r["metrics"][metric] for r in rs]) if rs else np.nan)
+            ax.bar(np.arange(len(forms)) + (k - 0.5) * width, vals, width, label=label)
+        if rgb:
+            ax.axhline(np.mean([r["metrics"][metric] for r in rgb]), color="k", ls="--", lw=1, label="RGB-only")
+        ax.set_xticks(np.arange(len(forms)), [f"{f}\n(lambda {sel['lambda'].get(f, float('nan')):g})" for f in forms])
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_ylabel(name)
+        lo = np.nanmin([b.get_height() for b in ax.patches] + ([ax.lines[0].get_ydata()[0]] if ax.lines else []))
+        ax.set_ylim(bottom=lo * 0.9 if metric == "psnr" else 0)
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"{study['name']}, stage {args.stage} ({jobs[0].get('card', '') if jobs else ''})", fontsize=9)
+    save_figure(fig, Path(args.out))
+    print(args.out)
+
+
 def main(argv: Optional[List[str]] = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -339,8 +381,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     s = sub.add_parser("show")
     s.add_argument("--study", type=Path, default=STUDY)
     s.add_argument("--results", type=Path, default=RESULTS)
+    f = sub.add_parser("figure")
+    f.add_argument("--stage", default="final")
+    f.add_argument("--study", type=Path, default=STUDY)
+    f.add_argument("--results", type=Path, default=RESULTS)
+    f.add_argument("--out", type=Path, default=Path("docs/study_psnr_absrel.png"))
     args = parser.parse_args(argv)
-    {"run": run, "show": show}[args.cmd](args)
+    {"run": run, "show": show, "figure": figure}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -247,3 +247,18 @@ def test_a_failed_job_does_not_stop_the_others(tmp_path, scene):
     finally:
         pipeline.mask_stage = real
     assert len(_results(tmp_path / "out")) == 2  # the baseline and the tau 1 job finished
+
+
+def test_the_demo_runs_the_recommended_recipe():
+    """configs/recommended.yaml is a sweep of the bundled scene; the demo's CPU and GPU configs are that sweep."""
+    from reliable_depth.demo import RECOMMENDED, demo_config, demo_rows
+
+    recipe = load_sweep_config(RECOMMENDED)
+    for gpu in (False, True):
+        cfg = demo_config(Path("/tmp/demo_out"), gpu)
+        assert cfg.variants == recipe.variants and cfg.taus == recipe.taus and cfg.inits == recipe.inits
+        assert (cfg.train.device == "cuda") == gpu and cfg.scenes[0].kitti.downscale == (1 if gpu else 2)
+        baselines, supervised = plan(cfg)
+        labels = [label for label, _ in demo_rows(cfg)]
+        assert labels[0] == "RGB-only" and len(labels) == 1 + len({float(t) for t in cfg.taus}) + len(cfg.ablation.kinds)
+        assert len(baselines) == 1 and supervised

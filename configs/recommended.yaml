@@ -1,0 +1,23 @@
+# The recommended recipe of the depth-supervision study (docs/study.md; chosen by the study's stated rule on
+# validation views, never the test views): Splatfacto from a random initialisation (no ground-truth depth), the
+# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1, next to its global run and RGB-only, plus the
+# matched-ratio ablation. On the bundled frames at the CPU screening's size; `make demo` runs it (and on a GPU at
+# 621x187, 3000 iterations). From the repository root:
+#   reliable-depth sweep --config configs/recommended.yaml
+name: recommended
+output: runs/recommended
+scenes:
+  - name: sfnd
+    kitti: {root: reliable_depth/assets/kitti_sfnd, sequence: 2011_09_26_sfnd, subsample: 2, test_every: 5,
+            downscale: 2, max_points: 6000}
+methods: [splatfacto-masked]
+inits: [random]
+taus: [1.0, 0.18]
+lambdas: [0.1]
+seeds: [0]
+variants:
+  - {name: inverse-l1, model: {depth_loss: inverse-l1}}
+prior: {backend: pydnet}
+train: {iters: 1000, random_points: 10000}
+ablation: {tau: 0.18, lam: 0.1, kinds: [high, random], mask_seeds: [0]}
+executor: sequential
