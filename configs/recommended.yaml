@@ -1,7 +1,7 @@
 # The recommended recipe of the depth-supervision study (docs/study.md; chosen by the study's stated rule on
 # validation views, never the test views): Splatfacto from a random initialisation (no ground-truth depth), the
-# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1, next to its global run and RGB-only, plus the
-# matched-ratio ablation. On the bundled frames at the CPU screening's size; `make demo` runs it (and on a GPU at
+# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1, the mask at tau auto (chosen per RGB-only model
+# on its training views), next to its global run and RGB-only, plus the matched-ratio ablation at the paper's 0.18. On the bundled frames at the CPU screening's size; `make demo` runs it (and on a GPU at
 # 621x187, 3000 iterations). From the repository root:
 #   reliable-depth sweep --config configs/recommended.yaml
 name: recommended
@@ -12,7 +12,7 @@ scenes:
             downscale: 2, max_points: 6000}
 methods: [splatfacto-masked]
 inits: [random]
-taus: [1.0, 0.18]
+taus: [1.0, auto]
 lambdas: [0.1]
 seeds: [0]
 variants:

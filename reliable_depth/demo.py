@@ -53,17 +53,24 @@ def demo_rows(cfg: SweepConfig):
     """(label, fields to match) of the demo's table: RGB-only, the recipe's global and masked runs, the ablation."""
     v = cfg.variants[0].name
     rows = [("RGB-only", {"mask_kind": None})]
-    for tau in sorted({float(t) for t in cfg.taus if t != "auto"}, reverse=True):
-        label = f"{v}, global (tau 1)" if tau == 1.0 else f"{v}, masked (tau {tau:g})"
-        rows.append((label, {"mask_kind": "low", "tau": tau}))
+    for tau in cfg.taus:
+        if tau == "auto":
+            rows.append((f"{v}, masked (tau auto)", {"mask_kind": "low", "tau_setting": "auto"}))
+        elif float(tau) == 1.0:
+            rows.append((f"{v}, global (tau 1)", {"mask_kind": "low", "tau": 1.0, "tau_setting": None}))
+        else:
+            rows.append((f"{v}, masked (tau {tau:g})", {"mask_kind": "low", "tau": float(tau), "tau_setting": None}))
     if cfg.ablation is not None:
-        for kind in cfg.ablation.kinds:
-            rows.append(
-                (
-                    f"{v}, {kind}-error (matched)" if kind == "high" else f"{v}, {kind} (matched)",
-                    {"mask_kind": kind, "tau": cfg.ablation.tau},
-                )
-            )
+        a = cfg.ablation
+        rows.append((f"{v}, masked (tau {a.tau:g})", {"mask_kind": "low", "tau": a.tau, "tau_setting": None}))
+        for kind in a.kinds:
+            label = f"{v}, high-error (matched)" if kind == "high" else f"{v}, {kind} (matched)"
+            rows.append((label, {"mask_kind": kind, "tau": a.tau}))
+    unique = []
+    for row in rows:  # the ablation's masked run may already be a row of the grid
+        if row[0] not in [r[0] for r in unique]:
+            unique.append(row)
+    return unique
     return rows
 
 

@@ -75,8 +75,11 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
         rec = max(eligible, key=lambda r: r["metrics"]["psnr"])
         out["recipe"] = {"variant": rec["variant"], "lambda": rec["lambda"], "tau": rec["tau"]}
         val = [r for r in finished("validate", results).values() if r.get("variant") == rec["variant"]]
-        candidates = [(rec["metrics"]["psnr"], rec["tau"])] + [(r["metrics"]["psnr"], r["tau"]) for r in val]
-        out["recipe"]["tau"] = max(candidates)[1]
+        # an auto run stands for the procedure (tau chosen per baseline), not for the value it chose here
+        candidates = [(rec["metrics"]["psnr"], rec["tau"])] + [
+            (r["metrics"]["psnr"], "auto" if r.get("tau_setting") == "auto" else r["tau"]) for r in val
+        ]
+        out["recipe"]["tau"] = max(candidates, key=lambda c: c[0])[1]
         out["recipe"]["tau_candidates"] = [{"psnr": p, "tau": t} for p, t in candidates]
     out["complete"] = bool(out["complete"])
     return out

@@ -69,7 +69,10 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
         (("    data:", "    dta:"), r"scenes\[0\]: unknown key 'dta'"),
         (("taus: [0.5, 1.0]", "taus: [0.5, 1.5]"), r"taus\[1\]: 1.5 is not a threshold in \(0, 1\]"),
         (("lambdas: [0.05]", "lambdas: [-0.1]"), r"lambdas\[0\]: -0.1 is not a positive depth weight"),
-        (("methods: [splatfacto-masked]", "methods: [nerfacto]"), r"methods\[0\]: 'nerfacto' is not one of splatfacto-masked"),
+        (
+            ("methods: [splatfacto-masked]", "methods: [nerfacto]"),
+            r"methods\[0\]: 'nerfacto' is not one of splatfacto-masked",
+        ),
         (("iters: 12", "iters: 0"), "train.iters: must be a positive integer, got 0"),
         (("iters: 12", "iters: true"), r"train.iters: True is not an integer"),
         (("jobs_per_gpu: 1", "jobs_per_gpu: 0"), "jobs_per_gpu: 0 is not a positive integer or auto"),
@@ -260,5 +263,7 @@ def test_the_demo_runs_the_recommended_recipe():
         assert (cfg.train.device == "cuda") == gpu and cfg.scenes[0].kitti.downscale == (1 if gpu else 2)
         baselines, supervised = plan(cfg)
         labels = [label for label, _ in demo_rows(cfg)]
-        assert labels[0] == "RGB-only" and len(labels) == 1 + len({float(t) for t in cfg.taus}) + len(cfg.ablation.kinds)
+        assert labels[0] == "RGB-only" and len(labels) == len(set(labels)) >= 1 + len(cfg.taus) + len(
+            cfg.ablation.kinds
+        )
         assert len(baselines) == 1 and supervised
