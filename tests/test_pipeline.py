@@ -262,3 +262,50 @@ def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
     assert events[0].stat().st_size == size  # the second run wrote nothing into the first run's log
     assert sorted(first.glob("events.out.tfevents.*")) == events and list(second.glob("events.out.tfevents.*"))
     assert json.loads((second / "timing.json").read_text())["iterations"] == 12
+
+
+def test_a_colmap_scene_end_to_end(scene, tmp_path):
+    """The paper's Bicycle path on a COLMAP-style scene (transforms.json, images, colmap/sparse/0; no LiDAR, no PLY):
+    colmap-anchors -> align --anchors colmap_depth -> pipeline -> report. Validation reports n/a (no dense ground
+    truth) instead of failing at `lidar_depth/...: depth map not found`, and nerfstudio asks no question."""
+    import shutil
+
+    from conftest import build_colmap_model
+
+    from reliable_depth.data.colmap import colmap_anchor_maps
+    from reliable_depth.report import experiment_report
+
+    work = tmp_path / "colmap_scene"
+    shutil.copytree(scene, work)
+    build_colmap_model(work, stride=7)
+    shutil.rmtree(work / "lidar_depth")
+    (work / "points3D.ply").unlink()
+    meta = json.loads((work / "transforms.json").read_text())
+    meta.pop("ply_file_path")
+    (work / "transforms.json").write_text(json.dumps(meta))
+    colmap_anchor_maps(work)
+    cfg = settings(work, tmp_path / "run", iters=6)
+    cfg.align.anchors = "colmap_depth"
+    logs = []
+    summary = run_pipeline(cfg, log=logs.append)
+    assert any("validation: n/a" in line for line in logs)
+    assert summary["validation"]["status"] == "n/a" and summary["masked"]["psnr"] > 5
+    tables = experiment_report(tmp_path / "run", tmp_path / "report")
+    assert tables and (tmp_path / "report").is_dir()
+
+
+def test_the_prior_stage_builds_depth_anything_on_the_runs_device(monkeypatch):
+    """Issue 13, defect 1: the pipeline built Depth Anything V2 without a device, so on a GPU machine the paper's
+    prior ran on the CPU. PriorConfig.setup passes the run's device."""
+    from reliable_depth import prior
+    from reliable_depth.pipeline import PriorConfig
+
+    seen = {}
+
+    class Recorder:
+        def __init__(self, checkpoint=None, model="small", batch_size=4, device=None):
+            seen.update(checkpoint=checkpoint, model=model, device=device)
+
+    monkeypatch.setattr(prior, "DepthAnythingV2Backend", Recorder)
+    PriorConfig(backend="depth-anything-v2", model="base").setup("cuda")
+    assert seen == {"checkpoint": None, "model": "base", "device": "cuda"}
