@@ -50,9 +50,7 @@ def test_the_readme_tour_runs_as_written(tmp_path):
     work = tmp_path / "repo"
     work.mkdir()
     (work / "reliable_depth").symlink_to(REPO / "reliable_depth")
-    script = "set -euo pipefail\n" + "\n".join(
-        shorten(c) for c in tour_commands() if not c.startswith("ns-viewer")
-    )
+    script = "set -euo pipefail\n" + "\n".join(shorten(c) for c in tour_commands() if not c.startswith("ns-viewer"))
     proc = subprocess.run(["bash", "-c", script], cwd=work, env=env, capture_output=True, text=True, timeout=1500)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert (work / "eval.json").exists()
