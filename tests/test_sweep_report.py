@@ -169,6 +169,9 @@ def test_sweep_with_submitit_local_executor_reuses_the_baseline(tmp_path, scene)
     assert len(masks) == 2 and all(base["key"][:8] in m for m in masks)
     table = (tmp_path / "out" / "results.md").read_text()
     assert table.count("\n") == 2 + 3 and "RGB-only" in table
+    # every job is the pipeline's protocol: its mask is validated like `pipeline`'s (sweeps used to skip it)
+    for job in jobs[1:]:
+        assert json.loads((Path(job.run) / "validation" / "validation.json").read_text())["mask"]
     before = {r: r.stat().st_mtime_ns for r in results}
     logs = []
     again = run_sweep(path, log=logs.append)  # a rerun redoes nothing: every stage is skipped
