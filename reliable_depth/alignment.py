@@ -20,14 +20,13 @@ from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 
+from reliable_depth.data.scene import CLIPPED_DIR, LIDAR_DIR
+from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR as ALIGNED_DIR
 from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_depth, write_json, write_mask, write_npy
 from reliable_depth.prior import PRIORS_DIR, load_prior_record, prior_key, scene_images
 
 Space = Literal["depth", "disparity"]
 Fit = Literal["lsq", "robust"]
-ALIGNED_DIR = "depth_prior"
-LIDAR_DIR = "lidar_depth"
-CLIPPED_DIR = "clipped"
 MIN_FIT_ANCHORS = 10
 """Fewest anchors a frame needs for an ok fit: with 2 or 3 a line fits them exactly (MAE 0) and says nothing."""
 

@@ -11,7 +11,7 @@ import dataclasses
 import math
 import typing
 from pathlib import Path
-from typing import Any, Dict, Literal, Tuple, Union, get_args, get_origin
+from typing import Any, Dict, Literal, Union, get_args, get_origin
 
 from reliable_depth.io import DataError
 
@@ -135,6 +135,3 @@ def to_plain(obj) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     return obj
-
-
-__all__ = ["decode", "decode_value", "field_types", "to_plain", "Tuple"]

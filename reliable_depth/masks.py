@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from reliable_depth.data.dataparser import MASKS_DIR
+from reliable_depth.data.scene import MASKS_DIR, RENDERS_DIR
 from reliable_depth.io import (
     DataError,
     atomic_path,
@@ -42,7 +42,6 @@ from reliable_depth.io import (
 )
 
 MaskKind = Literal["low", "high", "random", "dim"]
-RENDERS_DIR = "renders"
 
 
 _LOADED: Optional[Dict] = None

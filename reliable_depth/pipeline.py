@@ -17,7 +17,6 @@ its newest readable checkpoint (written atomically; see reliable_depth/trainer.p
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import json
 import math
@@ -31,7 +30,7 @@ import tyro
 
 from reliable_depth.data.scene import Scene, fingerprint
 from reliable_depth.decode import field_types, to_plain
-from reliable_depth.io import DataError, read_json, write_json
+from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_json, write_json
 
 Method = Literal["splatfacto-masked", "mipnerf360-masked"]
 METHODS = ("splatfacto-masked", "mipnerf360-masked")
@@ -76,14 +75,6 @@ class PriorConfig:
 
     def folder_name(self) -> str:
         return self.name or self.backend
-
-    def identity(self) -> Dict:
-        """What names the network: backend, model and the checkpoint file's identity (size and mtime)."""
-        ckpt = None
-        if self.checkpoint is not None:
-            p = Path(self.checkpoint)
-            ckpt = {"path": str(p.resolve()), "fingerprint": fingerprint([p]) if p.exists() else "missing"}
-        return {"backend": self.backend, "model": self.model, "checkpoint": ckpt, "name": self.folder_name()}
 
     def check_files(self, where: str = "prior") -> None:
         """The checkpoint exists (checked before a run starts; a config may name weights of another machine)."""
@@ -477,19 +468,12 @@ TRAIN_KEY_FILE = "train_key.json"
 
 
 def _readable_checkpoint(path: Path) -> bool:
-    try:
-        from reliable_depth.io import check_checkpoint  # the full check, where the io module has it
-    except ImportError:
-        check_checkpoint = None
-    try:
-        if check_checkpoint is not None:
-            check_checkpoint(path)
-            return True
-        import zipfile
+    from reliable_depth.io import check_checkpoint
 
-        with zipfile.ZipFile(path) as z:
-            return z.testzip() is None
-    except Exception:  # noqa: BLE001 - any failure to read means "do not resume from it"
+    try:
+        check_checkpoint(path)
+        return True
+    except DataError:  # torn, truncated or not a checkpoint: do not resume from it
         return False
 
 
@@ -718,22 +702,21 @@ def auto_tau(
     gt = [read_depth(gt_dir / f"{s}.npy") for s in stems]
     rows = [{"tau": t, **split_stats([e < t for e in errors], prior, gt)} for t in grid]
 
-    def finite(x):
-        return x is not None and math.isfinite(x)
-
+    keys = ("mask_fraction", "ratio", "mae_in", "mae_out")
+    rows = [{"tau": r["tau"], **{k: json_number(r[k]) for k in keys}} for r in rows]  # n/a (NaN or None) -> None
     ok = [
         r
         for r in rows
-        if finite(r["mask_fraction"]) and r["mask_fraction"] >= min_coverage and finite(r["ratio"]) and r["ratio"] > 1
+        if r["mask_fraction"] is not None
+        and r["mask_fraction"] >= min_coverage
+        and r["ratio"] is not None
+        and r["ratio"] > 1
     ]
     best = max(ok, key=lambda r: r["ratio"]) if ok else None
     return {
         "tau": best["tau"] if best else 1.0,
         "criterion": f"max MAE ratio on the training views with coverage >= {min_coverage}",
-        "grid": [
-            {k: (r[k] if finite(r[k]) else None) for k in ("tau", "mask_fraction", "ratio", "mae_in", "mae_out")}
-            for r in rows
-        ],
+        "grid": [{k: r[k] for k in ("tau", "mask_fraction", "ratio", "mae_in", "mae_out")} for r in rows],
     }
 
 
@@ -852,7 +835,7 @@ def run_protocol(
     cfg.check()
     scene = Scene.at(cfg.data)
     base_dir = Path(layout.baseline)
-    _ensure_writable(base_dir)
+    ensure_writable_dir(base_dir, "output")
     base_manifest = Manifest(base_dir / "manifest.json")
     t = cfg.train
     prior = prior_stage(scene, base_manifest, cfg.prior, t.resolved_device(), log)
@@ -899,7 +882,7 @@ def run_protocol(
         if layout.run is None:
             return result
         out = Path(layout.run)
-        _ensure_writable(out)
+        ensure_writable_dir(out, "output")
         manifest = Manifest(out / "manifest.json")
         tau = cfg.mask.tau
         if tau == "auto":
@@ -960,9 +943,7 @@ def run_pipeline(cfg: PipelineConfig, log: Log = print) -> Dict:
     Layout: RUN/manifest.json (mask, validation, supervised stages), RUN/rgb/ (prior, alignment and RGB-only stages:
     manifest.json, model/, eval.json, result.json), RUN/masked/ (model/, eval.json, result.json), RUN/validation/.
     """
-    cfg.check()
     out = Path(cfg.output)
-    _ensure_writable(out)
     res = run_protocol(cfg, Layout(baseline=out / "rgb", run=out, supervised=out / "masked"), log)
     summary = {
         "settings": to_plain(cfg),
@@ -976,25 +957,3 @@ def run_pipeline(cfg: PipelineConfig, log: Log = print) -> Dict:
     }
     write_json(out / "summary.json", summary)
     return summary
-
-
-def _ensure_writable(folder: Path) -> None:
-    try:
-        from reliable_depth.io import ensure_writable_dir
-    except ImportError:
-        ensure_writable_dir = None
-    if ensure_writable_dir is not None:
-        ensure_writable_dir(folder, "output")
-        return
-    folder = Path(folder)
-    for parent in [folder, *folder.parents]:
-        if parent.exists() and not parent.is_dir():
-            raise DataError(
-                f"output: {parent} is a file" + ("" if parent == folder else f", {folder} would be below it")
-            )
-    folder.mkdir(parents=True, exist_ok=True)
-    if not os.access(folder, os.W_OK):
-        raise DataError(f"output: {folder} is not writable")
-
-
-__all__ = ["PipelineConfig", "run_pipeline", "run_protocol", "dataclasses"]

@@ -20,12 +20,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from reliable_depth.data.scene import PRIORS_DIR
 from reliable_depth.io import DataError, ensure_writable_dir, read_image, read_json, sha1_file, write_json, write_npy
 
 Sense = Literal["disparity", "depth"]
 ASSETS = Path(__file__).resolve().parent / "assets"
 PYDNET_KITTI = ASSETS / "models" / "pydnet_kitti" / "mobile_pydnet_pruned35.tflite"
-PRIORS_DIR = "priors"
 
 
 IDENTITY_KEYS = ("backend", "model", "checkpoint", "checkpoint_id", "input_size", "sense")

@@ -41,7 +41,6 @@ from reliable_depth.pipeline import (
 )
 
 Executor = Literal["sequential", "local-gpus", "slurm", "submitit-local"]
-EXECUTORS = ("sequential", "local-gpus", "slurm", "submitit-local")
 
 
 @dataclass
@@ -383,7 +382,9 @@ def execute(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=p
     if cfg.executor == "sequential":
         failures = []
         for job in baselines + supervised:
-            if job.kind == "supervised" and any(f[0].label() == _baseline_of(job).label() for f in failures):
+            if job.kind == "supervised" and any(
+                f[0].kind == "baseline" and f[0].group() == job.group() for f in failures
+            ):
                 failures.append((job, "its baseline failed"))
                 continue
             log(f"[job ] {job.label()}")
@@ -400,10 +401,6 @@ def execute(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=p
         run_local(cfg, baselines, supervised, log)
     else:
         _run_submitit(cfg, baselines, supervised, log)
-
-
-def _baseline_of(job: Job) -> Job:
-    return Job("baseline", job.scene, job.scene_path, job.method, job.init, job.seed, job.baseline)
 
 
 def _raise_failures(failures) -> None:
@@ -547,7 +544,8 @@ def run_local(
             if on_done is not None:
                 on_done(job, ok)
         if not running and queue and all(j.kind == "supervised" and j.group() not in done_groups for j in queue):
-            break  # nothing can start: should not happen (baselines come first)
+            failures += [(j, "its baseline was not queued") for j in queue]  # reported, not silently dropped
+            break
     wall = time.perf_counter() - t_start
     _raise_failures(failures)
     return {"wall_seconds": wall, "job_seconds": times, "slots": len(slots), "jobs_per_gpu": per_gpu}

@@ -81,7 +81,6 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
         ]
         out["recipe"]["tau"] = max(candidates, key=lambda c: c[0])[1]
         out["recipe"]["tau_candidates"] = [{"psnr": p, "tau": t} for p, t in candidates]
-    out["complete"] = bool(out["complete"])
     return out
 
 

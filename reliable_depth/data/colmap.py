@@ -12,9 +12,8 @@ from typing import Dict, Optional
 import numpy as np
 from tqdm import tqdm
 
+from reliable_depth.data.scene import COLMAP_ANCHORS_DIR
 from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_json, write_json, write_npy
-
-COLMAP_ANCHORS_DIR = "colmap_depth"
 
 
 def colmap_anchor_maps(scene: Path, colmap_dir: Optional[Path] = None, output: str = COLMAP_ANCHORS_DIR) -> Dict:

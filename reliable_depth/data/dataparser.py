@@ -22,10 +22,9 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, Nerfst
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
 
+from reliable_depth.data.scene import CLIPPED_DIR, MASKS_DIR
 from reliable_depth.io import DataError
 
-MASKS_DIR = "masks"
-CLIPPED_DIR = "clipped"
 """Subfolder of the depth folder with one clip mask per prior, <stem>.png (255 = clipped at max_depth)."""
 CPU_SEED_POINTS = 10_000
 """Seed-point cap of max_seed_points = -1 without CUDA: the torch rasterizer's cost per iteration grows steeply with

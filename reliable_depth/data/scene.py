@@ -9,6 +9,8 @@
     SCENE/masks/<name>/                     reliability mask sets (build-mask, pipeline)
     SCENE/renders/<key>/                    renders of a trained model (shared by its masks)
 
+These folder names are declared here once; the stage modules import them.
+
 Splits come from nerfstudio's own dataparser, so they are what training sees whatever layout the scene uses.
 """
 
@@ -28,6 +30,8 @@ DEFAULT_ALIGNED_DIR = "depth_prior"
 ALIGNED_ROOT = "aligned"
 MASKS_DIR = "masks"
 RENDERS_DIR = "renders"
+CLIPPED_DIR = "clipped"
+"""Inside an aligned-prior folder: <stem>.png, 255 where the aligned prior was clipped at max_depth."""
 
 
 def fingerprint(paths: Iterable[Path]) -> str:
