@@ -27,6 +27,17 @@ stages:
       - {name: log-l1, model: {depth_loss: log-l1}, lambdas: [0.05, 0.5]}
       - {name: pearson, model: {depth_loss: pearson}, lambdas: [0.05, 0.5]}
       - {name: patch-pearson, model: {depth_loss: patch-pearson}, lambdas: [0.05, 0.5]}
+  options:
+    # the peers' other knobs on the recipe's form and lambda, global (tau 1), validation views; the best one that beats
+    # the recipe's own global screen run (at no worse AbsRel than the MSE bar) joins the recipe before `validate`
+    iters: 3000
+    inits: [random]
+    taus: [1.0]
+    seeds: [0]
+    variants:
+      - {name: exp, of: recipe, model: {depth_lambda_schedule: exponential}, final_ratio: 0.01}  # Inria 3DGS: 1 -> 0.01
+      - {name: trim5, of: recipe, model: {depth_trim: 0.05}}  # Street Gaussians: largest 5 % errors left out
+      - {name: no-sky, of: recipe, model: {supervise_clipped: false}}  # pixels clipped at 80 m not supervised
   validate:
     # the recipe's form at its lambda with tau auto (filled in by scripts/study.py from the screen)
     iters: 3000

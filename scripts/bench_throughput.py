@@ -260,7 +260,12 @@ def main(argv: Optional[List[str]] = None) -> None:
     parser.add_argument("--smoke", action="store_true", help="the CPU check: 10 iterations, 2 jobs, N = 1, 2")
     parser.add_argument("--iters", type=int, help="iterations per training (default 1000; smoke 10)")
     parser.add_argument("--jobs", type=int, help="trainings per measurement, seeds 0..jobs-1 (default 8; smoke 2)")
-    parser.add_argument("--ns", type=int, nargs="+", help="processes at once (default 1 2 4 8; smoke 1 2)")
+    parser.add_argument(
+        "--ns",
+        type=int,
+        nargs="+",
+        help="processes at once, measured in this order, 1 first (default 1 2 4 8; smoke 1 2)",
+    )
     parser.add_argument("--repeat", type=int, help="N = 1 jobs run again for the spread (default 2; smoke 1)")
     parser.add_argument("--warmup-iters", type=int, help="iterations of the untimed warm-up job (default 50; 0: none)")
     parser.add_argument("--budget-s", type=float, help="skip measurements that would end after this many seconds")
@@ -268,7 +273,8 @@ def main(argv: Optional[List[str]] = None) -> None:
     smoke = args.smoke
     iters = args.iters or (10 if smoke else 1000)
     n_jobs = args.jobs or (2 if smoke else 8)
-    ns = sorted(set(args.ns or ((1, 2) if smoke else (1, 2, 4, 8))))
+    # measured in the order given (1 first): `--ns 1 8 4 2` measures the likely best N before the budget runs out
+    ns = list(dict.fromkeys(args.ns or ((1, 2) if smoke else (1, 2, 4, 8))))
     repeat = args.repeat if args.repeat is not None else (1 if smoke else 2)
     warmup = args.warmup_iters if args.warmup_iters is not None else (0 if smoke else 50)
     for flag, value in (("--iters", iters), ("--jobs", n_jobs), *(("--ns", n) for n in ns)):
@@ -277,7 +283,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     if repeat < 0 or repeat > n_jobs or warmup < 0:
         parser.error(f"--repeat {repeat} must be in 0..--jobs ({n_jobs}); --warmup-iters {warmup} must be >= 0")
     if ns[0] != 1:
-        parser.error("--ns: must include 1 (every other N is compared with it)")
+        parser.error("--ns: must start with 1 (every other N is compared with it)")
     if not (args.scene / "transforms.json").exists():
         parser.error(f"--scene {args.scene}: not a packed scene (no transforms.json); run scripts/pack_gpu_inputs.py")
 

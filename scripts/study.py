@@ -31,7 +31,7 @@ from reliable_depth.io import read_json, write_json
 
 STUDY = Path("configs/study_depth.yaml")
 RESULTS = Path("docs/results/study")
-VALIDATION_STAGES = ("screen", "validate")
+VALIDATION_STAGES = ("screen", "validate", "options")
 HELD_OUT_POSITIONS = (2, 7)
 """0-based positions among the 12 training views held out as validation views (the 3rd and 8th: each between two
 training views, one in each half of the drive)."""
@@ -74,7 +74,28 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
     if eligible:
         rec = max(eligible, key=lambda r: r["metrics"]["psnr"])
         out["recipe"] = {"variant": rec["variant"], "lambda": rec["lambda"], "tau": rec["tau"]}
-        val = [r for r in finished("validate", results).values() if r.get("variant") == rec["variant"]]
+        # an option of the `options` stage (tau 1) joins the recipe if it beats the recipe's own global screen run
+        bar = (mse or {}).get("metrics", {}).get("depth_abs_rel", 1e9)
+        own = [
+            r
+            for r in screen.values()
+            if r.get("variant") == rec["variant"] and r.get("lambda") == rec["lambda"] and r.get("tau") == 1.0
+        ]
+        options = {v["name"]: v for v in study["stages"].get("options", {}).get("variants", []) if isinstance(v, dict)}
+        tried = [r for r in finished("options", results).values() if r.get("variant") in options]
+        better = [
+            r
+            for r in tried
+            if own
+            and r["metrics"]["psnr"] > own[0]["metrics"]["psnr"]
+            and (r["metrics"].get("depth_abs_rel") or 1e9) <= bar
+        ]
+        if better:
+            win = max(better, key=lambda r: r["metrics"]["psnr"])
+            out["recipe"]["option"] = win["variant"]
+            out["recipe"]["model"] = recipe_option(options[win["variant"]], forms, out["recipe"], "selection")["model"]
+        name = recipe_variant(out["recipe"], forms)["name"]
+        val = [r for r in finished("validate", results).values() if r.get("variant") == name]
         # an auto run stands for the procedure (tau chosen per baseline), not for the value it chose here
         candidates = [(rec["metrics"]["psnr"], rec["tau"])] + [
             (r["metrics"]["psnr"], "auto" if r.get("tau_setting") == "auto" else r["tau"]) for r in val
@@ -82,6 +103,33 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
         out["recipe"]["tau"] = max(candidates, key=lambda c: c[0])[1]
         out["recipe"]["tau_candidates"] = [{"psnr": p, "tau": t} for p, t in candidates]
     return out
+
+
+def recipe_option(v: Dict, forms: Dict, recipe: Optional[Dict], stage: str) -> Dict:
+    """A variant of the recipe: its loss form and lambda with `model` options added. `final_ratio` sets an exponential
+    schedule's last weight as a fraction of the recipe's lambda (Inria 3DGS: 1.0 -> 0.01 is a ratio of 0.01)."""
+    if recipe is None:
+        raise SystemExit(f"stage {stage}: the recipe is not chosen yet (run the screen stage first)")
+    unknown = set(v) - {"name", "of", "model", "final_ratio"}
+    if unknown or "name" not in v:
+        raise SystemExit(f"stage {stage}: a recipe option takes name, of, model, final_ratio (got {sorted(v)})")
+    base = forms[recipe["variant"]]
+    model = {**base.get("model", {}), **v.get("model", {})}
+    if "final_ratio" in v:
+        model["depth_lambda_final"] = recipe["lambda"] * float(v["final_ratio"])
+    return {"name": v["name"], "model": model, "lambdas": [recipe["lambda"]]}
+
+
+def recipe_variant(recipe: Dict, forms: Dict) -> Dict:
+    """The recipe as a sweep variant: its form at its lambda, with the option that joined it (if any)."""
+    form = forms[recipe["variant"]]
+    if recipe.get("option"):
+        return {
+            "name": f"{recipe['variant']}+{recipe['option']}",
+            "model": recipe["model"],
+            "lambdas": [recipe["lambda"]],
+        }
+    return {**form, "lambdas": [recipe["lambda"]]}
 
 
 def stage_sweep(
@@ -111,7 +159,9 @@ def stage_sweep(
         elif v == "recipe":
             if recipe is None:
                 raise SystemExit(f"stage {stage}: the recipe is not chosen yet (run the screen stage first)")
-            variants.append({**forms[recipe["variant"]], "lambdas": [recipe["lambda"]]})
+            variants.append(recipe_variant(recipe, forms))
+        elif isinstance(v, dict) and v.get("of") == "recipe":
+            variants.append(recipe_option(v, forms, recipe, stage))
         else:
             variants.append(v)
     variants = variants[:max_variants] if max_variants else variants

@@ -40,12 +40,51 @@ def test_shipped_configs_parse(path):
     assert baselines and masked
 
 
-def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
-    """configs/study_depth.yaml: every stage decodes into a sweep once a selection exists (the screen's lambdas)."""
+def _study_module():
     import sys
 
     sys.path.insert(0, str(CONFIGS.parent / "scripts"))
     import study
+
+    return study
+
+
+def test_study_selection_adopts_an_option_only_when_it_beats_the_recipe(tmp_path):
+    """The stated rule on made-up validation records: an option joins the recipe when its validation PSNR beats the
+    recipe's own global screen run at no worse AbsRel than the MSE bar; later stages then train the combined variant."""
+    from reliable_depth.io import write_json
+
+    study = _study_module()
+    spec = study.load_study(CONFIGS / "study_depth.yaml")
+
+    def rec(variant, lam, tau, psnr, absrel):
+        return {"variant": variant, "lambda": lam, "tau": tau, "metrics": {"psnr": psnr, "depth_abs_rel": absrel}}
+
+    screen = {
+        "a": rec("mse", 0.01, 1.0, 16.0, 0.40),
+        "b": rec("inverse-l1", 0.1, 1.0, 16.4, 0.39),
+        "c": rec("pearson", 0.05, 1.0, 16.6, 0.45),  # better PSNR, worse AbsRel than the MSE bar: not eligible
+    }
+    write_json(tmp_path / "study_screen.json", {"jobs": screen})
+    sel = study.selection(tmp_path, spec)
+    assert sel["recipe"]["variant"] == "inverse-l1" and "option" not in sel["recipe"]
+
+    options = {"x": rec("exp", 0.1, 1.0, 16.5, 0.38), "y": rec("trim5", 0.1, 1.0, 16.9, 0.41)}  # trim5: AbsRel > bar
+    write_json(tmp_path / "study_options.json", {"jobs": options})
+    sel = study.selection(tmp_path, spec)
+    assert sel["recipe"]["option"] == "exp"
+    assert sel["recipe"]["model"]["depth_lambda_schedule"] == "exponential"
+    assert sel["recipe"]["model"]["depth_lambda_final"] == 0.1 * 0.01
+    seeds = study.stage_sweep(spec, "seeds", tmp_path, tmp_path / "s", sel).variants
+    assert [v.name for v in seeds] == ["inverse-l1+exp"] and seeds[0].model["depth_loss"] == "inverse-l1"
+
+    write_json(tmp_path / "study_options.json", {"jobs": {"x": rec("exp", 0.1, 1.0, 16.3, 0.38)}})  # below 16.4
+    assert "option" not in study.selection(tmp_path, spec)["recipe"]
+
+
+def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
+    """configs/study_depth.yaml: every stage decodes into a sweep once a selection exists (the screen's lambdas)."""
+    study = _study_module()
 
     spec = study.load_study(CONFIGS / "study_depth.yaml")
     forms = [v["name"] for v in spec["stages"]["screen"]["variants"]]
@@ -57,8 +96,12 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
         sizes[stage] = len(supervised)
         # screening stages may be shorter; every stage whose rows are reported trains the study's iterations
         expected = spec["stages"][stage].get("iters", spec["iters"])
-        assert cfg.train.iters == expected and (stage in ("screen", "validate") or expected >= 10000)
+        assert cfg.train.iters == expected and (stage in study.VALIDATION_STAGES or expected >= 10000)
     assert sizes["screen"] == 2 * 2 * len(forms) and sizes["final"] == 2 * len(forms)
+    options = study.stage_sweep(spec, "options", tmp_path, tmp_path / "o", sel).variants
+    assert sizes["options"] == len(options) and all(v.lambdas == [0.01] for v in options)
+    # each option keeps the recipe's loss form and adds its own settings
+    assert {v.model["depth_loss"] for v in options} == {spec["stages"]["screen"]["variants"][-1]["model"]["depth_loss"]}
     assert sizes["seeds"] == 2 * 2  # seeds 1 and 2 x (global, the recipe's tau)
 
 
