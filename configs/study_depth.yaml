@@ -38,6 +38,19 @@ stages:
       - {name: exp, of: recipe, model: {depth_lambda_schedule: exponential}, final_ratio: 0.01}  # Inria 3DGS: 1 -> 0.01
       - {name: trim5, of: recipe, model: {depth_trim: 0.05}}  # Street Gaussians: largest 5 % errors left out
       - {name: no-sky, of: recipe, model: {supervise_clipped: false}}  # pixels clipped at 80 m not supervised
+  align-depth:
+    # the prior's alignment in depth space with the robust fit (docs/priors.md: the lowest MAE and AbsRel against
+    # LiDAR of the four fits) instead of the disparity-space least squares, whose positive shift caps the aligned
+    # depth at 1/shift (about 11-14 m on these frames); then sky pixels reach the 80 m clip and no-sky has pixels
+    # to leave out. Validation views, reported beside the options (the rule adopts model options only).
+    iters: 3000
+    inits: [random]
+    taus: [1.0]
+    seeds: [0]
+    align: {space: depth, fit: robust}
+    variants:
+      - recipe
+      - {name: no-sky, of: recipe, model: {supervise_clipped: false}}
   validate:
     # the recipe's form at its lambda with tau auto (filled in by scripts/study.py from the screen)
     iters: 3000
@@ -62,6 +75,12 @@ stages:
     taus: [1.0, 0.18]
     seeds: [0]
     variants: [mse, recipe]
+  lidar-seeds:
+    # the lidar stage's recipe rows with seeds 1 and 2 (their spread; nothing is selected from them)
+    inits: [lidar]
+    taus: [1.0, 0.18]
+    seeds: [1, 2]
+    variants: [recipe]
   seeds:
     inits: [random]
     taus: [recipe]

@@ -31,7 +31,7 @@ from reliable_depth.io import read_json, write_json
 
 STUDY = Path("configs/study_depth.yaml")
 RESULTS = Path("docs/results/study")
-VALIDATION_STAGES = ("screen", "validate", "options")
+VALIDATION_STAGES = ("screen", "validate", "options", "align-depth")
 HELD_OUT_POSITIONS = (2, 7)
 """0-based positions among the 12 training views held out as validation views (the 3rd and 8th: each between two
 training views, one in each half of the drive)."""
@@ -253,6 +253,8 @@ def run(args) -> None:
         scene_of = val_scene if stage in VALIDATION_STAGES else scene
         # stages on one scene share one sweep folder, so their common RGB-only baseline is trained once per call
         folder = work / ("val" if stage in VALIDATION_STAGES else "test")
+        if {"prior", "align"} & set(study["stages"][stage]):
+            folder = folder.with_name(f"{folder.name}-{stage}")  # another prior: its runs would replace the others'
         cfg = stage_sweep(study, stage, scene_of, folder, sel, args.iters, smoke, 2 if args.smoke else None)
         prepare_scenes(cfg)
         baselines, supervised = plan(cfg)
