@@ -393,7 +393,10 @@ def figure(args) -> None:
     ):
         width = 0.38
         for k, (label, pick) in enumerate(
-            (("global (tau 1)", lambda r: r.get("tau") == 1.0), ("masked (tau < 1)", lambda r: (r.get("tau") or 1) < 1))
+            (
+                ("global (tau 1)", lambda r: r.get("tau") == 1.0),
+                ("masked (fixed tau < 1)", lambda r: (r.get("tau") or 1) < 1 and r.get("tau_setting") != "auto"),
+            )
         ):
             vals = []
             for f in forms:
@@ -402,7 +405,7 @@ def figure(args) -> None:
             ax.bar(np.arange(len(forms)) + (k - 0.5) * width, vals, width, label=label)
         if rgb:
             ax.axhline(np.mean([r["metrics"][metric] for r in rgb]), color="k", ls="--", lw=1, label="RGB-only")
-        ax.set_xticks(np.arange(len(forms)), [f"{f}\n(lambda {sel['lambda'].get(f, float('nan')):g})" for f in forms])
+        ax.set_xticks(np.arange(len(forms)), [f"{f}\n\u03bb {sel['lambda'].get(f, float('nan')):g}" for f in forms])
         ax.tick_params(axis="x", labelsize=7)
         ax.set_ylabel(name)
         lo = np.nanmin([b.get_height() for b in ax.patches] + ([ax.lines[0].get_ydata()[0]] if ax.lines else []))
