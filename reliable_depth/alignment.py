@@ -14,6 +14,7 @@ anchors for an ok fit; frames that fail keep an all-zero (invalid) map and say w
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Literal, Optional, Tuple
@@ -308,6 +309,10 @@ def load_inputs(scene: Path, prior: Optional[str], space: Optional[Space], ancho
     return name, record, space, stems, maps, anchors
 
 
+SATURATION_WARN = 0.05
+"""align_scene warns when more than this share of the anchors lies beyond the aligned prior's largest depth."""
+
+
 def align_scene(
     scene: Path,
     prior: Optional[str] = None,
@@ -337,7 +342,7 @@ def align_scene(
     fit_masks = [subsample_anchors(a, num_anchors, rng) for a in anchors]
     fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
     frames, fit_stats, held_stats = {}, [], []
-    n_clipped = n_pixels = 0
+    n_clipped = n_pixels = n_far = n_anchor = 0
     for s, m, a, fm, ff in zip(stems, maps, anchors, fit_masks, fits):
         aligned, clipped = align_and_clip(m, ff, space, max_depth)
         write_npy(out / f"{s}.npy", aligned)
@@ -353,6 +358,14 @@ def align_scene(
         }
         entry.update({k: json_number(st[k]) for k in ("mae", "abs_rel", "rmse")})
         entry["clipped_fraction"] = float(clipped.mean())
+        # A fit can cap the depth below the anchors' range (disparity space with a positive shift: z <= 1/t), so
+        # the far field and sky are supervised at the cap; the share of anchors (within max_depth: beyond it the
+        # clip is meant) beyond the map's largest depth says how much of the scene that is.
+        far = a[(a > 0) & (a <= max_depth)]
+        top = float(aligned.max()) if ff.status == "ok" else 0.0
+        entry["prior_max_depth"] = top
+        entry["anchors_beyond_prior"] = float((far > top * (1 + 1e-3)).mean()) if far.size and top > 0 else 0.0
+        n_far, n_anchor = n_far + int(round(entry["anchors_beyond_prior"] * far.size)), n_anchor + far.size
         entry["status"] = ff.status
         if num_anchors is not None:
             held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st
@@ -377,7 +390,16 @@ def align_scene(
         **{k: json_number(v) if k != "n" else v for k, v in pooled(fit_stats).items()},
         "clipped_fraction": n_clipped / n_pixels if n_pixels else 0.0,
         "clipped_dir": CLIPPED_DIR,
+        "anchors_beyond_prior": n_far / n_anchor if n_anchor else 0.0,
     }
+    if overall["anchors_beyond_prior"] > SATURATION_WARN:
+        tops = [f["prior_max_depth"] for f in ok]
+        warnings.warn(
+            f"{out / 'alignment.json'}: {100 * overall['anchors_beyond_prior']:.1f} % of the anchors lie beyond the "
+            f"aligned prior's largest depth ({min(tops):.1f}-{max(tops):.1f} m per frame, {space}/{fit} fit): far "
+            "structure and sky are supervised at that depth, not at their own (docs/study.md, the prior's far range)",
+            stacklevel=2,
+        )
     if num_anchors is not None:
         overall.update({f"heldout_{k}": json_number(v) if k != "n" else v for k, v in pooled(held_stats).items()})
     overall["seconds"] = time.perf_counter() - t0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import warnings
 
 import cv2
 import numpy as np
@@ -192,3 +193,23 @@ def test_clip_record_marks_the_pixels_cut_at_max_depth(tmp_path):
         total += expected.sum()
     assert rec["overall"]["clipped_fraction"] == pytest.approx(total / (3 * preds[0].size))
     assert json.loads((scene / "depth_prior" / "alignment.json").read_text())["overall"]["clipped_dir"] == "clipped"
+
+
+def test_a_prior_that_saturates_short_of_the_anchors_is_reported(tmp_path):
+    """A disparity prior that flattens beyond 15 m (as PyDNet does on KITTI) fits with the far anchors beyond the
+    aligned map's largest depth: the record counts them and alignment warns; an exact prior reports none."""
+    depths, anchors = synthetic(n_frames=2)
+    flat = make_scene_with_prior(tmp_path / "flat", [1.0 / np.minimum(d, 15.0) for d in depths], anchors, "disparity")
+    with pytest.warns(UserWarning, match="beyond the aligned prior's largest depth"):
+        rec = align_scene(flat, space="disparity")
+    tops = [rec["frames"][f"{i:06d}"]["prior_max_depth"] for i in range(2)]
+    assert all(t < 40 for t in tops)  # the fit cannot reach the anchors' 60 m (least squares lands near 29 m)
+    far = sum(int((a[a > 0] > t * 1.001).sum()) for a, t in zip(anchors, tops))
+    expected = far / sum(int((a > 0).sum()) for a in anchors)
+    assert rec["overall"]["anchors_beyond_prior"] == pytest.approx(expected) and expected > 0.5
+
+    exact = make_scene_with_prior(tmp_path / "exact", [1.0 / d for d in depths], anchors, "disparity")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rec = align_scene(exact, space="disparity")
+    assert rec["overall"]["anchors_beyond_prior"] == 0.0
