@@ -51,6 +51,14 @@ stages:
     variants:
       - recipe
       - {name: no-sky, of: recipe, model: {supervise_clipped: false}}
+  screen-seeds:
+    # each form at its selected lambda over 3 seeds, global and tau 0.18, validation views: how stable the one-seed
+    # selection is (reported beside it; the rules above are not changed by it)
+    iters: 3000
+    inits: [random]
+    taus: [1.0, 0.18]
+    seeds: [0, 1, 2]
+    variants: [all]
   validate:
     # the recipe's form at its lambda with tau auto (filled in by scripts/study.py from the screen)
     iters: 3000
@@ -80,6 +88,12 @@ stages:
     inits: [lidar]
     taus: [1.0, 0.18]
     seeds: [1, 2]
+    variants: [recipe]
+  recipe-3seeds:
+    # the recipe and seeds stages as one sweep (all three seeds' baselines at once): what one short device call fits
+    inits: [random]
+    taus: [recipe]
+    seeds: [0, 1, 2]
     variants: [recipe]
   seeds:
     inits: [random]

@@ -31,7 +31,7 @@ from reliable_depth.io import read_json, write_json
 
 STUDY = Path("configs/study_depth.yaml")
 RESULTS = Path("docs/results/study")
-VALIDATION_STAGES = ("screen", "validate", "options", "align-depth")
+VALIDATION_STAGES = ("screen", "validate", "options", "align-depth", "screen-seeds")
 HELD_OUT_POSITIONS = (2, 7)
 """0-based positions among the 12 training views held out as validation views (the 3rd and 8th: each between two
 training views, one in each half of the drive)."""
@@ -246,7 +246,7 @@ def run(args) -> None:
     device = card()
     threads = _prestart_baselines(args, study, scene, val_scene, work) if args.prestart_baselines else []
     for stage in args.stages:
-        sel = selection([out, Path(args.results)], study)
+        sel = selection([out, Path(args.selection_from or args.results)], study)
         smoke = {"random_points": 2000, "device": "cpu"} if args.smoke else None
         if args.random_points:
             smoke = {**(smoke or {}), "random_points": args.random_points}
@@ -263,7 +263,7 @@ def run(args) -> None:
         record = {
             "stage": stage,
             "card": device,
-            "iters": study["iters"],
+            "iters": args.iters or study["stages"][stage].get("iters") or study["iters"],
             "resolution": resolution,
             "jobs": dict(have),
             "calls": [],
@@ -309,7 +309,7 @@ def run(args) -> None:
             shutil.copy(folder / "results.md", out / f"results_{stage}.md")
         if time.time() > deadline - args.job_s:
             break
-    print(json.dumps(selection([out, Path(args.results)], study), indent=1))
+    print(json.dumps(selection([out, Path(args.selection_from or args.results)], study), indent=1))
 
 
 def _prestart_baselines(args, study, scene, val_scene, work) -> list:
@@ -429,6 +429,12 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--study", type=Path, default=STUDY)
     r.add_argument("--results", type=Path, default=RESULTS)
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
+    r.add_argument(
+        "--selection-from",
+        type=Path,
+        default=None,
+        help="take the selection (lambdas, recipe) from this results folder's validation stages, e.g. the CPU screening",
+    )
     r.add_argument("--prestart-baselines", action="store_true", help="later stages' baselines beside the first stage")
     r.add_argument("--resolution", choices=["quarter", "half", "full"], default=None, help="default: the study's")
     r.add_argument("--screen-taus", type=float, nargs="+", default=None, help="override the screen's taus")
