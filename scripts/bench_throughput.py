@@ -161,15 +161,21 @@ def compare(measurement: Dict, reference: Dict) -> None:
     measurement["throughput_vs_n1"] = tph / ref if tph and ref else None
 
 
-def skip_reason(last: Optional[Dict], n_jobs: int, now: float, deadline: Optional[float]) -> Optional[str]:
-    """Why a measurement of `n_jobs` jobs is skipped under the budget (None: run it). Its wall time is predicted
-    from the last measurement (`last`, None before N = 1, which always starts) scaled by the job count: no further
-    speed-up from more processes is assumed."""
+def skip_reason(
+    last: Optional[Dict], n_jobs: int, now: float, deadline: Optional[float], n: int = 1, predict: str = "flat"
+) -> Optional[str]:
+    """Why a measurement of `n_jobs` jobs at `n` processes is skipped under the budget (None: run it). Its wall time is
+    predicted from the last measurement (`last`, None before N = 1, which always starts) scaled by the job count and,
+    with predict 'flat', no further speed-up from more processes (safe); with 'linear', a speed-up in proportion to
+    n over the last N (optimistic: a short call can reach a large N after N = 1; one that overruns is marked
+    incomplete)."""
     if last is None or deadline is None:
         return None
     if not last["complete"]:
         return "budget (the previous measurement did not complete)"
     predicted = last["wall_seconds"] * n_jobs / len(last["jobs"])
+    if predict == "linear" and n > last["n"]:
+        predicted *= last["n"] / n
     if now + predicted > deadline:
         return f"budget (predicted {predicted:.0f} s, {max(0.0, deadline - now):.0f} s left)"
     return None
@@ -268,6 +274,12 @@ def main(argv: Optional[List[str]] = None) -> None:
     )
     parser.add_argument("--repeat", type=int, help="N = 1 jobs run again for the spread (default 2; smoke 1)")
     parser.add_argument("--warmup-iters", type=int, help="iterations of the untimed warm-up job (default 50; 0: none)")
+    parser.add_argument(
+        "--predict",
+        choices=["flat", "linear"],
+        default="flat",
+        help="budget check before each N: flat (no speed-up assumed) or linear (in proportion to N; optimistic)",
+    )
     parser.add_argument("--budget-s", type=float, help="skip measurements that would end after this many seconds")
     args = parser.parse_args(argv)
     smoke = args.smoke
@@ -302,6 +314,7 @@ def main(argv: Optional[List[str]] = None) -> None:
         "ns": ns,
         "repeat": repeat,
         "budget_s": args.budget_s,
+        "predict": args.predict,
         "job": "sweep baseline: splatfacto-masked RGB-only training + test-view evaluation, seed = job index",
         "measurements": [],
     }
@@ -320,7 +333,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     plan_ += [(f"N={n}", n, seeds) for n in ns[1:]]
     reference, last = None, None
     for label, n, job_seeds in plan_:
-        why = skip_reason(last, len(job_seeds), time.time(), deadline)
+        why = skip_reason(last, len(job_seeds), time.time(), deadline, n, args.predict)
         if why is not None:
             results["measurements"].append({"label": label, "n": n, "skipped": why})
             print(f"[skip] {label}: {why}")

@@ -184,6 +184,9 @@ def test_throughput_budget_skips_what_cannot_finish():
     assert skip_reason(last, 8, 60.0, 150.0).startswith("budget")  # 60 + 100 > 150
     assert skip_reason(last, 2, 60.0, 150.0) is None  # the 2-job repeat: 25 s
     assert skip_reason({**last, "complete": False}, 8, 0.0, 1e9).startswith("budget")
+    # linear: N = 8 after N = 1 is predicted at an eighth of its wall time; flat keeps the whole of it
+    assert skip_reason({**last, "n": 1}, 8, 60.0, 150.0, n=8, predict="linear") is None
+    assert skip_reason({**last, "n": 1}, 8, 60.0, 150.0, n=8, predict="flat").startswith("budget")
 
 
 def test_throughput_smoke(packed, tmp_path):
