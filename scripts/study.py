@@ -150,6 +150,10 @@ def stage_sweep(
     recipe = sel.get("recipe")
     variants = []
     spec_variants = list(spec["variants"])
+    needs_selection = stage != "screen" and any(not (isinstance(v, dict) and "of" not in v) for v in spec_variants)
+    if needs_selection and not sel.get("complete") and not max_variants:
+        # a recipe chosen from part of the screen (a call that ended early) would not be the stated rule's choice
+        raise SystemExit(f"stage {stage}: the screen is not complete (finish it first; its finished jobs are kept)")
     for v in spec.pop("variants"):
         if v == "all":
             variants += [{**forms[n], "lambdas": [sel["lambda"][n]]} for n in forms if n in sel["lambda"]]

@@ -75,6 +75,9 @@ def test_study_selection_adopts_an_option_only_when_it_beats_the_recipe(tmp_path
     assert sel["recipe"]["option"] == "exp"
     assert sel["recipe"]["model"]["depth_lambda_schedule"] == "exponential"
     assert sel["recipe"]["model"]["depth_lambda_final"] == 0.1 * 0.01
+    with pytest.raises(SystemExit, match="screen is not complete"):  # 3 of the 6 forms screened
+        study.stage_sweep(spec, "seeds", tmp_path, tmp_path / "s", sel)
+    sel["complete"] = True
     seeds = study.stage_sweep(spec, "seeds", tmp_path, tmp_path / "s", sel).variants
     assert [v.name for v in seeds] == ["inverse-l1+exp"] and seeds[0].model["depth_loss"] == "inverse-l1"
 
@@ -88,7 +91,11 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
 
     spec = study.load_study(CONFIGS / "study_depth.yaml")
     forms = [v["name"] for v in spec["stages"]["screen"]["variants"]]
-    sel = {"lambda": {f: 0.01 for f in forms}, "recipe": {"variant": forms[-1], "lambda": 0.01, "tau": 0.18}}
+    sel = {
+        "lambda": {f: 0.01 for f in forms},
+        "complete": True,
+        "recipe": {"variant": forms[-1], "lambda": 0.01, "tau": 0.18},
+    }
     sizes = {}
     for stage in spec["stages"]:
         cfg = study.stage_sweep(spec, stage, tmp_path, tmp_path / stage, sel)
