@@ -364,8 +364,9 @@ def align_scene(
         far = a[(a > 0) & (a <= max_depth)]
         top = float(aligned.max()) if ff.status == "ok" else 0.0
         entry["prior_max_depth"] = top
-        entry["anchors_beyond_prior"] = float((far > top * (1 + 1e-3)).mean()) if far.size and top > 0 else 0.0
-        n_far, n_anchor = n_far + int(round(entry["anchors_beyond_prior"] * far.size)), n_anchor + far.size
+        beyond = int((far > top * (1 + 1e-3)).sum()) if top > 0 else 0
+        entry["anchors_beyond_prior"] = beyond / far.size if far.size else 0.0
+        n_far, n_anchor = n_far + beyond, n_anchor + far.size
         entry["status"] = ff.status
         if num_anchors is not None:
             held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st

@@ -66,16 +66,12 @@ def selection(results=RESULTS, study: Optional[Dict] = None) -> Dict:
     # the AbsRel bar: the best global (tau 1) MSE run of the screen
     mse_global = [r for r in screen.values() if r.get("variant") == "mse" and r.get("tau") == 1.0]
     mse = max(mse_global, key=lambda r: r["metrics"]["psnr"]) if mse_global else None
-    eligible = [
-        r
-        for r in best.values()
-        if mse is None or (r["metrics"].get("depth_abs_rel") or 1e9) <= mse["metrics"].get("depth_abs_rel", 1e9)
-    ]
+    bar = mse["metrics"].get("depth_abs_rel", 1e9) if mse else 1e9
+    eligible = [r for r in best.values() if (r["metrics"].get("depth_abs_rel") or 1e9) <= bar]
     if eligible:
         rec = max(eligible, key=lambda r: r["metrics"]["psnr"])
         out["recipe"] = {"variant": rec["variant"], "lambda": rec["lambda"], "tau": rec["tau"]}
         # an option of the `options` stage (tau 1) joins the recipe if it beats the recipe's own global screen run
-        bar = (mse or {}).get("metrics", {}).get("depth_abs_rel", 1e9)
         own = [
             r
             for r in screen.values()
@@ -122,14 +118,10 @@ def recipe_option(v: Dict, forms: Dict, recipe: Optional[Dict], stage: str) -> D
 
 def recipe_variant(recipe: Dict, forms: Dict) -> Dict:
     """The recipe as a sweep variant: its form at its lambda, with the option that joined it (if any)."""
-    form = forms[recipe["variant"]]
     if recipe.get("option"):
-        return {
-            "name": f"{recipe['variant']}+{recipe['option']}",
-            "model": recipe["model"],
-            "lambdas": [recipe["lambda"]],
-        }
-    return {**form, "lambdas": [recipe["lambda"]]}
+        name = f"{recipe['variant']}+{recipe['option']}"
+        return {"name": name, "model": recipe["model"], "lambdas": [recipe["lambda"]]}
+    return {**forms[recipe["variant"]], "lambdas": [recipe["lambda"]]}
 
 
 def stage_sweep(
@@ -150,7 +142,8 @@ def stage_sweep(
     recipe = sel.get("recipe")
     variants = []
     spec_variants = list(spec["variants"])
-    needs_selection = stage != "screen" and any(not (isinstance(v, dict) and "of" not in v) for v in spec_variants)
+    # named variants ("all", "recipe", a form) and recipe options take the screen's choices; a literal dict does not
+    needs_selection = stage != "screen" and any(isinstance(v, str) or "of" in v for v in spec_variants)
     if needs_selection and not sel.get("complete") and not max_variants:
         # a recipe chosen from part of the screen (a call that ended early) would not be the stated rule's choice
         raise SystemExit(f"stage {stage}: the screen is not complete (finish it first; its finished jobs are kept)")

@@ -63,6 +63,25 @@ def loss_log():
     return attach
 
 
+@pytest.fixture
+def lambda_log():
+    """`lambda_log(model)` makes the model record each step's depth weight (metrics' depth_lambda) into a list."""
+
+    def attach(model) -> list:
+        seen = []
+        original = model.get_metrics_dict
+
+        def record(outputs, batch):
+            metrics = original(outputs, batch)
+            seen.append(metrics["depth_lambda"])
+            return metrics
+
+        model.get_metrics_dict = record
+        return seen
+
+    return attach
+
+
 def build_colmap_model(work: Path, stride: int = 1) -> Path:
     """A real COLMAP model (cameras, images with 2-D observations, points3D) of a prepared scene, made from its own
     LiDAR pixels (every `stride`-th), written to WORK/colmap/sparse/0."""

@@ -110,21 +110,13 @@ def test_ray_batch_forms_are_their_formulas(scene, tmp_path):
     assert torch.isclose(out["depth_loss"].double(), 0.1 * ((dist - target)[sel] ** 2).mean(), rtol=1e-5)
 
 
-def test_pearson_with_a_schedule_trains_on_rays(scene, tmp_path, loss_log):
+def test_pearson_with_a_schedule_trains_on_rays(scene, tmp_path, loss_log, lambda_log):
     kwargs = dict(depth_loss="pearson", depth_trim=0.05, depth_lambda_schedule="exponential", depth_lambda_final=0.01)
     trainer = small_trainer(scene, tmp_path, 12, rays=1024, depth_lambda=0.1, depth_pearson_min_pixels=4, **kwargs)
     model = trainer.pipeline.model
     assert model.config.depth_schedule_steps == 12
     seen = loss_log(model)
-    lambdas = []
-    original = model.get_metrics_dict
-
-    def record(outputs, batch):
-        metrics = original(outputs, batch)
-        lambdas.append(metrics["depth_lambda"])
-        return metrics
-
-    model.get_metrics_dict = record
+    lambdas = lambda_log(model)
     trainer.train()
     assert len(seen) == 12 and all(math.isfinite(d["depth_loss"]) and d["depth_loss"] > 0 for d in seen)
     assert lambdas[0] == pytest.approx(0.1) and lambdas[-1] == pytest.approx(0.01)

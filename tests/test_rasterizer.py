@@ -333,14 +333,22 @@ def test_expected_depth_of_a_single_opaque_gaussian_is_its_z():
     assert centre[:3] == pytest.approx(torch.full((3,), 0.9), abs=1e-3)
 
 
-def test_without_a_compiler_the_torch_kernel_takes_over(monkeypatch):
+def reload_kernel_with_compiler(monkeypatch, cxx: str) -> None:
+    """Forget the loaded compositing kernel so the next composite_kernel() builds it again with `cxx`
+    (kernel choice automatic)."""
     from reliable_depth import _raster_kernels
 
     monkeypatch.setattr(_raster_kernels, "_TRIED", False)
     monkeypatch.setattr(_raster_kernels, "_KERNEL", None)
     monkeypatch.setattr(_raster_kernels, "LOAD_ERROR", None)
-    monkeypatch.setenv("CXX", "no-such-c++-compiler")
+    monkeypatch.setenv("CXX", cxx)
     monkeypatch.delenv("RELIABLE_DEPTH_RASTER_KERNEL", raising=False)
+
+
+def test_without_a_compiler_the_torch_kernel_takes_over(monkeypatch):
+    from reliable_depth import _raster_kernels
+
+    reload_kernel_with_compiler(monkeypatch, "no-such-c++-compiler")
     assert rast.composite_kernel() == "torch"
     assert "no-such-c++-compiler" in _raster_kernels.LOAD_ERROR
     monkeypatch.setenv("RELIABLE_DEPTH_RASTER_KERNEL", "cpp")
@@ -358,11 +366,7 @@ def test_kernel_build_is_cached_and_a_failing_compiler_falls_back(monkeypatch, t
     assert first.parent == tmp_path and _raster_kernels.build("c++") == first and first.stat().st_mtime_ns == stamp
     assert _raster_kernels.CompositeKernel(first).lib.rd_composite_forward_f32 is not None
     # A compiler that exists but fails: no kernel, the reason recorded, the torch path runs.
-    monkeypatch.setattr(_raster_kernels, "_TRIED", False)
-    monkeypatch.setattr(_raster_kernels, "_KERNEL", None)
-    monkeypatch.setattr(_raster_kernels, "LOAD_ERROR", None)
-    monkeypatch.setenv("CXX", "false")
-    monkeypatch.delenv("RELIABLE_DEPTH_RASTER_KERNEL", raising=False)
+    reload_kernel_with_compiler(monkeypatch, "false")
     assert rast.composite_kernel() == "torch"
     assert "false failed" in _raster_kernels.LOAD_ERROR
     assert list(tmp_path.glob("tmp*")) == []  # no half-written library left behind

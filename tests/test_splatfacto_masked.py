@@ -218,7 +218,7 @@ def test_trimmed_mse_and_the_exponential_schedule(scene, tmp_path):
     assert torch.isclose(loss, 0.001 * ((ed - target)[m] ** 2).mean(), rtol=1e-5)
 
 
-def test_a_resumed_training_trains_the_loaded_gaussians(scene, tmp_path, loss_log):
+def test_a_resumed_training_trains_the_loaded_gaussians(scene, tmp_path, loss_log, lambda_log):
     """Issue 12: the optimizers must hold the loaded Parameters, so the resumed run changes the model. Also trains
     a correlation form with its weight schedule across the resume (absolute steps of a 16-step run)."""
     kwargs = dict(depth_loss="patch-pearson", depth_lambda_schedule="exponential", depth_lambda_final=0.01)
@@ -241,15 +241,7 @@ def test_a_resumed_training_trains_the_loaded_gaussians(scene, tmp_path, loss_lo
         assert group is model.gauss_params[name]
         state = second.optimizers.optimizers[name].state[group]  # Adam's moments restored onto the same tensor
         assert torch.equal(state["exp_avg"], saved["optimizers"][name]["state"][0]["exp_avg"])
-    lambdas = []
-    original = model.get_metrics_dict
-
-    def record(outputs, batch):
-        metrics = original(outputs, batch)
-        lambdas.append(metrics["depth_lambda"])
-        return metrics
-
-    model.get_metrics_dict = record
+    lambdas = lambda_log(model)
     second.train()  # steps 10 .. 15
     for name, value in loaded.items():
         param = model.gauss_params[name]
