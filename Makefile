@@ -16,7 +16,7 @@ $(PY):
 	$(PY) -m pip install -q -U pip
 
 $(STAMP): pyproject.toml | $(PY)
-	@bash scripts/install_system_deps.sh $(SYSROOT)
+	@bash tools/install_system_deps.sh $(SYSROOT)
 	$(PY) -m pip install -e ".[dev]"
 	@touch $(STAMP)
 
@@ -29,8 +29,8 @@ demo: $(STAMP)
 	$(VENV)/bin/reliable-depth demo --output $(DEMO_OUT)
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check reliable_depth tests scripts
-	$(VENV)/bin/ruff format --check reliable_depth tests scripts
+	$(VENV)/bin/ruff check reliable_depth tests benchmarks experiments tools
+	$(VENV)/bin/ruff format --check reliable_depth tests benchmarks experiments tools
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT)

@@ -1,4 +1,4 @@
-"""What the benchmark scripts share: one training iteration as nerfstudio's Trainer.train runs it, paired timing
+"""What the benchmarks share: one training iteration as nerfstudio's Trainer.train runs it, paired timing
 statistics, the machine's description and atomic JSON records."""
 
 from __future__ import annotations

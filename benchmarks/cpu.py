@@ -1,6 +1,6 @@
 """CPU benchmark of the torch rasterizer on this machine (numbers in docs/benchmarks.md).
 
-    python scripts/bench_cpu.py --out docs/results [--phases raster,train,grid]
+    python -m benchmarks cpu [raster train grid] --out docs/results
 
 1. raster: one forward+backward of RGB+ED at 310x94 with 2000 random Gaussians (the size where a dense every-pixel x
    every-Gaussian version took 13.4 s here), median of 5.
@@ -67,7 +67,7 @@ def raster_once() -> dict:
 
 def train_once(iters: int) -> dict:
     import torch
-    from bench_common import run_iteration
+    from benchmarks.common import run_iteration
 
     from reliable_depth.alignment import align_scene
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE

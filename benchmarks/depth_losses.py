@@ -1,6 +1,6 @@
 """Forward + backward time of each depth-loss form on one KITTI-sized render, through the model's own code.
 
-    python scripts/bench_depth_losses.py [--width 1242 --height 375 --reps 30 --devices cpu cuda --json out.json]
+    python -m benchmarks depth_losses [--width 1242 --height 375 --reps 30 --devices cpu cuda --json out.json]
 
 Runs `SplatfactoMaskedModel.depth_loss` (the loss as training computes it: cached target and weights, the fused mse
 node, the other forms through autograd) on random accumulated depth and alpha with a dense prior, a reliability mask

@@ -1,6 +1,6 @@
 """Measure the depth priors on a KITTI sequence at full resolution (the numbers in docs/priors.md).
 
-    python scripts/bench_priors.py --kitti-root ../shared/data/kitti_odom_sfnd --sequence 2011_09_26_sfnd \
+    python -m benchmarks priors --kitti-root ../shared/data/kitti_odom_sfnd --sequence 2011_09_26_sfnd \
         [--wild ../shared/models/pydnet_wild/optimized_pydnet++.tflite] --work /tmp/bench_priors --out docs/results
 
 For each network: prior inference time per frame, then alignment in depth and disparity space (lsq and robust)

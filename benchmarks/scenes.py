@@ -1,4 +1,4 @@
-"""Pack what scripts/gpu_bench.sh needs on the GPU machine into .gpu/ (an ignored folder carried by the device call).
+"""Pack what benchmarks/device.sh needs on the GPU machine into .gpu/ (an ignored folder carried by the device call).
 
 The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carries at most 64 MiB, so:
 - the cp312 wheels and the prebuilt gsplat kernel from ../shared/device (without lxml, which training never
@@ -7,7 +7,7 @@ The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carrie
   frames, 3 test) with its LiDAR depth stored sparsely;
 - PyDNet-KITTI's raw output at network resolution, computed here on the CPU (TFLite is a CPU runtime); the bench
   upsamples it exactly as the pydnet backend does.
-    python scripts/pack_gpu_inputs.py --shared ../shared
+    python -m benchmarks pack --shared ../shared
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The README's quick tour, replayed command by command as written (iterations cut to a few), so it cannot drift.
 
 Only the iteration counts are changed (`--max-num-iterations N` and `--train.iters N` to 4) and `ns-viewer` is
-skipped (it serves until stopped; scripts/viewer_screenshot.py checks it in a browser). Runs in a fresh folder.
+skipped (it serves until stopped; tools/viewer_screenshot.py checks it in a browser). Runs in a fresh folder.
 """
 
 from __future__ import annotations

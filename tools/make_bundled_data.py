@@ -2,7 +2,7 @@
 
 Half resolution (crop to an even size, 2x2 area average, projection matrices scaled to match) and each Velodyne
 scan cropped to the points that project into image_2, still in KITTI odometry layout so `prepare-kitti` reads it
-like any sequence. Run once by a maintainer: python scripts/make_bundled_data.py SOURCE_ROOT
+like any sequence. Run once by a maintainer: python tools/make_bundled_data.py SOURCE_ROOT
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def main(source: Path, target: Path) -> None:
     src_doc = (source / "SOURCE.md").read_text()
     (target / "SOURCE.md").write_text(
         src_doc
-        + "\n## This copy\nBuilt by scripts/make_bundled_data.py: images at half resolution (1242x375 cropped to "
+        + "\n## This copy\nBuilt by tools/make_bundled_data.py: images at half resolution (1242x375 cropped to "
         "1242x374, 2x2 area average, 621x187), P0..P3 scaled to match (u' = (u + 0.5) / 2 - 0.5), every Velodyne "
         "scan cropped to the points in front of camera 2 that project inside its full-size image. Poses, Tr and "
         "times unchanged.\n"

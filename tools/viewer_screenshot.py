@@ -1,6 +1,6 @@
 """Screenshot of nerfstudio's viewer on a trained model, headless: ns-viewer + Chromium, all on 127.0.0.1.
 
-    python scripts/viewer_screenshot.py --load-config outputs/.../config.yml --output docs/viewer.png
+    python tools/viewer_screenshot.py --load-config outputs/.../config.yml --output docs/viewer.png
 
 Starts `ns-viewer --load-config CONFIG --viewer.websocket-host 127.0.0.1` on a free port, opens it in headless
 Chromium (software WebGL) through the DevTools protocol, waits for the render to settle (the page stops changing)

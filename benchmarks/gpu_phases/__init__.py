@@ -1,15 +1,15 @@
-"""The GPU benchmark's phases: one module each, each writing OUT/<phase>.json (see scripts/gpu_bench.py).
+"""The GPU benchmark's phases: one module each, each writing OUT/<phase>.json (see benchmarks/gpu.py).
 
 A phase module has `run(ctx: Context) -> None`: it puts its measurements into `ctx.record` under the top-level keys
 that the merged OUT/gpu_bench.json has always had (so runs stay comparable with docs/results/gpu_bench_run*.json)
 and calls `ctx.save()` whenever a number worth keeping exists. What phases share (the unpacked scene, its aligned
-prior, trainings one phase needs from another) lives in `bench_phases.shared`.
+prior, trainings one phase needs from another) lives in `benchmarks.gpu_phases.shared`.
 """
 
 from __future__ import annotations
 
 PHASES = ("parity_random", "align", "pipeline", "parity_checkpoint", "depth_term", "timing")
-"""Every phase, in the order of a full run (`bash scripts/gpu_bench.sh` without phases)."""
+"""Every phase, in the order of a full run (`bash benchmarks/device.sh gpu` without phases)."""
 
 DESCRIPTIONS = {
     "parity_random": "gsplat CUDA vs the torch rasterizer on random scenes: outputs, per-pixel account, gradients",

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from bench_phases.shared import Context, scene
+from benchmarks.gpu_phases.shared import Context, scene
 
 
 def run(ctx: Context) -> None:

@@ -9,9 +9,9 @@ import statistics
 import time
 from types import SimpleNamespace
 
-from bench_common import paired_stats
+from benchmarks.common import paired_stats
 
-from bench_phases.shared import Context, models
+from benchmarks.gpu_phases.shared import Context, models
 
 WARM_REPS = 10
 """Untimed repetitions of each variant first (smoke: 2)."""

@@ -5,11 +5,11 @@ Keys: parity_checkpoint, parity_checkpoint_gradients."""
 
 from __future__ import annotations
 
-from parity import compare_gradients, compare_renders, view_params
+from benchmarks.parity import compare_gradients, compare_renders, view_params
 
-from bench_phases.pipeline import ITERS, SMOKE_ITERS
-from bench_phases.rasterizers import pair
-from bench_phases.shared import Context, pipeline_models, settings
+from benchmarks.gpu_phases.pipeline import ITERS, SMOKE_ITERS
+from benchmarks.gpu_phases.rasterizers import pair
+from benchmarks.gpu_phases.shared import Context, pipeline_models, settings
 
 
 def rgb_checkpoint(ctx: Context):

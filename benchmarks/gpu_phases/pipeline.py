@@ -7,9 +7,9 @@ from __future__ import annotations
 import shutil
 import time
 
-from bench_common import read_optional
+from benchmarks.common import read_optional
 
-from bench_phases.shared import Context, aligned_scene, pipeline_models, settings
+from benchmarks.gpu_phases.shared import Context, aligned_scene, pipeline_models, settings
 
 ITERS, SMOKE_ITERS = 3000, 10
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, Optional
 
-from bench_common import save_json
+from benchmarks.common import save_json
 
 SCENE_MARK = ".bench_unpacked"
 """Written into WORK/scene after unpacking: later phases of the same run reuse the scene (and what earlier phases
@@ -20,7 +20,7 @@ class Context:
 
     phase: str
     scene_pack: Path
-    """The packed scene (scripts/pack_gpu_inputs.py: lidar_sparse.npz, pydnet_raw.npz, images, transforms.json)."""
+    """The packed scene (benchmarks/scenes.py: lidar_sparse.npz, pydnet_raw.npz, images, transforms.json)."""
     work: Path
     """Scratch folder shared by the phases of one run (the unpacked scene, trainings)."""
     out: Path
@@ -57,7 +57,7 @@ class Context:
 def scene(ctx: Context) -> Path:
     """WORK/scene, unpacked from the pack once per work folder. gpu_bench.sh starts every run in an empty one: a
     reused folder would hand a timed phase what an earlier run derived (a mask the pipeline then skips building)."""
-    from pack_gpu_inputs import unpack_scene  # scripts/ is sys.path[0] when run as a script
+    from benchmarks.scenes import unpack_scene
 
     folder = ctx.work / "scene"
     if not (folder / SCENE_MARK).exists():

@@ -19,9 +19,9 @@ import time
 from typing import Dict
 
 import numpy as np
-from bench_common import paired_stats, run_iteration
+from benchmarks.common import paired_stats, run_iteration
 
-from bench_phases.shared import Context, models, settings
+from benchmarks.gpu_phases.shared import Context, models, settings
 
 SCHEDULE_ITERS = 30000
 """The schedule the variants are configured for (stock Splatfacto's), whatever number of steps is timed."""
