@@ -1,13 +1,15 @@
 """What the benchmarks share: one training iteration as nerfstudio's Trainer.train runs it, paired timing
-statistics, the machine's description and atomic JSON records."""
+statistics, the machine's description, atomic JSON records, fresh processes and the run folders' options."""
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import platform
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -78,3 +80,34 @@ def save_json(path: Path, data: Any) -> None:
 
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+
+
+def in_fresh_process(fn: Callable[..., Any], *args: Any) -> Any:
+    """`fn(*args)` in a newly spawned interpreter (its peak memory, imports and compiled kernels its own; a crash
+    costs only this call): its return value, or its exception raised here. `fn` and `args` must pickle."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
+
+
+def add_run_paths(parser, work_folder: str = "") -> None:
+    """--scene, --work and --out, defaulting to what a device call has: $RD_BENCH_SCENE (else the carried
+    .gpu/scene), $RD_BENCH_WORK (else /tmp/rdbench), $OUT (else /tmp/rdbench_out)."""
+    env = os.environ.get
+    parser.add_argument(
+        "--scene",
+        type=Path,
+        default=Path(env("RD_BENCH_SCENE", ".gpu/scene")),
+        help="the packed scene (python -m benchmarks pack: .gpu/scene)",
+    )
+    parser.add_argument(
+        "--work", type=Path, default=Path(env("RD_BENCH_WORK", "/tmp/rdbench")) / work_folder, help="scratch folder"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=Path(env("OUT", "/tmp/rdbench_out")), help="where the JSON records go"
+    )
+
+
+def check_packed(parser, scene: Path) -> None:
+    """A one-line error (exit 2) unless `scene` is a packed scene."""
+    if not (Path(scene) / "transforms.json").exists():
+        parser.error(f"--scene {scene}: not a packed scene (no transforms.json); run python -m benchmarks pack")

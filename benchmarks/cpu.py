@@ -1,9 +1,9 @@
 """CPU benchmark of the torch rasterizer on this machine (numbers in docs/benchmarks.md).
 
-    python -m benchmarks cpu [raster train grid] --out docs/results
+    python -m benchmarks cpu [raster] [train] [grid] --out docs/results     # default: all three
 
 1. raster: one forward+backward of RGB+ED at 310x94 with 2000 random Gaussians (the size where a dense every-pixel x
-   every-Gaussian version took 13.4 s here), median of 5.
+   every-Gaussian version took 13.4 s here), median of 5, in a fresh process.
 2. train: splatfacto-masked training at the demo's size (bundled frames at 310x93, 6000 LiDAR seeds, lambda 0.1):
    median time per iteration after warm-up and the process's peak resident memory, each in a fresh process.
 3. grid: seconds per training iteration (rasterization RGB+D with absgrad, SH degree 3, L1 colour loss against the
@@ -27,10 +27,13 @@ import resource
 import shutil
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
+
+from benchmarks.common import in_fresh_process
+from benchmarks.registry import Phase
 
 OLD_COMMIT = "c637ee7"
 GRID_GAUSSIANS = (6_000, 20_000, 67_000, 200_000)
@@ -67,8 +70,8 @@ def raster_once() -> dict:
 
 def train_once(iters: int) -> dict:
     import torch
-    from benchmarks.common import run_iteration
 
+    from benchmarks.common import run_iteration
     from reliable_depth.alignment import align_scene
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
     from reliable_depth.data.kitti import SplitSpec, prepare_kitti
@@ -245,7 +248,7 @@ def grid_cell(impl: str, old_module: Path, scene: Path, n: int, width: int, heig
     }
 
 
-def run_grid(out: Path, repeats: int, budget: float, gaussians, sizes, env, update: bool = False) -> dict:
+def run_grid(out: Path, repeats: int, budget: float, gaussians, sizes, update: bool = False) -> dict:
     """Every cell, old then new, each in a fresh process; writes OUT/cpu_bench_raster.json after every cell.
 
     `update` re-measures the given cells in an existing file (e.g. ones another process's load disturbed): their
@@ -287,23 +290,11 @@ def run_grid(out: Path, repeats: int, budget: float, gaussians, sizes, env, upda
         for n in gaussians:
             for width, height in sizes:
                 for impl in ("old", "new"):
-                    cmd = [
-                        sys.executable,
-                        __file__,
-                        "--child",
-                        "grid-cell",
-                        "--impl",
-                        impl,
-                        "--old-module",
-                        str(old_module),
-                    ]
-                    cmd += ["--scene", str(scene), "--n", str(n), "--size", f"{width}x{height}"]
-                    cmd += ["--repeats", str(repeats), "--budget", str(budget)]
-                    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-                    if proc.returncode != 0:
-                        cell = {"impl": impl, "gaussians": n, "size": f"{width}x{height}", "error": proc.stderr[-2000:]}
-                    else:
-                        cell = json.loads(proc.stdout.strip().splitlines()[-1])
+                    try:
+                        cell = in_fresh_process(grid_cell, impl, old_module, scene, n, width, height, repeats, budget)
+                    except Exception:  # noqa: BLE001 - the cell's error is its measurement; the grid goes on
+                        cell = {"impl": impl, "gaussians": n, "size": f"{width}x{height}"}
+                        cell["error"] = traceback.format_exc()[-2000:]
                     cell["remeasured"] = update
                     result["cells"].append(cell)
                     print(json.dumps(cell), flush=True)
@@ -341,60 +332,52 @@ def grid_table(result: dict) -> str:
     return "\n".join(rows)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
+def raster_phase(args: argparse.Namespace) -> dict:
+    return raster_once()
+
+
+def train_phase(args: argparse.Namespace) -> dict:
+    return train_once(args.iters)
+
+
+def grid_phase(args: argparse.Namespace) -> dict:
+    gaussians = [int(x) for x in args.gaussians.split(",")]
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
+    grid = run_grid(args.out, args.repeats, args.budget, gaussians, sizes, update=args.update)
+    print(grid_table(grid))
+    return grid
+
+
+PHASES = {
+    "raster": Phase(raster_phase, "one forward+backward of RGB+ED at 310x94, 2000 random Gaussians"),
+    "train": Phase(train_phase, "splatfacto-masked training at the demo's size: ms per iteration, peak memory"),
+    "grid": Phase(grid_phase, f"s per iteration, {OLD_COMMIT}'s rasterizer vs today's; each cell in a fresh process",
+                  isolated=False),
+}  # fmt: skip
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
-    parser.add_argument("--iters", type=int, default=60)
-    parser.add_argument("--phases", default="raster,train,grid", help="comma-separated subset of raster,train,grid")
+    parser.add_argument("--iters", type=int, default=60, help="train: iterations")
     parser.add_argument("--repeats", type=int, default=3, help="grid: timed iterations per cell (after a warm-up)")
     parser.add_argument("--budget", type=float, default=40.0, help="grid: no further repeat once a cell's timed "
                         "iterations would exceed this many seconds (at least one always runs)")  # fmt: skip
-    parser.add_argument("--gaussians", default=",".join(map(str, GRID_GAUSSIANS)))
-    parser.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in GRID_SIZES))
+    parser.add_argument("--gaussians", default=",".join(map(str, GRID_GAUSSIANS)), help="grid: comma-separated")
+    parser.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in GRID_SIZES), help="grid: WxH,...")
     parser.add_argument("--update", action="store_true", help="grid: re-measure these cells in the existing JSON")
-    parser.add_argument("--child", choices=["raster", "train", "grid-cell"], default=None)
-    parser.add_argument("--impl", choices=["old", "new"], default="new")
-    parser.add_argument("--old-module", type=Path)
-    parser.add_argument("--scene", type=Path)
-    parser.add_argument("--n", type=int)
-    parser.add_argument("--size")
-    args = parser.parse_args()
-    if args.child == "grid-cell":
-        w, h = map(int, args.size.split("x"))
-        print(json.dumps(grid_cell(args.impl, args.old_module, args.scene, args.n, w, h, args.repeats, args.budget)))
-        return
-    if args.child:
-        print(json.dumps(raster_once() if args.child == "raster" else train_once(args.iters)))
-        return
-    env = dict(os.environ, TORCHDYNAMO_DISABLE="1")
-    phases = [p.strip() for p in args.phases.split(",") if p.strip()]
-    unknown = set(phases) - {"raster", "train", "grid"}
-    if unknown:
-        parser.error(f"--phases: unknown phase(s) {sorted(unknown)} (choose from raster, train, grid)")
-    results = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"}
-    for child in [p for p in ("raster", "train") if p in phases]:
-        out = (
-            subprocess.run(
-                [sys.executable, __file__, "--child", child, "--iters", str(args.iters)],
-                env=env,
-                capture_output=True,
-                text=True,
-                check=True,
-            )
-            .stdout.strip()
-            .splitlines()[-1]
-        )
-        results[child] = json.loads(out)
-        print(child, results[child])
-    if len(results) > 1:
+
+
+def start(args: argparse.Namespace) -> None:
+    os.environ["TORCHDYNAMO_DISABLE"] = "1"  # for the fresh processes: no compile warm-up inside the timings
+
+
+def finish(args: argparse.Namespace, results: dict) -> int:
+    """OUT/cpu_bench.json: the raster and train records of this run."""
+    measured = {k: v for k, v in results.items() if k in ("raster", "train")}
+    for name, rec in measured.items():
+        print(name, rec)
+    if measured:
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "cpu_bench.json").write_text(json.dumps(results, indent=2))
-    if "grid" in phases:
-        gaussians = [int(x) for x in args.gaussians.split(",")]
-        sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes.split(",")]
-        grid = run_grid(args.out, args.repeats, args.budget, gaussians, sizes, env, update=args.update)
-        print(grid_table(grid))
-
-
-if __name__ == "__main__":
-    main()
+        machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}"
+        (args.out / "cpu_bench.json").write_text(json.dumps({"machine": machine, **measured}, indent=2))
+    return 0

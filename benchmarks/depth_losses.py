@@ -111,7 +111,3 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
-
-
-if __name__ == "__main__":
-    main()

@@ -95,7 +95,3 @@ def main() -> None:
             )
         )
     print(json.dumps({k: v["seconds_per_frame"] for k, v in results["networks"].items()}))
-
-
-if __name__ == "__main__":
-    main()

@@ -209,7 +209,6 @@ def card() -> str:
 
 def run(args) -> None:
     from benchmarks.scenes import prepare_half_scene, unpack_scene
-
     from reliable_depth.sweep import JobFailures, plan, prepare_scenes, run_local
 
     t_start = time.time()

@@ -44,8 +44,7 @@ def main(source: Path, target: Path) -> None:
             scan[np.sort(idx)].tofile(tmp)
     src_doc = (source / "SOURCE.md").read_text()
     (target / "SOURCE.md").write_text(
-        src_doc
-        + "\n## This copy\nBuilt by tools/make_bundled_data.py: images at half resolution (1242x375 cropped to "
+        src_doc + "\n## This copy\nBuilt by tools/make_bundled_data.py: images at half resolution (1242x375 cropped to "
         "1242x374, 2x2 area average, 621x187), P0..P3 scaled to match (u' = (u + 0.5) / 2 - 0.5), every Velodyne "
         "scan cropped to the points in front of camera 2 that project inside its full-size image. Poses, Tr and "
         "times unchanged.\n"

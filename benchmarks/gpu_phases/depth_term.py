@@ -10,7 +10,6 @@ import time
 from types import SimpleNamespace
 
 from benchmarks.common import paired_stats
-
 from benchmarks.gpu_phases.shared import Context, models
 
 WARM_REPS = 10

@@ -5,11 +5,10 @@ Keys: parity_checkpoint, parity_checkpoint_gradients."""
 
 from __future__ import annotations
 
-from benchmarks.parity import compare_gradients, compare_renders, view_params
-
 from benchmarks.gpu_phases.pipeline import ITERS, SMOKE_ITERS
 from benchmarks.gpu_phases.rasterizers import pair
 from benchmarks.gpu_phases.shared import Context, pipeline_models, settings
+from benchmarks.parity import compare_gradients, compare_renders, view_params
 
 
 def rgb_checkpoint(ctx: Context):

@@ -3,10 +3,9 @@ colour above 1e-3, gradients). Keys: parity_random."""
 
 from __future__ import annotations
 
-from benchmarks.parity import random_parity
-
 from benchmarks.gpu_phases.rasterizers import pair
 from benchmarks.gpu_phases.shared import Context
+from benchmarks.parity import random_parity
 
 SIZES = ((320, 180, 2000, 0), (1242, 375, 20000, 1))
 """(width, height, Gaussians, seed) of the random scenes."""

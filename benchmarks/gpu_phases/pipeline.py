@@ -8,7 +8,6 @@ import shutil
 import time
 
 from benchmarks.common import read_optional
-
 from benchmarks.gpu_phases.shared import Context, aligned_scene, pipeline_models, settings
 
 ITERS, SMOKE_ITERS = 3000, 10

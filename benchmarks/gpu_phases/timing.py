@@ -19,8 +19,8 @@ import time
 from typing import Dict
 
 import numpy as np
-from benchmarks.common import paired_stats, run_iteration
 
+from benchmarks.common import paired_stats, run_iteration
 from benchmarks.gpu_phases.shared import Context, models, settings
 
 SCHEDULE_ITERS = 30000
