@@ -1,8 +1,9 @@
-"""CPU smoke tests of the benchmark scripts (scripts/gpu_bench.py with its phases, gpu_bench.sh, bench_throughput.py)
-on the bundled frames at 155x46, packed the way scripts/pack_gpu_inputs.py packs the GPU scene."""
+"""CPU smoke tests of the benchmarks (`python -m benchmarks`: its phase registry, the gpu topic with its phases,
+device.sh, throughput) on the bundled frames at 155x46, packed the way benchmarks/scenes.py packs the GPU scene."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -11,32 +12,65 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks import registry
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ROOT / "scripts"
 RUN3 = ROOT / "docs" / "results" / "gpu_bench_run3_h100.json"
-
-
-@pytest.fixture(autouse=True)
-def scripts_importable(monkeypatch):
-    """The scripts import their siblings as plain modules (scripts/ is sys.path[0] when one runs as a script)."""
-    monkeypatch.syspath_prepend(str(SCRIPTS))
 
 
 @pytest.fixture(scope="session")
 def packed(tmp_path_factory) -> Path:
-    """The paper's sparse split of the bundled frames in pack_gpu_inputs.py's format: LiDAR depth stored sparsely,
+    """The paper's sparse split of the bundled frames in benchmarks.scenes' format: LiDAR depth stored sparsely,
     PyDNet-KITTI's raw output at network resolution."""
-    import importlib.util
+    from benchmarks import scenes
 
-    # session-scoped, so before the autouse sys.path fixture: load the script by its path
-    spec = importlib.util.spec_from_file_location("pack_gpu_inputs", SCRIPTS / "pack_gpu_inputs.py")
-    pack_gpu_inputs = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(pack_gpu_inputs)
     scene = tmp_path_factory.mktemp("packed") / "scene"
-    pack_gpu_inputs.pack_scene(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, downscale=4, max_points=800 * 16)
+    scenes.pack_scene(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, downscale=4, max_points=800 * 16)
     return scene
+
+
+def _pid(args):
+    return os.getpid()
+
+
+def _fails(args):
+    raise RuntimeError("a phase that fails")
+
+
+def _records_failure(args):
+    return False  # what a gpu phase returns once it has written its error into its record
+
+
+def test_registry_isolates_phases_and_runs_past_a_failing_one(capsys):
+    """An isolated phase runs in another process, one that is not in this one; a phase that raises or reports
+    failure is named, and the phases after it still run; --in-process keeps every phase here."""
+    phases = {
+        "spawned": registry.Phase(_pid, "its process id"),
+        "raises": registry.Phase(_fails, "raises"),
+        "reports": registry.Phase(_records_failure, "returns False", isolated=False),
+        "here": registry.Phase(_pid, "its process id", isolated=False),
+    }
+    args = argparse.Namespace()
+    results, failed = registry.run_phases(phases, list(phases), args)
+    assert failed == ["raises", "reports"]
+    assert results["here"] == os.getpid() and results["spawned"] not in (os.getpid(), None)
+    assert "a phase that fails" in capsys.readouterr().err
+    results, failed = registry.run_phases(phases, ["spawned", "here"], args, in_process=True)
+    assert results == {"spawned": os.getpid(), "here": os.getpid()} and failed == []
+
+
+def test_entry_point_lists_every_topic_and_refuses_unknown_names(capsys):
+    assert registry.main(["--list"]) == 0
+    listed = capsys.readouterr().out
+    for topic in registry.TOPICS:
+        assert f"\n{topic}: " in listed
+    for phase in ("parity_random", "timing", "raster", "grid", "timing-only"):
+        assert f"\n    {phase} " in listed
+    assert registry.main(["no_such_topic"]) == 2 and "no_such_topic" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        registry.main(["cpu", "rastr"])
+    assert err.value.code == 2 and "unknown phase 'rastr'" in capsys.readouterr().err
 
 
 def key_paths(d, depth: int, prefix: str = "") -> set:
@@ -53,8 +87,8 @@ def test_compare_renders_finds_and_accounts_a_real_difference():
     """The parity summary reports a difference injected into one pixel (not a threshold flip: left unexplained),
     and exactly nothing between a rasterizer and itself."""
     import torch
-    from parity import compare_gradients, compare_renders, random_scene
 
+    from benchmarks.parity import compare_gradients, compare_renders, random_scene
     from reliable_depth.rasterizer import rasterization_torch
 
     def shifted(*args, **kwargs):
@@ -81,13 +115,12 @@ def test_compare_renders_finds_and_accounts_a_real_difference():
 def test_parity_align_pipeline_phases_keep_the_recorded_keys(packed, tmp_path):
     """parity_random, align, pipeline and parity_checkpoint in smoke mode: each writes its record, the merged
     gpu_bench.json has run 3's keys, at least (so later runs stay comparable) and the numbers agree with the files behind them."""
-    import gpu_bench
-
     from reliable_depth.io import read_json
 
     work, out = tmp_path / "work", tmp_path / "out"
     phases = ["parity_random", "align", "pipeline", "parity_checkpoint"]
-    rc = gpu_bench.main(["--smoke", "--scene", str(packed), "--work", str(work), "--out", str(out), *phases, "merge"])
+    run = ["gpu", "--in-process", "--smoke", "--scene", str(packed), "--work", str(work), "--out", str(out)]
+    rc = registry.main([*run, *phases])
     assert rc == 0
     for p in phases:
         rec = read_json(out / f"{p}.json")
@@ -125,14 +158,13 @@ def test_parity_align_pipeline_phases_keep_the_recorded_keys(packed, tmp_path):
 def test_timing_and_depth_term_phases_without_the_pipeline(packed, tmp_path):
     """depth_term and timing train their own short models when no pipeline ran, and count one rasterizer call per
     timed iteration and variant."""
-    import gpu_bench
-    from bench_phases import timing
-
+    from benchmarks.gpu_phases import timing
     from reliable_depth.io import read_json
 
     work, out = tmp_path / "work", tmp_path / "out"
-    rc = gpu_bench.main(
-        ["--smoke", "--scene", str(packed), "--work", str(work), "--out", str(out), "depth_term", "timing"]
+    rc = registry.main(
+        ["gpu", "depth_term", "timing", "--in-process", "--smoke", "--scene", str(packed), "--work", str(work)]
+        + ["--out", str(out)]
     )
     assert rc == 0
     dt = read_json(out / "depth_term.json")["results"]["depth_term_cost"]
@@ -153,7 +185,8 @@ def test_timing_and_depth_term_phases_without_the_pipeline(packed, tmp_path):
 
 
 def test_shell_runs_the_named_phases_and_reports_a_failing_one(packed, tmp_path):
-    """gpu_bench.sh sequences the phases it is given, merges their records and exits non-zero when one failed."""
+    """device.sh hands its arguments to the entry point, which runs each named phase in its own process, merges
+    their records, and refuses an unknown phase by name."""
     env = {
         **os.environ,
         "PYTHON": sys.executable,
@@ -163,19 +196,25 @@ def test_shell_runs_the_named_phases_and_reports_a_failing_one(packed, tmp_path)
         "RD_BENCH_SCENE": str(packed),
     }
     ok = subprocess.run(
-        ["bash", str(SCRIPTS / "gpu_bench.sh"), "--smoke", "parity_random"], env=env, capture_output=True, text=True
+        ["bash", str(ROOT / "benchmarks" / "device.sh"), "gpu", "--smoke", "parity_random"],
+        env=env,
+        capture_output=True,
+        text=True,
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
     merged = json.loads((tmp_path / "out" / "gpu_bench.json").read_text())
     assert list(merged["phases"]) == ["parity_random"] and "64x48_n300" in merged["parity_random"]
     bad = subprocess.run(
-        ["bash", str(SCRIPTS / "gpu_bench.sh"), "--smoke", "no_such_phase"], env=env, capture_output=True, text=True
+        ["bash", str(ROOT / "benchmarks" / "device.sh"), "gpu", "--smoke", "no_such_phase"],
+        env=env,
+        capture_output=True,
+        text=True,
     )
-    assert bad.returncode != 0 and "no_such_phase" in bad.stderr
+    assert bad.returncode == 2 and "unknown phase 'no_such_phase'" in bad.stderr
 
 
 def test_throughput_budget_skips_what_cannot_finish():
-    from bench_throughput import skip_reason
+    from benchmarks.throughput import skip_reason
 
     last = {"complete": True, "wall_seconds": 100.0, "jobs": [{}] * 8}
     assert skip_reason(None, 8, 0.0, 10.0) is None  # N = 1 always starts
@@ -190,11 +229,11 @@ def test_throughput_budget_skips_what_cannot_finish():
 
 
 def test_throughput_smoke(packed, tmp_path):
-    """bench_throughput.py --smoke: 2 jobs at N = 1 and 2 plus one N = 1 repeat, through the sweep's executor; the
+    """python -m benchmarks throughput --smoke: 2 jobs at N = 1 and 2 plus one N = 1 repeat, through the sweep's executor; the
     PSNR differences and throughput are those of the jobs' own result.json files."""
     out, work = tmp_path / "out", tmp_path / "work"
-    cmd = [sys.executable, str(SCRIPTS / "bench_throughput.py"), "--smoke", "--scene", str(packed)]
-    proc = subprocess.run([*cmd, "--work", str(work), "--out", str(out)], capture_output=True, text=True)
+    cmd = [sys.executable, "-m", "benchmarks", "throughput", "--smoke", "--scene", str(packed)]
+    proc = subprocess.run([*cmd, "--work", str(work), "--out", str(out)], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads((out / "throughput.json").read_text())
     assert [m["label"] for m in res["measurements"]] == ["N=1", "N=1 repeat", "N=2"]

@@ -41,10 +41,7 @@ def test_shipped_configs_parse(path):
 
 
 def _study_module():
-    import sys
-
-    sys.path.insert(0, str(CONFIGS.parent / "scripts"))
-    import study
+    from experiments import study
 
     return study
 
