@@ -32,7 +32,7 @@ class Context:
     record: Dict = field(default_factory=dict)
     """What the phase measured, under gpu_bench.json's top-level keys (written by `save`)."""
     header: Dict = field(default_factory=dict)
-    """Set by gpu_bench.py: machine, start time, rasterizer calls, status."""
+    """Set by benchmarks.gpu: machine, start time, rasterizer calls, status."""
 
     def size(self, full, smoke):
         """`smoke` in a smoke run, else `full`."""
@@ -55,7 +55,7 @@ class Context:
 
 
 def scene(ctx: Context) -> Path:
-    """WORK/scene, unpacked from the pack once per work folder. gpu_bench.sh starts every run in an empty one: a
+    """WORK/scene, unpacked from the pack once per work folder. Every gpu run starts in an empty one (gpu.start): a
     reused folder would hand a timed phase what an earlier run derived (a mask the pipeline then skips building)."""
     from benchmarks.scenes import unpack_scene
 
