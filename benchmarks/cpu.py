@@ -264,7 +264,9 @@ def run_grid(out: Path, repeats: int, budget: float, gaussians, sizes, update: b
     except FileNotFoundError as err:
         raise SystemExit(f"benchmarks cpu grid: git not found ({err}); the old rasterizer comes from git show") from err
     if source.returncode != 0:
-        raise SystemExit(f"benchmarks cpu grid: git show {OLD_COMMIT}:reliable_depth/rasterizer.py failed: {source.stderr}")
+        raise SystemExit(
+            f"benchmarks cpu grid: git show {OLD_COMMIT}:reliable_depth/rasterizer.py failed: {source.stderr}"
+        )
     old_module.write_text(source.stdout)
     scene = grid_scene(work)
     result = {
