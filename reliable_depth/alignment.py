@@ -72,10 +72,19 @@ def expected_sign(sense: str, space: Space) -> int:
     return 1 if (sense == "disparity") == (space == "disparity") else -1
 
 
-def lsq_fit_frames(x: np.ndarray, y: np.ndarray, frame: np.ndarray, n_frames: int, w: Optional[np.ndarray] = None):
+def lsq_fit_frames(
+    x: np.ndarray,
+    y: np.ndarray,
+    frame: np.ndarray,
+    n_frames: int,
+    w: Optional[np.ndarray] = None,
+    max_shift: Optional[float] = None,
+):
     """Weighted least-squares (s, t) of y ~ s x + t for every frame at once.
 
     x, y, frame, w: flat arrays over all anchors of all frames (`frame` is each anchor's frame index).
+    max_shift: t <= max_shift; where the free fit exceeds it, the constrained optimum (a convex quadratic under one
+    linear bound) lies on the bound: t = max_shift, s = sum w x (y - t) / sum w x^2.
     Returns scale [F], shift [F], anchor count [F], and the weighted variance of x per frame [F].
     """
     w = np.ones_like(x) if w is None else w
@@ -90,6 +99,10 @@ def lsq_fit_frames(x: np.ndarray, y: np.ndarray, frame: np.ndarray, n_frames: in
         var = sxx / sw - mx * mx
         scale = (sxy / sw - mx * my) / var
         shift = my - scale * mx
+        if max_shift is not None:
+            over = shift > max_shift
+            scale = np.where(over, (sxy - max_shift * sx) / sxx, scale)
+            shift = np.where(over, max_shift, shift)
     return scale, shift, n, var
 
 
@@ -103,8 +116,10 @@ def robust_fit_frames(
     candidates: int = 256,
     sample: int = 4000,
     seed: int = 0,
+    max_shift: Optional[float] = None,
 ):
-    """Outlier-resistant (s, t) per frame: a least-median-of-squares start, then Tukey-biweight IRLS.
+    """Outlier-resistant (s, t) per frame: a least-median-of-squares start, then Tukey-biweight IRLS (every weighted
+    least-squares step bounded by `max_shift` as in `lsq_fit_frames`).
 
     The start is the best of `candidates` lines through random anchor pairs, judged by the median absolute
     residual on a random `sample` of anchors (vectorised), so it holds up when a large share of anchors are wrong
@@ -128,6 +143,11 @@ def robust_fit_frames(
             continue
         s_c = (ys[pairs[good, 0]] - ys[pairs[good, 1]]) / dx[good]
         t_c = ys[pairs[good, 0]] - s_c * xs[pairs[good, 0]]
+        if max_shift is not None:  # candidate lines through the bound: the median slope of (y - t) / x
+            over = t_c > max_shift
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s_c[over] = np.nanmedian((ys - max_shift) / np.where(xs != 0, xs, np.nan))
+            t_c[over] = max_shift
         sub = rng.choice(len(idx), min(sample, len(idx)), replace=False)
         med = np.median(np.abs(ys[sub][None, :] - (s_c[:, None] * xs[sub][None, :] + t_c[:, None])), axis=1)
         best = int(np.argmin(med))
@@ -136,7 +156,7 @@ def robust_fit_frames(
         res = y - (scale[frame] * x + shift[frame])
         u = res / (c * np.maximum(sigma[frame], 1e-12))
         w = np.nan_to_num(np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0))
-        new_scale, new_shift, _, _ = lsq_fit_frames(x, y, frame, n_frames, w)
+        new_scale, new_shift, _, _ = lsq_fit_frames(x, y, frame, n_frames, w, max_shift)
         ok = np.isfinite(new_scale)
         scale[ok], shift[ok] = new_scale[ok], new_shift[ok]
         abs_res = np.abs(y - (scale[frame] * x + shift[frame]))
@@ -155,8 +175,10 @@ def fit_frames(
     fit: Fit,
     sense: str,
     anchor_masks: Optional[List[np.ndarray]] = None,
+    max_shift: Optional[float] = None,
 ) -> List[FrameFit]:
-    """(s, t) per frame of relative maps `preds` against anchor depth maps (metres, 0 = none)."""
+    """(s, t) per frame of relative maps `preds` against anchor depth maps (metres, 0 = none); `max_shift` bounds t
+    (`align_scene`'s bound_shift)."""
     n = len(preds)
     masks = [a > 0 for a in anchors] if anchor_masks is None else anchor_masks
     xs = [p[m] for p, m in zip(preds, masks)]
@@ -165,8 +187,10 @@ def fit_frames(
     x = np.concatenate(xs).astype(np.float64) if n else np.zeros(0)
     y = np.concatenate(ys) if n else np.zeros(0)
     scale, shift, counts, var = lsq_fit_frames(x, y, frame, n)
+    if max_shift is not None and fit == "lsq":
+        scale, shift, _, _ = lsq_fit_frames(x, y, frame, n, max_shift=max_shift)
     if fit == "robust":
-        scale, shift = robust_fit_frames(x, y, frame, n)
+        scale, shift = robust_fit_frames(x, y, frame, n, max_shift=max_shift)
     non_finite = np.bincount(frame, ~np.isfinite(x), n).astype(int) if n else np.zeros(0, int)
     sign = expected_sign(sense, space)
     fits = []
@@ -313,6 +337,31 @@ SATURATION_WARN = 0.05
 """align_scene warns when more than this share of the anchors lies beyond the aligned prior's largest depth."""
 
 
+def far_band(
+    aligned: np.ndarray, anchor: np.ndarray, max_depth: float, share: float
+) -> Tuple[Optional[float], np.ndarray]:
+    """(reach, band): the far band of an aligned map that stands for depths the prior cannot reach.
+
+    An anchor (within max_depth) is beyond the prior when its depth exceeds the map's largest depth. Going from the
+    farthest aligned anchor inwards, `reach` is the nearest aligned depth z such that, of the anchors aligned at z or
+    farther (at least MIN_FIT_ANCHORS of them), more than `share` lie beyond; `band` is every pixel aligned at or
+    beyond `reach`. (None, all False) when no such z exists, e.g. a prior that reaches its anchors' range.
+    """
+    top = float(aligned.max())
+    m = (anchor > 0) & (anchor <= max_depth) & (aligned > 0)
+    z, lidar = aligned[m], anchor[m]
+    if top <= 0 or z.size < MIN_FIT_ANCHORS:
+        return None, np.zeros(aligned.shape, bool)
+    order = np.argsort(-z, kind="stable")
+    beyond = lidar[order] > top * (1 + 1e-3)
+    k = np.arange(1, z.size + 1)
+    ok = (np.cumsum(beyond) / k > share) & (k >= MIN_FIT_ANCHORS)
+    if not ok.any():
+        return None, np.zeros(aligned.shape, bool)
+    reach = float(z[order][np.flatnonzero(ok)[-1]])
+    return reach, aligned >= reach
+
+
 def align_scene(
     scene: Path,
     prior: Optional[str] = None,
@@ -323,8 +372,15 @@ def align_scene(
     seed: int = 0,
     output: str = ALIGNED_DIR,
     anchors_dir: str = LIDAR_DIR,
+    bound_shift: bool = False,
+    beyond_reach: Optional[float] = None,
 ) -> Dict:
     """Align every raw map of a scene and write SCENE/OUTPUT/<stem>.npy plus alignment.json; returns the record.
+
+    bound_shift (disparity space): the shift is bounded at 1/max_depth, so the shift alone never caps the depth short
+    of max_depth (a free fit's positive t caps it at 1/t). beyond_reach (a share in (0, 1)): the far band of each
+    frame whose anchors lie mostly beyond the map's largest depth (`far_band`) is written as 0, never supervised;
+    alignment.json records each frame's `reach_depth` and `left_out_fraction`.
 
     With `num_anchors`, each frame is fitted on that many random anchors and also scored on the held-out rest.
     Every frame also gets OUTPUT/clipped/<stem>.png (uint8, 255 where the fitted depth reached max_depth and was
@@ -335,16 +391,32 @@ def align_scene(
     if Path(output) == Path(anchors_dir):
         raise DataError(f"--output {output}: would overwrite the anchors it is fitted to")
     scene = Path(scene)
+    if beyond_reach is not None and not (isinstance(beyond_reach, float) and 0 < beyond_reach < 1):
+        raise DataError(f"--beyond-reach must be a share in (0, 1), got {beyond_reach!r}")
     name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
+    if bound_shift and (space, record["sense"]) != ("disparity", "disparity"):
+        # a depth-like map fitted in disparity has a negative scale: its shift is the near end, not a far cap
+        raise DataError(
+            f"{scene}: bound_shift bounds the shift of a disparity prior fitted in disparity space; this is a "
+            f"{record['sense']} prior fitted in {space} space"
+        )
     out = ensure_writable_dir(scene / output, "aligned prior folder")
     ensure_writable_dir(out / CLIPPED_DIR, "clip record folder")
     rng = np.random.default_rng(seed)
     fit_masks = [subsample_anchors(a, num_anchors, rng) for a in anchors]
-    fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks)
+    max_shift = 1.0 / max_depth if bound_shift else None
+    fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks, max_shift)
     frames, fit_stats, held_stats = {}, [], []
-    n_clipped = n_pixels = n_far = n_anchor = 0
+    n_clipped = n_pixels = n_far = n_anchor = n_left = 0
     for s, m, a, fm, ff in zip(stems, maps, anchors, fit_masks, fits):
         aligned, clipped = align_and_clip(m, ff, space, max_depth)
+        # the far range is measured on the whole fitted map, before any band is left out
+        far = a[(a > 0) & (a <= max_depth)]
+        top = float(aligned.max()) if ff.status == "ok" else 0.0
+        reach, band = far_band(aligned, a, max_depth, beyond_reach) if beyond_reach and top > 0 else (None, None)
+        if band is not None:
+            aligned, clipped = np.where(band, 0.0, aligned).astype(np.float32), clipped & ~band
+            n_left += int(band.sum())
         write_npy(out / f"{s}.npy", aligned)
         write_mask(out / CLIPPED_DIR / f"{s}.png", clipped)
         n_clipped, n_pixels = n_clipped + int(clipped.sum()), n_pixels + clipped.size
@@ -361,9 +433,10 @@ def align_scene(
         # A fit can cap the depth below the anchors' range (disparity space with a positive shift: z <= 1/t), so
         # the far field and sky are supervised at the cap; the share of anchors (within max_depth: beyond it the
         # clip is meant) beyond the map's largest depth says how much of the scene that is.
-        far = a[(a > 0) & (a <= max_depth)]
-        top = float(aligned.max()) if ff.status == "ok" else 0.0
         entry["prior_max_depth"] = top
+        if beyond_reach is not None:
+            entry["reach_depth"] = reach
+            entry["left_out_fraction"] = float(band.mean()) if band is not None else 0.0
         beyond = int((far > top * (1 + 1e-3)).sum()) if top > 0 else 0
         entry["anchors_beyond_prior"] = beyond / far.size if far.size else 0.0
         n_far, n_anchor = n_far + beyond, n_anchor + far.size
@@ -383,6 +456,9 @@ def align_scene(
         "space": space,
         "fit": fit,
         "max_depth": max_depth,
+        "bound_shift": bound_shift,
+        "beyond_reach": beyond_reach,
+        **{f"prior_{k}": record.get(k) for k in ("model", "checkpoint", "checkpoint_id")},
         "num_anchors": num_anchors,
         "min_fit_anchors": MIN_FIT_ANCHORS,
         "seed": seed,
@@ -392,6 +468,7 @@ def align_scene(
         "clipped_fraction": n_clipped / n_pixels if n_pixels else 0.0,
         "clipped_dir": CLIPPED_DIR,
         "anchors_beyond_prior": n_far / n_anchor if n_anchor else 0.0,
+        "left_out_fraction": n_left / n_pixels if n_pixels else 0.0,
     }
     if overall["anchors_beyond_prior"] > SATURATION_WARN:
         tops = [f["prior_max_depth"] for f in ok]

@@ -111,10 +111,25 @@ class AlignConfig:
     """Clip of the aligned prior (metres for LiDAR anchors, COLMAP units for COLMAP anchors)."""
     anchors: str = "lidar_depth"
     """Anchor folder of the scene: lidar_depth (prepare-kitti) or colmap_depth (colmap-anchors)."""
+    bound_shift: bool = False
+    """Disparity space only: bound the shift at 1/max_depth, so the fit can reach max_depth (a free fit's positive
+    shift t caps the aligned depth at 1/t: about 12 m for PyDNet-KITTI on KITTI)."""
+    beyond_reach: Optional[float] = None
+    """Leave out the far band the prior cannot reach: per frame, the pixels aligned at or beyond the nearest depth
+    from which more than this share of the anchors lie beyond the map's largest depth (e.g. 0.5) are written as 0,
+    never supervised (alignment.json: reach_depth, left_out_fraction). None: every pixel kept."""
 
     def check(self, where: str = "align") -> None:
         if not (math.isfinite(self.max_depth) and self.max_depth > 0):
             raise DataError(f"{where}.max_depth: must be a finite number > 0, got {self.max_depth!r}")
+        if self.bound_shift and self.space == "depth":
+            raise DataError(f"{where}.bound_shift: bounds the shift of a disparity-space fit; space is depth")
+        if self.beyond_reach is not None and not 0 < self.beyond_reach < 1:
+            raise DataError(f"{where}.beyond_reach: must be a share in (0, 1), got {self.beyond_reach!r}")
+
+    def options(self) -> Dict:
+        """The far-range options as align_scene takes them."""
+        return {"bound_shift": self.bound_shift, "beyond_reach": self.beyond_reach}
 
 
 @dataclass
@@ -603,6 +618,7 @@ def align_stage(scene: Scene, manifest: Manifest, cfg: AlignConfig, prior: Dict,
             max_depth=cfg.max_depth,
             output=folder_name,
             anchors_dir=cfg.anchors,
+            **cfg.options(),
         )
         o = rec["overall"]
         if not o["frames_ok"]:

@@ -12,7 +12,7 @@ import pytest
 
 from reliable_depth import alignment
 from reliable_depth.alignment import align_scene, apply_fit, fit_frames
-from reliable_depth.io import write_image, write_json, write_npy
+from reliable_depth.io import DataError, write_image, write_json, write_npy
 from reliable_depth.prior import PRIORS_DIR, image_inputs
 
 
@@ -213,3 +213,81 @@ def test_a_prior_that_saturates_short_of_the_anchors_is_reported(tmp_path):
         warnings.simplefilter("error")
         rec = align_scene(exact, space="disparity")
     assert rec["overall"]["anchors_beyond_prior"] == 0.0
+
+
+def test_bound_shift_lets_a_disparity_fit_reach_max_depth(tmp_path):
+    """A disparity prior too curved for an affine fit (r = 1/d^2, near range stretched as PyDNet-KITTI's) gets a
+    positive free shift that caps the map near 30 m though anchors reach 60 m; bounding the shift at 1/max_depth
+    lifts the cap past 60 m. Data with a negative true shift (the bound inactive) align exactly as before."""
+    depths, anchors = synthetic(n_frames=2)
+    capped = [1.0 / d**2 for d in depths]
+    free = fit_frames(capped, anchors, "disparity", "lsq", "disparity")
+    bounded = fit_frames(capped, anchors, "disparity", "lsq", "disparity", max_shift=1 / 80)
+    for fr, bo, p in zip(free, bounded, capped):
+        assert fr.shift > 1 / 40 and bo.shift == pytest.approx(1 / 80) and bo.status == "ok"
+        assert apply_fit(p, fr, "disparity", 80.0).max() < 40
+        assert apply_fit(p, bo, "disparity", 80.0).max() > 60
+    rob = fit_frames(capped, anchors, "disparity", "robust", "disparity", max_shift=1 / 80)
+    assert all(f.shift <= 1 / 80 + 1e-12 and f.status == "ok" for f in rob)
+
+    scene = make_scene_with_prior(tmp_path / "capped", capped, anchors, "disparity")
+    with pytest.warns(UserWarning):
+        plain = align_scene(scene, space="disparity", output="plain")
+    rec = align_scene(scene, space="disparity", output="bounded", bound_shift=True)
+    assert rec["overall"]["bound_shift"] is True
+    top = [rec["frames"][k]["prior_max_depth"] for k in rec["frames"]]
+    assert min(top) > max(plain["frames"][k]["prior_max_depth"] for k in plain["frames"])
+    for space in ("depth", "disparity"):  # a depth-sense prior has no far cap from its shift either way
+        sense = make_scene_with_prior(
+            tmp_path / f"sense-{space}", capped, anchors, "depth" if space != "depth" else "disparity"
+        )
+        with pytest.raises(DataError, match="bound_shift bounds the shift of a disparity prior"):
+            align_scene(sense, space=space, output="x", bound_shift=True)
+
+    exact = [(1.0 / d + 0.01) / 2 for d in depths]  # t = -0.01 < 1/80: the bound is inactive
+    same_free = fit_frames(exact, anchors, "disparity", "lsq", "disparity")
+    same_bounded = fit_frames(exact, anchors, "disparity", "lsq", "disparity", max_shift=1 / 80)
+    assert [(f.scale, f.shift) for f in same_free] == [(f.scale, f.shift) for f in same_bounded]
+
+
+def test_beyond_reach_leaves_out_the_band_the_prior_cannot_reach(tmp_path):
+    """A depth-sense prior that flattens at 15 m (anchors reach 60 m): with beyond_reach the flat band is written as 0
+    (never supervised) and it holds the pixels truly beyond 15 m; without it they are supervised at about 15 m.
+    An exact prior leaves nothing out."""
+    depths, anchors = synthetic(n_frames=2)
+    rng = np.random.default_rng(5)
+    flat = [np.minimum(d, 15.0) + rng.normal(0, 0.05, d.shape) for d in depths]
+    scene = make_scene_with_prior(tmp_path / "flat", flat, anchors, "depth")
+    with pytest.warns(UserWarning):
+        kept = align_scene(scene, space="depth", output="kept")
+    with pytest.warns(UserWarning):
+        rec = align_scene(scene, space="depth", output="left", beyond_reach=0.5)
+    for i, d in enumerate(depths):
+        stem = f"{i:06d}"
+        full = np.load(scene / "kept" / f"{stem}.npy")
+        left = np.load(scene / "left" / f"{stem}.npy")
+        band = (left == 0) & (full > 0)
+        frame = rec["frames"][stem]
+        assert frame["reach_depth"] is not None and frame["left_out_fraction"] == pytest.approx(band.mean())
+        assert band.mean() > 0.5  # 3-60 m uniform: about 3/4 of the scene lies beyond 15 m
+        assert (d[band] > 14.0).mean() > 0.95 and (d[~band] < 15.5).mean() > 0.95
+        assert np.array_equal(left[~band], full[~band])
+        assert kept["frames"][stem].get("left_out_fraction") is None
+    assert rec["overall"]["left_out_fraction"] > 0.5 and kept["overall"]["left_out_fraction"] == 0.0
+
+    exact = make_scene_with_prior(tmp_path / "exact", depths, anchors, "depth")
+    rec = align_scene(exact, space="depth", beyond_reach=0.5)
+    assert rec["overall"]["left_out_fraction"] == 0.0
+    with pytest.raises(DataError, match="beyond-reach must be a share"):
+        align_scene(exact, space="depth", beyond_reach=1.5)
+
+
+def test_alignment_record_names_the_network_and_the_fit(tmp_path):
+    depths, anchors = synthetic(n_frames=2)
+    scene = make_scene_with_prior(tmp_path, [d * 0.5 for d in depths], anchors, "depth")
+    record = json.loads((scene / PRIORS_DIR / "synthetic" / "prior.json").read_text())
+    record.update(model="net-a", checkpoint="/w/net-a.tflite", checkpoint_id="abc123")
+    write_json(scene / PRIORS_DIR / "synthetic" / "prior.json", record)
+    o = align_scene(scene, space="depth", fit="robust")["overall"]
+    assert (o["prior_model"], o["prior_checkpoint"], o["prior_checkpoint_id"]) == ("net-a", "/w/net-a.tflite", "abc123")
+    assert (o["space"], o["fit"], o["bound_shift"], o["beyond_reach"]) == ("depth", "robust", False, None)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -36,6 +37,27 @@ def test_pydnet_on_the_bundled_frames_tracks_lidar(scene, tmp_path):
     assert min(rs) > 0.2 and np.mean(rs) > 0.3
     again = run_prior(scene, PyDNetBackend(), name="pydnet-test")  # resumable: nothing redone
     assert not again.computed and len(again.skipped) == 15
+
+
+WILD = Path(__file__).resolve().parents[1] / ".." / "shared" / "models" / "pydnet_wild" / "optimized_pydnet++.tflite"
+
+
+@pytest.mark.skipif(not WILD.is_file(), reason="PyDNet++ wild weights (research-only, never shipped) not here")
+def test_pydnet_wild_checkpoint_is_depth_like_on_the_bundled_frames(scene):
+    """`prior --checkpoint` with the wild network: NHWC 448x640 input, a map that rises with LiDAR depth on every
+    frame (Spearman, so the sense does not hinge on the map's curvature), recorded as sense depth."""
+    from scipy.stats import spearmanr
+
+    run = run_prior(scene, PyDNetBackend(WILD), name="pydnet-wild")
+    record = json.loads((run.folder / "prior.json").read_text())
+    assert record["sense"] == "depth" and record["input_size"] == [448, 640]
+    assert record["model"] == "optimized_pydnet++" and len(record["checkpoint_id"]) == 40
+    rs = []
+    for path in scene_images(scene):
+        m = np.load(run.folder / f"{path.stem}.npy")
+        lidar = np.load(scene / "lidar_depth" / f"{path.stem}.npy")
+        rs.append(spearmanr(m[lidar > 0], lidar[lidar > 0])[0])
+    assert min(rs) > 0.3 and np.mean(rs) > 0.5
 
 
 def test_a_rerun_with_another_backend_is_refused(scene, tmp_path):
