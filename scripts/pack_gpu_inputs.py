@@ -6,7 +6,11 @@ The GPU machine has no nerfstudio, gsplat or TFLite runtime and each call carrie
 - the full-resolution scene of ../shared/data/kitti_odom_sfnd under the paper's sparse split (every 2nd frame, 15
   frames, 3 test) with its LiDAR depth stored sparsely;
 - PyDNet-KITTI's raw output at network resolution, computed here on the CPU (TFLite is a CPU runtime); the bench
-  upsamples it exactly as the pydnet backend does.
+  upsamples it exactly as the pydnet backend does;
+- for the bundled 621x187 scene (the study's `resolution: half`): PyDNet-KITTI's raw output, and the maps of PyDNet++
+  "wild" (SHARED/models/pydnet_wild, research-only weights: only its outputs travel, never the weights) at image size,
+  as `reliable-depth prior --checkpoint` writes them; on the GPU machine `prepare_half_scene` writes both as
+  SCENE/priors/pydnet and SCENE/priors/pydnet_wild (the latter read there as backend precomputed).
     python scripts/pack_gpu_inputs.py --shared ../shared
 """
 
@@ -42,7 +46,7 @@ def main() -> None:
             shutil.copy(whl, out / "wheels" / whl.name)
     shutil.copy(next((args.shared / "device").glob("gsplat_cuda-*.so")), out / "gsplat_cuda.so")
     pack_scene(args.shared / "data" / "kitti_odom_sfnd", "2011_09_26_sfnd", out / "scene", args.downscale)
-    pack_half_prior(out)
+    pack_half_prior(out, args.shared / WILD)
     total = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     print(f"{out}: {total / 2**20:.1f} MiB")
 
@@ -110,9 +114,11 @@ def unpack_scene(packed: Path, work: Path) -> Path:
     return scene
 
 
-def write_prior_from_raw(scene: Path, raw_npz: Path, shape) -> None:
-    """SCENE/priors/pydnet/ from PyDNet's raw outputs computed on the CPU machine (TFLite is a CPU runtime), upsampled
-    as the pydnet backend does, with a prior.json keyed on this machine's weights path and the scene's images."""
+def write_prior_from_raw(scene: Path, raw_npz: Path, shape, name: str = "pydnet", shipped: bool = True) -> None:
+    """SCENE/priors/NAME/ from PyDNet's raw outputs computed on the CPU machine (TFLite is a CPU runtime), upsampled
+    as the pydnet backend does (an image-sized map stays as it is), with a prior.json keyed on the scene's images.
+    shipped: the identity is the shipped PyDNet-KITTI's on this machine (its content hash matches); otherwise the
+    record made where the network ran (name, checkpoint path there, checkpoint_id), read here as precomputed maps."""
     from reliable_depth.io import write_json, write_npy
     from reliable_depth.prior import image_inputs, network_identity
 
@@ -122,11 +128,15 @@ def write_prior_from_raw(scene: Path, raw_npz: Path, shape) -> None:
     for key in raw.files:
         if key in ("seconds_per_frame", "record"):
             continue
-        write_npy(scene / "priors" / "pydnet" / f"{key}.npy", PyDNetBackend.upsample(raw[key], *shape))
+        m = raw[key].astype(np.float32)
+        write_npy(
+            scene / "priors" / name / f"{key}.npy", m if m.shape == tuple(shape) else PyDNetBackend.upsample(m, *shape)
+        )
         stems.append(key)
-    record = {**record, **network_identity("pydnet")}  # the content hash matches; the path is this machine's
+    if shipped:
+        record = {**record, **network_identity("pydnet")}  # the content hash matches; the path is this machine's
     write_json(
-        scene / "priors" / "pydnet" / "prior.json",
+        scene / "priors" / name / "prior.json",
         {
             **record,
             "status": "complete",
@@ -138,11 +148,16 @@ def write_prior_from_raw(scene: Path, raw_npz: Path, shape) -> None:
 
 
 HALF_SPLIT = SplitSpec(subsample=2, test_every=5)
+WILD = Path("models/pydnet_wild/optimized_pydnet++.tflite")
+"""PyDNet++ "wild" under the shared folder (research-only weights: never copied, only its outputs are packed)."""
+WILD_PRIOR = "pydnet_wild"
+"""SCENE/priors/ name of the wild network's maps (the study's `priors` entry of the same name)."""
 
 
-def pack_half_prior(out: Path) -> None:
+def pack_half_prior(out: Path, wild: Path = None) -> None:
     """PyDNet's raw output for the bundled half-resolution frames (reliable_depth/assets, 621x187) under the paper's
-    split: on the GPU machine `prepare_half_scene` rebuilds that scene from the checkout and adds this prior."""
+    split, and the wild network's image-sized maps (float32; when `wild`
+    exists): on the GPU machine `prepare_half_scene` rebuilds that scene from the checkout and adds these priors."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -153,15 +168,26 @@ def pack_half_prior(out: Path) -> None:
         np.savez_compressed(
             out / "pydnet_raw_half.npz", seconds_per_frame=0.0, record=json.dumps(backend.record()), **raw
         )
+        if wild is not None and Path(wild).is_file():
+            net = PyDNetBackend(wild)
+            maps = {p.stem: net.predict([read_image(p)])[0] for p in scene_images(scene)}
+            np.savez_compressed(
+                out / f"{WILD_PRIOR}_half.npz", seconds_per_frame=0.0, record=json.dumps(net.record()), **maps
+            )
+        elif wild is not None:
+            print(f"{wild}: not found; the pack holds PyDNet-KITTI only")
 
 
 def prepare_half_scene(packed_root: Path, work: Path) -> Path:
-    """The bundled frames at 621x187 (paper split, 60k LiDAR seeds) with the packed PyDNet prior."""
+    """The bundled frames at 621x187 (paper split, 60k LiDAR seeds) with the packed PyDNet priors."""
     scene = work / "scene_half"
     if scene.exists():
         shutil.rmtree(scene)
     meta = prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, HALF_SPLIT, downscale=1, max_points=60_000)
     write_prior_from_raw(scene, Path(packed_root) / "pydnet_raw_half.npz", (meta["h"], meta["w"]))
+    wild = Path(packed_root) / f"{WILD_PRIOR}_half.npz"
+    if wild.exists():
+        write_prior_from_raw(scene, wild, (meta["h"], meta["w"]), WILD_PRIOR, shipped=False)
     return scene
 
 
