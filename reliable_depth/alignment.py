@@ -486,6 +486,18 @@ def align_scene(
     return result
 
 
+PROVENANCE_KEYS = tuple(
+    "prior prior_key backend prior_model prior_checkpoint prior_checkpoint_id sense space fit max_depth bound_shift "
+    "beyond_reach mae abs_rel anchors_beyond_prior left_out_fraction".split()
+)
+"""What a result records about its prior: the network (name, checkpoint and its content hash) and the fit."""
+
+
+def provenance(alignment: Dict) -> Dict:
+    """The PROVENANCE_KEYS of an alignment.json record (None where an older record lacks one)."""
+    return {k: alignment["overall"].get(k) for k in PROVENANCE_KEYS}
+
+
 DENSITY_COUNTS: Tuple[Optional[int], ...] = (None, 5000, 500, 100, 50, 20)
 
 

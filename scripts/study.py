@@ -20,6 +20,7 @@ import os
 import shutil
 import subprocess
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -413,6 +414,542 @@ def figure(args) -> None:
     print(args.out)
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# The answer study (configs/study/answer.yaml, issue 23): priors as an axis, seeds, paired t-intervals
+
+ANSWER = Path("configs/study/answer.yaml")
+ANSWER_RESULTS = Path("docs/results/study_answer")
+ROWS = ("RGB-only", "paper global", "paper tau 0.18", "global", "tau 0.18", "tau auto", "high", "random")
+"""The reported rows per prior (global, tau 0.18, tau auto, high, random: the recipe's; paper: MSE, lambda 0.1)."""
+CONTRASTS = (("tau 0.18", "global"), ("tau auto", "global"), ("tau 0.18", "RGB-only"), ("tau auto", "RGB-only"))
+"""The paired differences reported per prior (masked - global, masked - RGB-only), same seed."""
+
+
+def t_interval(diffs, level: float = 0.95) -> Dict:
+    """Mean, std and the two-sided t-interval of the mean of paired differences (scipy.stats.t, n - 1 dof)."""
+    from scipy.stats import t
+
+    d = np.asarray(diffs, float)
+    n = d.size
+    out = {"n": int(n), "mean": float(d.mean()) if n else float("nan"), "std": float("nan"), "lo": None, "hi": None}
+    if n >= 2:
+        sd = float(d.std(ddof=1))
+        half = float(t.ppf(0.5 + level / 2, n - 1)) * sd / np.sqrt(n)
+        out.update(std=sd, lo=out["mean"] - half, hi=out["mean"] + half)
+    return out
+
+
+def paired(a: Dict[int, float], b: Dict[int, float], level: float = 0.95) -> Dict:
+    """a - b over the seeds both have (same seed: same RGB-only model, same mask), with its t-interval."""
+    seeds = sorted(set(a) & set(b))
+    diffs = [a[s] - b[s] for s in seeds]
+    return {**t_interval(diffs, level), "seeds": seeds, "per_seed": diffs}
+
+
+@dataclass
+class Arm:
+    """One sweep group of a stage: a prior with an alignment option (None: the prior's own fit) on one view split."""
+
+    stage: str
+    prior: str
+    option: Optional[str]
+    views: str
+    iters: int
+
+    def name(self) -> str:
+        return self.prior + (f"+{self.option}" if self.option else "")
+
+    def folder(self) -> str:
+        return f"{'val' if self.views == 'validation' else 'test'}-{self.iters}-{self.name()}"
+
+    def key(self, label: str) -> str:
+        """A job's key in the study records: the same key in two stages is the same training."""
+        return f"{self.folder()}/{label}"
+
+
+def option_applies(study: Dict, prior: str, option: Optional[str]) -> bool:
+    """bound_shift bounds the shift of a disparity prior fitted in disparity space (pydnet-kitti's fit)."""
+    if option is None:
+        return True
+    align = study["priors"][prior].get("align", {})
+    return not study["align_options"][option].get("bound_shift") or align.get("space") == "disparity"
+
+
+def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) -> List[Arm]:
+    """The arms of a stage: every prior; with the stage's `options` each applicable one; else the selected one."""
+    spec = study["stages"][stage]
+    n = iters or spec.get("iters") or study["iters"]
+    arms = []
+    for prior in study["priors"]:
+        if "options" in spec:
+            options = [None if o == "none" else o for o in spec["options"]]
+        else:
+            options = [sel.get("align_option", {}).get(prior)]
+        arms += [Arm(stage, prior, o, spec["views"], n) for o in options if option_applies(study, prior, o)]
+    return arms
+
+
+def load_answer(path: Path = ANSWER, smoke: bool = False) -> Dict:
+    """The answer study's config, with the loss forms of configs/study_depth.yaml's screen (declared once, there).
+    smoke: 2 forms (mse and the next), 2 seeds per stage: a CPU check of the whole chain."""
+    study = load_study(path)
+    study["forms"] = [
+        {k: v for k, v in f.items() if k != "lambdas"} for f in load_study(STUDY)["stages"]["screen"]["variants"]
+    ]
+    study["all_forms"] = list(study["forms"])  # a recipe from another screening may be a form the smoke leaves out
+    if smoke:
+        study["forms"] = study["forms"][:2]
+        for spec in study["stages"].values():
+            spec["seeds"] = spec["seeds"][:2]
+    return study
+
+
+def arm_sweeps(study: Dict, arm: Arm, scene: Path, work: Path, sel: Dict, train_extra=None):
+    """The sweeps of an arm (one per part of its stage, in one folder: they share the RGB-only baseline)."""
+    from reliable_depth.sweep import SweepConfig
+
+    spec = study["stages"][arm.stage]
+    forms = {v["name"]: v for v in study["all_forms"]}
+    prior = study["priors"][arm.prior]
+    align = {**prior.get("align", {}), **(study["align_options"][arm.option] if arm.option else {})}
+    recipe = sel.get("recipe", {}).get(arm.prior)
+    seeds = spec["seeds"]
+    out = []
+    for i, part in enumerate(spec["parts"]):
+        variants = []
+        for v in part["variants"]:
+            if v == "all":
+                names = [f["name"] for f in study["forms"]]
+                variants += [{**forms[n], "lambdas": [sel["lambda"][n]]} for n in names if n in sel["lambda"]]
+            elif v == "paper":
+                variants.append(study["paper"])
+            elif v == "recipe":
+                if recipe is None:
+                    raise SystemExit(
+                        f"stage {arm.stage}: no recipe for {arm.prior} yet (run val-forms, or pass "
+                        "--selection-from a screening that chose one)"
+                    )
+                variants.append({**forms[recipe["variant"]], "lambdas": [recipe["lambda"]]})
+        if not variants:
+            raise SystemExit(
+                f"stage {arm.stage}: no loss form has a selected lambda (run the screen of {STUDY}, or "
+                "pass --selection-from docs/results/study_cpu)"
+            )
+        extra = {}
+        if "ablation" in part:
+            extra["ablation"] = {"tau": 0.18, "lam": recipe["lambda"], "variant": recipe["variant"], **part["ablation"]}
+        data = {
+            "name": f"{study['name']}_{arm.stage}_{arm.name()}_{i}",
+            "output": str(work / arm.folder()),
+            "scenes": [{"name": Path(scene).name, "data": str(scene)}],
+            "variants": variants,
+            "lambdas": [1.0],  # unused: every variant has its own lambdas
+            "inits": study.get("inits", ["random"]),
+            "taus": part["taus"],
+            "seeds": seeds,
+            "prior": prior_on_this_machine(prior["prior"], scene),
+            "align": align,
+            "train": {**study.get("train", {}), "iters": arm.iters, **(train_extra or {})},
+            "executor": study.get("executor", "local-gpus"),
+            "jobs_per_gpu": study.get("jobs_per_gpu", "auto"),
+            **extra,
+        }
+        out.append(decode(SweepConfig, data, f"{STUDY}.stages.{arm.stage}.parts[{i}]"))
+    return out
+
+
+def prior_on_this_machine(prior: Dict, scene: Path) -> Dict:
+    """The prior's config, or its maps that scripts/pack_gpu_inputs.py packed (SCENE/priors/NAME, read as
+    precomputed) where its weights are not on this machine (the GPU machine: research-only weights never travel)."""
+    ckpt = prior.get("checkpoint")
+    name = prior.get("name") or prior.get("backend", "pydnet")
+    if ckpt and not Path(ckpt).exists() and (Path(scene) / "priors" / name / "prior.json").exists():
+        return {"backend": "precomputed", "name": name}
+    return prior
+
+
+def prior_record(job) -> Dict:
+    """Which network and which fit made the prior a job was supervised with (from its baseline's alignment)."""
+    from reliable_depth.alignment import provenance
+
+    manifest = read_json(Path(job.baseline) / "manifest.json")
+    depth_dir = manifest["stages"]["align"]["outputs"]["depth_dir"]
+    return provenance(read_json(Path(job.scene_path) / depth_dir / "alignment.json"))
+
+
+def share_baseline(job, donors: Dict[tuple, Path]) -> None:
+    """RGB-only never reads the prior (its training key leaves the depth target out): a finished baseline of the same
+    views, iterations, scene and seed in another arm's folder (this call) is copied in, so its training is skipped
+    and only its prior, alignment and masks are redone. Every prior's rows then pair with the same RGB-only model."""
+    target = Path(job.baseline)
+    donor = donors.get(baseline_key(job))
+    if donor is None or donor == target or (target / "result.json").exists():
+        return
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(donor, target, symlinks=True)
+
+
+def baseline_key(job) -> tuple:
+    """What an RGB-only model depends on here: WORK/<views>-<iters>-<arm>/runs/<scene>/<method>/<init>/seed<s>/rgb."""
+    parts = Path(job.baseline).parts
+    return ("-".join(parts[-7].split("-")[:2]), *parts[-5:-1])
+
+
+def _mean_rows(jobs: Dict, prior: str, option: Optional[str], views: str):
+    """{(variant, tau setting): {seed: (psnr, abs_rel)}} of an arm's supervised jobs."""
+    rows: Dict = {}
+    for r in jobs.values():
+        arm = r.get("arm", {})
+        if (arm.get("prior"), arm.get("option"), arm.get("views")) != (prior, option, views) or r.get(
+            "variant"
+        ) is None:
+            continue
+        tau = "auto" if r.get("tau_setting") == "auto" else r.get("tau")
+        rows.setdefault((r["variant"], tau), {})[r["seed"]] = (r["metrics"]["psnr"], r["metrics"].get("depth_abs_rel"))
+    return rows
+
+
+def _mean(cell: Dict, i: int) -> float:
+    return float(np.mean([v[i] if v[i] is not None else np.nan for v in cell.values()]))
+
+
+def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) -> Dict:
+    """The rules of configs/study/answer.yaml applied to the validation stages (never the test views); `base` is the
+    screen's selection (lambdas, a fallback recipe) from `source`. `how` says how each choice was made."""
+    sel: Dict = {"lambda": base.get("lambda", {}), "recipe": {}, "align_option": {}, "tau": {}, "how": {}}
+    sel["how"]["lambda"] = f"screen ({source}): per form the lambda with the higher validation PSNR, seed 0"
+    forms_jobs = _stage_jobs("val-forms", results)
+    align_jobs = _stage_jobs("val-align", results)
+    forms = [v["name"] for v in study["forms"] if v["name"] in sel["lambda"]]
+    seeds = study["stages"]["val-forms"]["seeds"]
+    for prior in study["priors"]:
+        rows = _mean_rows(forms_jobs, prior, None, "validation")
+        want = [(f, t) for f in forms for t in (1.0, 0.18)]
+        if want and all(len(rows.get(c, {})) >= len(seeds) for c in want):
+            bar = _mean(rows[("mse", 1.0)], 1) if ("mse", 1.0) in rows else np.inf
+            ok = [c for c in want if _mean(rows[c], 1) <= bar] or want
+            form, tau = max(ok, key=lambda c: _mean(rows[c], 0))
+            sel["recipe"][prior] = {"variant": form, "lambda": sel["lambda"][form], "tau": tau}
+            sel["how"][f"recipe[{prior}]"] = (
+                f"val-forms: best mean validation PSNR over seeds {seeds} among forms at no worse mean AbsRel than "
+                f"global MSE ({form} at tau {tau:g}: {_mean(rows[(form, tau)], 0):.3f} dB)"
+            )
+        elif any(rows.values()):
+            sel["how"][f"recipe[{prior}]"] = "val-forms incomplete: no recipe (finish the stage; its jobs are kept)"
+        elif base.get("recipe"):
+            r = base["recipe"]
+            sel["recipe"][prior] = {"variant": r["variant"], "lambda": r["lambda"], "tau": r["tau"]}
+            sel["how"][f"recipe[{prior}]"] = (
+                f"the screen's recipe ({source}: 1 seed, validation views; val-forms not run)"
+            )
+        if prior not in sel["recipe"]:
+            continue
+        recipe = sel["recipe"][prior]
+        options = [None] + [o for o in study["align_options"] if option_applies(study, prior, o)]
+        taus = study["stages"]["val-align"]["parts"][0]["taus"]
+        arms = {o: _mean_rows({**forms_jobs, **align_jobs}, prior, o, "validation") for o in options}
+        cells = {o: [arms[o].get((recipe["variant"], t), {}) for t in taus] for o in options}
+        n_seeds = len(study["stages"]["val-align"]["seeds"])
+        if all(len(c) >= n_seeds for o in options for c in cells[o]):
+            score = {
+                o: (np.mean([_mean(c, 0) for c in cells[o]]), np.mean([_mean(c, 1) for c in cells[o]])) for o in options
+            }
+            better = [o for o in options[1:] if score[o][0] > score[None][0] and score[o][1] <= score[None][1]]
+            win = max(better, key=lambda o: score[o][0]) if better else None
+            sel["align_option"][prior] = win
+            sel["how"][f"align_option[{prior}]"] = (
+                "val-align: "
+                + ", ".join(f"{o or 'own fit'} {score[o][0]:.3f} dB / AbsRel {score[o][1]:.3f}" for o in options)
+                + f" (mean over seeds and taus {taus}) -> {win or 'own fit'}"
+            )
+            base_cells = dict(zip(taus, cells[None]))
+            tau = max(taus, key=lambda t: _mean(base_cells[t], 0))
+            sel["tau"][prior] = tau
+            sel["how"][f"tau[{prior}]"] = f"val-align: best mean validation PSNR of taus {taus} -> {tau}"
+            sel.setdefault("score", {})[prior] = _mean(base_cells[tau], 0)
+        else:
+            sel["align_option"][prior] = None
+            sel["how"][f"align_option[{prior}]"] = "val-align not complete: the prior's own fit (no option)"
+    if sel.get("score"):
+        best = max(sel["score"], key=sel["score"].get)
+        sel["prior"] = best
+        sel["how"]["prior"] = f"val-align: the prior whose recipe scores the higher mean validation PSNR -> {best}"
+    return sel
+
+
+def _stage_jobs(stage: str, results: List[Path]) -> Dict:
+    for folder in results:
+        p = Path(folder) / f"study_{stage}.json"
+        if p.exists():
+            return read_json(p)["jobs"]
+    return {}
+
+
+def _all_jobs(results: List[Path]) -> Dict:
+    """Every finished job of every stage, by key (newest folder first): a job another stage ran is not rerun."""
+    jobs: Dict = {}
+    for folder in reversed(results):
+        for p in sorted(Path(folder).glob("study_*.json")):
+            jobs.update(read_json(p).get("jobs", {}))
+    return jobs
+
+
+def run_answer(args, study: Dict) -> None:
+    """`run` for a study with priors: each stage as one sweep per arm, resumable per finished job."""
+    from reliable_depth.sweep import JobFailures, plan, prepare_scenes, run_local
+
+    deadline = time.time() + args.budget_s
+    if args.jobs_per_gpu:
+        study["jobs_per_gpu"] = args.jobs_per_gpu
+    work, out = Path(args.work), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = [out, Path(args.results)]
+    scene = answer_scene(args, study, work)
+    val_scene = validation_scene(scene, work / f"{scene.name}_val")
+    device = card()
+    extra = {"device": args.device} if args.device else {}
+    if args.random_points or args.smoke:
+        extra["random_points"] = args.random_points or 2000
+    base, source = (
+        selection([Path(args.selection_from or args.results)], load_study(STUDY)),
+        str(args.selection_from or args.results),
+    )
+    donors: Dict[tuple, Path] = {}
+    groups_left = args.max_groups
+    for stage in args.stages:
+        sel = answer_selection(study, results, base, source)
+        out_file = out / f"study_{stage}.json"
+        earlier = next((f for f in (out_file, Path(args.results) / out_file.name) if f.exists()), None)
+        record = read_json(earlier) if earlier else {"stage": stage, "jobs": {}, "calls": []}
+        have = _all_jobs(results)
+        call = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "card": device, "selection": to_plain(sel)}
+        record["calls"].append(call)
+        for arm in stage_arms(study, stage, sel, args.iters):
+            cfgs = arm_sweeps(study, arm, val_scene if arm.views == "validation" else scene, work, sel, extra)
+            plans = []
+            for cfg in cfgs:
+                prepare_scenes(cfg)
+                plans.append(plan(cfg))
+                for j in plans[-1][0] + plans[-1][1]:  # finished in another stage (same key): recorded here too
+                    if arm.key(j.label()) in have and arm.key(j.label()) not in record["jobs"]:
+                        record["jobs"][arm.key(j.label())] = have[arm.key(j.label())]
+            # an (arm, seed) group runs whole in one call: its RGB-only model does not outlive the call's machine
+            pending = sorted({j.group() for _, sup in plans for j in sup if arm.key(j.label()) not in record["jobs"]})
+            pending += sorted(
+                {b.group() for base, _ in plans for b in base if arm.key(b.label()) not in record["jobs"]}
+                - set(pending)
+            )
+            if groups_left is not None:
+                pending = pending[: max(groups_left, 0)]
+                groups_left -= len(pending)
+            for cfg, (baselines, supervised) in zip(cfgs, plans):
+                todo = [j for j in supervised if j.group() in pending and arm.key(j.label()) not in record["jobs"]]
+                base_todo = [b for b in baselines if b.group() in pending]
+                print(
+                    f"== {stage} {arm.name()}: {len(base_todo)} baseline(s), {len(todo)} supervised job(s) on {device}"
+                )
+                if not todo and not base_todo:
+                    continue
+                for b in base_todo:
+                    share_baseline(b, donors)
+
+                def on_done(job, ok, arm=arm, call=call, record=record, out_file=out_file):
+                    folder = Path(job.run or job.baseline)
+                    if ok and (folder / "result.json").exists():
+                        r = read_json(folder / "result.json")
+                        r.update(
+                            card=device,
+                            arm={"stage": arm.stage, "prior": arm.prior, "option": arm.option, "views": arm.views},
+                            prior=prior_record(job),
+                        )
+                        record["jobs"][arm.key(job.label())] = r
+                        if job.kind == "baseline":
+                            donors.setdefault(baseline_key(job), Path(job.baseline))
+                    else:
+                        call.setdefault("failed", []).append(arm.key(job.label()))
+                    write_json(out_file, record)
+
+                write_json(out_file, record)
+                try:
+                    stats = run_local(cfg, base_todo, todo, deadline=deadline - args.job_s, on_done=on_done)
+                except JobFailures as err:
+                    print(err)
+                    stats = {"failures": str(err)}
+                call.setdefault("stats", []).append(
+                    {"arm": arm.name(), **{k: v for k, v in stats.items() if k != "job_seconds"}}
+                )
+                write_json(out_file, record)
+                if time.time() > deadline - args.job_s:
+                    print("[stop] budget spent: rerun the same command to go on (finished jobs are kept)")
+                    return
+    print(json.dumps(to_plain(answer_selection(study, results, base, source)), indent=1))
+
+
+def answer_scene(args, study: Dict, work: Path) -> Path:
+    """The study's scene: 621x187 (half) from the pack when there is one (GPU machine: both priors' maps packed),
+    else prepared here from the bundled frames (the priors then run here); 310x93 (quarter) with --smoke."""
+    from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+
+    resolution = "quarter" if args.smoke else args.resolution or study.get("resolution", "half")
+    scene = work / f"scene_{resolution}"
+    if (scene / "transforms.json").exists():
+        return scene
+    packed = Path(args.packed).parent
+    if resolution == "half" and (packed / "pydnet_raw_half.npz").exists():
+        from pack_gpu_inputs import prepare_half_scene  # scripts/ is sys.path[0] when run as a script
+
+        return prepare_half_scene(packed, work)
+    down = {"half": 1, "quarter": 2}[resolution]
+    prepare_kitti(
+        BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), down, max_points=60_000 // down**2
+    )
+    return scene
+
+
+def answer_rows(jobs: Dict, study: Dict) -> Dict:
+    """{prior: {row: {seed: record}}} of the reported (test-view) jobs; rows as in ROWS."""
+    out: Dict = {}
+    paper = study["paper"]["name"]
+    for r in jobs.values():
+        arm = r.get("arm", {})
+        if arm.get("views") != "test":
+            continue
+        if r.get("variant") is None:
+            row = "RGB-only"
+        elif r["variant"] == paper:
+            row = "paper global" if r.get("tau") == 1.0 else "paper tau 0.18"
+        elif r.get("mask_kind") in ("high", "random"):
+            row = r["mask_kind"]
+        elif r.get("tau_setting") == "auto":
+            row = "tau auto"
+        else:
+            row = "global" if r.get("tau") == 1.0 else "tau 0.18"
+        out.setdefault(arm["prior"], {}).setdefault(row, {})[r["seed"]] = r
+    return out
+
+
+def answer_report(study: Dict, results: Path) -> Dict:
+    """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages."""
+    jobs = {}
+    for stage, spec in study["stages"].items():
+        if spec.get("views") == "test":
+            jobs.update(_stage_jobs(stage, [results]))
+    report: Dict = {}
+    for prior, rows in answer_rows(jobs, study).items():
+        entry = {"rows": {}, "contrasts": {}}
+        for row in ROWS:
+            recs = rows.get(row, {})
+            if not recs:
+                continue
+            cell = {"seeds": sorted(recs)}
+            for m in ("psnr", "ssim", "depth_abs_rel"):
+                v = np.array([recs[s]["metrics"].get(m, np.nan) for s in cell["seeds"]], float)
+                cell[m] = {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else float("nan")}
+            tau = [recs[s].get("tau") for s in cell["seeds"]] if row == "tau auto" else None
+            cell["chosen_tau"] = tau
+            cell["prior"] = next(iter(recs.values())).get("prior")
+            entry["rows"][row] = cell
+        for a, b in CONTRASTS:
+            if a in rows and b in rows:
+                for m in ("psnr", "depth_abs_rel"):
+                    pa = {s: r["metrics"][m] for s, r in rows[a].items() if r["metrics"].get(m) is not None}
+                    pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
+                    entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
+        report[prior] = entry
+    return report
+
+
+def show_answer(args, study: Dict) -> None:
+    rep = answer_report(study, Path(args.results))
+    for prior, entry in rep.items():
+        net = next(iter(entry["rows"].values()), {}).get("prior") or {}
+        print(
+            f"## {prior}: {net.get('prior_model')} ({str(net.get('prior_checkpoint_id'))[:12]}), "
+            f"{net.get('space')}/{net.get('fit')} fit, bound_shift {net.get('bound_shift')}, "
+            f"beyond_reach {net.get('beyond_reach')}\n"
+        )
+        print("| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|")
+        for row, c in entry["rows"].items():
+            cols = " | ".join(f"{c[m]['mean']:.3f} ± {c[m]['std']:.3f}" for m in ("psnr", "ssim", "depth_abs_rel"))
+            print(f"| {row} | {len(c['seeds'])} | {cols} |")
+        print("\n| paired difference (same seed) | n | mean | 95 % CI | per seed |\n|---|---|---|---|---|")
+        for name, p in entry["contrasts"].items():
+            ci = f"{p['lo']:+.3f} .. {p['hi']:+.3f}" if p["lo"] is not None else "n/a"
+            print(f"| {name} | {p['n']} | {p['mean']:+.3f} | {ci} | {', '.join(f'{d:+.2f}' for d in p['per_seed'])} |")
+        print()
+    sel = answer_selection(
+        study,
+        [Path(args.results)],
+        selection([Path(args.selection_from or args.results)], load_study(STUDY)),
+        str(args.selection_from or args.results),
+    )
+    print(json.dumps(to_plain(sel), indent=1))
+
+
+def figure_answer(args, study: Dict) -> None:
+    """Paired PSNR differences (mean and 95 % t-interval) per contrast and prior."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from reliable_depth.report import save_figure
+
+    rep = answer_report(study, Path(args.results))
+    names = [f"{a} - {b}" for a, b in CONTRASTS]
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    width = 0.8 / max(len(rep), 1)
+    for k, (prior, entry) in enumerate(rep.items()):
+        ps = [entry["contrasts"].get(f"{n} (psnr)") for n in names]
+        x = np.arange(len(names)) + (k - (len(rep) - 1) / 2) * width
+        mean = [p["mean"] if p else np.nan for p in ps]
+        err = [
+            [p["mean"] - p["lo"] if p and p["lo"] is not None else 0 for p in ps],
+            [p["hi"] - p["mean"] if p and p["hi"] is not None else 0 for p in ps],
+        ]
+        n = max((p["n"] for p in ps if p), default=0)
+        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds)")
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_xticks(np.arange(len(names)), names, fontsize=8)
+    ax.set_ylabel("paired PSNR difference (dB), test views")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)
+    save_figure(fig, Path(args.out))
+    print(args.out)
+
+
+def plan_answer(args, study: Dict) -> None:
+    """Trainings per stage and arm (before any shared baseline), and the 8-per-GPU rounds they need."""
+    sel = {
+        "lambda": {v["name"]: 0.1 for v in study["forms"]},
+        "align_option": {},
+        "recipe": {p: {"variant": study["forms"][0]["name"], "lambda": 0.1, "tau": 0.18} for p in study["priors"]},
+    }
+    slots = args.jobs_per_gpu or study.get("jobs_per_gpu", 8)
+    from reliable_depth.sweep import plan
+
+    total = 0
+    for stage in args.stages or list(study["stages"]):
+        n_base = n_sup = 0
+        for arm in stage_arms(study, stage, sel, args.iters):
+            seen = set()
+            for cfg in arm_sweeps(study, arm, Path("scene"), Path("/tmp/plan"), sel):
+                b, s = plan(cfg)
+                n_base += len({x.group() for x in b} - seen)
+                seen |= {x.group() for x in b}
+                n_sup += len(s)
+        seeds = len(study["stages"][stage]["seeds"])
+        shared = seeds  # one RGB-only model per seed once baselines are shared across arms
+        print(
+            f"{stage}: {n_sup} supervised + {shared}-{n_base} RGB-only trainings "
+            f"({study['stages'][stage].get('iters', study['iters'])} iterations), about "
+            f"{int(np.ceil(shared / slots)) + int(np.ceil(n_sup / slots))} rounds of {slots} at once"
+        )
+        total += n_sup + shared
+    print(f"total: about {total} trainings")
+
+
 def main(argv: Optional[List[str]] = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -424,7 +961,7 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--budget-s", type=float, default=540, help="no job starts after this many seconds minus --job-s")
     r.add_argument("--job-s", type=float, default=60, help="a job's expected wall time (no start too late to end)")
     r.add_argument("--study", type=Path, default=STUDY)
-    r.add_argument("--results", type=Path, default=RESULTS)
+    r.add_argument("--results", type=Path, default=None, help="committed results (default: the study's folder)")
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
     r.add_argument(
         "--selection-from",
@@ -438,15 +975,32 @@ def main(argv: Optional[List[str]] = None) -> None:
     r.add_argument("--jobs-per-gpu", type=int, default=None, help="override the study's jobs_per_gpu")
     r.add_argument("--random-points", type=int, default=None, help="override train.random_points (CPU runs)")
     r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
+    r.add_argument("--device", default=None, help="train.device of every job (cpu: the CPU path; default: cuda if any)")
+    r.add_argument("--max-groups", type=int, default=None, help="at most this many (arm, seed) groups this call")
     s = sub.add_parser("show")
     s.add_argument("--study", type=Path, default=STUDY)
-    s.add_argument("--results", type=Path, default=RESULTS)
+    s.add_argument("--results", type=Path, default=None)
+    s.add_argument("--selection-from", type=Path, default=None)
     f = sub.add_parser("figure")
     f.add_argument("--stage", default="final")
     f.add_argument("--study", type=Path, default=STUDY)
-    f.add_argument("--results", type=Path, default=RESULTS)
+    f.add_argument("--results", type=Path, default=None)
     f.add_argument("--out", type=Path, default=Path("docs/study_psnr_absrel.png"))
+    p = sub.add_parser("plan", help="trainings per stage of a study with priors (configs/study/answer.yaml)")
+    p.add_argument("--study", type=Path, default=ANSWER)
+    p.add_argument("--stages", nargs="+", default=None)
+    p.add_argument("--iters", type=int, default=None)
+    p.add_argument("--jobs-per-gpu", type=int, default=None)
+    p.add_argument("--smoke", action="store_true")
     args = parser.parse_args(argv)
+    if "priors" in load_study(args.study):  # the answer study (configs/study/answer.yaml)
+        study = load_answer(args.study, getattr(args, "smoke", False))
+        if getattr(args, "results", None) is None:
+            args.results = ANSWER_RESULTS
+        {"run": run_answer, "show": show_answer, "figure": figure_answer, "plan": plan_answer}[args.cmd](args, study)
+        return
+    if args.results is None:
+        args.results = RESULTS
     {"run": run, "show": show, "figure": figure}[args.cmd](args)
 
 

@@ -1,0 +1,176 @@
+"""The answer study's machinery (scripts/study.py, configs/study/answer.yaml): paired t-intervals, the arms and seeds
+of each stage, resumability, the prior record of every result, the selection rules."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from reliable_depth.io import read_json, write_json, write_npy
+from reliable_depth.sweep import plan
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("study_script", ROOT / "scripts" / "study.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["study_script"] = module  # its dataclasses resolve their annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def answer(study):
+    return study.load_answer(ROOT / "configs" / "study" / "answer.yaml")
+
+
+def test_paired_t_interval_matches_scipy(study):
+    rng = np.random.default_rng(0)
+    a = {s: 15 + rng.normal() for s in range(10)}
+    b = {s: a[s] - 0.3 + 0.2 * rng.normal() for s in range(10)}
+    b[10] = 1.0  # a seed only one side has is not paired
+    p = study.paired(a, b)
+    ref = stats.ttest_rel([a[s] for s in range(10)], [b[s] for s in range(10)]).confidence_interval(0.95)
+    assert p["n"] == 10 and p["seeds"] == list(range(10))
+    assert (p["lo"], p["hi"]) == pytest.approx((ref.low, ref.high), rel=1e-12)
+    known = study.t_interval([1.0, 2.0, 3.0])  # mean 2, sd 1, t(0.975, 2) = 4.3027
+    assert known["mean"] == 2 and known["std"] == pytest.approx(1.0)
+    assert known["hi"] - 2 == pytest.approx(4.302653 / np.sqrt(3), rel=1e-6)
+    assert study.t_interval([0.5])["lo"] is None  # one pair: no interval
+
+
+def _sel(answer, option=None):
+    return {
+        "lambda": {f["name"]: 0.1 for f in answer["forms"]},
+        "recipe": {p: {"variant": "l1", "lambda": 0.1, "tau": 0.18} for p in answer["priors"]},
+        "align_option": {"pydnet-kitti": option},
+    }
+
+
+def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
+    val = study.stage_arms(answer, "val-align", _sel(answer))
+    assert [(a.prior, a.option) for a in val] == [
+        ("pydnet-kitti", None),
+        ("pydnet-kitti", "bound-shift"),
+        ("pydnet-kitti", "beyond-reach"),
+        ("pydnet-wild", None),
+        ("pydnet-wild", "beyond-reach"),  # bound_shift: the wild prior is fitted in depth space
+    ]
+    report = study.stage_arms(answer, "report", _sel(answer, "beyond-reach"))
+    assert [(a.prior, a.option, a.iters) for a in report] == [
+        ("pydnet-kitti", "beyond-reach", 10000),
+        ("pydnet-wild", None, 10000),
+    ]
+    paper, recipe = study.arm_sweeps(
+        answer, report[0], tmp_path / "scene", tmp_path / "w", _sel(answer, "beyond-reach")
+    )
+    assert paper.align.beyond_reach == 0.5 and paper.align.space == "disparity" and paper.align.fit == "robust"
+    assert paper.seeds == [0, 1, 2, 3, 4] and paper.output == recipe.output  # one folder: one RGB-only per seed
+    b, s = plan(paper)
+    assert len(b) == 5 and sorted({(j.variant, j.tau, j.lam) for j in s}) == [
+        ("paper-mse", 0.18, 0.1),
+        ("paper-mse", 1.0, 0.1),
+    ]
+    b, s = plan(recipe)
+    cells = {(j.tau, j.mask_kind) for j in s}
+    assert len(s) == 25 and cells == {(1.0, "low"), (0.18, "low"), ("auto", "low"), (0.18, "high"), (0.18, "random")}
+    more = study.arm_sweeps(
+        answer, study.stage_arms(answer, "report-more", _sel(answer))[1], tmp_path, tmp_path, _sel(answer)
+    )
+    assert more[0].seeds == [5, 6, 7, 8, 9] and more[0].prior.checkpoint.name == "optimized_pydnet++.tflite"
+    smoke = study.load_answer(ROOT / "configs" / "study" / "answer.yaml", smoke=True)
+    assert all(len(s["seeds"]) == 2 for s in smoke["stages"].values()) and len(smoke["forms"]) == 2
+
+
+def test_packed_wild_maps_stand_in_for_weights_that_are_not_here(study, tmp_path):
+    prior = {"backend": "pydnet", "checkpoint": str(tmp_path / "absent.tflite"), "name": "pydnet_wild"}
+    assert study.prior_on_this_machine(prior, tmp_path) == prior  # nothing packed: the config as it is
+    write_json(tmp_path / "priors" / "pydnet_wild" / "prior.json", {})
+    assert study.prior_on_this_machine(prior, tmp_path) == {"backend": "precomputed", "name": "pydnet_wild"}
+
+
+def _fake_run_local(calls):
+    def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
+        calls.append((len(baselines), len(supervised)))
+        for job in baselines + supervised:
+            folder = Path(job.run or job.baseline)
+            folder.mkdir(parents=True, exist_ok=True)
+            write_json(
+                folder / "result.json",
+                {
+                    "variant": job.variant,
+                    "tau": job.tau,
+                    "seed": job.seed,
+                    "mask_kind": job.mask_kind,
+                    "metrics": {"psnr": 15.0 + job.seed, "depth_abs_rel": 0.4},
+                },
+            )
+            on_done(job, True)
+        return {"wall_seconds": 0.0}
+
+    return run_local
+
+
+def test_a_stage_skips_finished_jobs_and_max_groups_limits_a_call(study, scene, tmp_path, monkeypatch):
+    from reliable_depth import sweep
+
+    calls = []
+    monkeypatch.setattr(sweep, "run_local", _fake_run_local(calls))
+    monkeypatch.setattr(study, "prior_record", lambda job: {"prior_model": "net", "fit": "robust"})
+    work = tmp_path / "work"
+    shutil.copytree(scene, work / "scene_quarter")
+    cpu = ROOT / "docs" / "results" / "study_cpu"
+    argv = ["run", "--study", str(ROOT / "configs" / "study" / "answer.yaml"), "--smoke", "--stages", "report"]
+    argv += ["--work", str(work), "--selection-from", str(cpu), "--results", str(tmp_path / "none")]
+    study.main([*argv, "--out", str(tmp_path / "o1"), "--max-groups", "1"])
+    # one (arm, seed) group: its baseline with the paper's 2 rows, then (a no-op rerun of it) with the recipe's 5
+    assert calls == [(1, 2), (1, 5)]
+    study.main([*argv, "--out", str(tmp_path / "o1")])
+    assert calls[2:] == [(1, 2), (1, 5), (2, 4), (2, 10)]  # the rest: seed 1 of one prior, both seeds of the other
+    record = read_json(tmp_path / "o1" / "study_report.json")
+    assert len(record["jobs"]) == 2 * 2 * 8
+    study.main([*argv, "--out", str(tmp_path / "o1")])
+    assert len(calls) == 6  # nothing left to run
+    job = next(r for r in record["jobs"].values() if r["variant"] == "inverse-l1")
+    assert job["prior"] == {"prior_model": "net", "fit": "robust"} and job["arm"]["prior"] in (
+        "pydnet-kitti",
+        "pydnet-wild",
+    )
+    assert "recipe[pydnet-kitti]" in record["calls"][0]["selection"]["how"]
+
+
+def test_prior_record_names_the_network_and_fit_of_a_job(study, tmp_path):
+    from reliable_depth.alignment import align_scene
+    from reliable_depth.io import write_image
+    from reliable_depth.prior import image_inputs
+    from reliable_depth.sweep import Job
+
+    scene = tmp_path / "scene"
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        d = rng.uniform(3, 60, (30, 40))
+        write_image(scene / "images" / f"{i:06d}.png", rng.integers(0, 256, (30, 40, 3), dtype=np.uint8))
+        write_npy(scene / "priors" / "net" / f"{i:06d}.npy", (0.5 * d).astype(np.float32))
+        write_npy(scene / "lidar_depth" / f"{i:06d}.npy", np.where(rng.random(d.shape) < 0.3, d, 0).astype(np.float32))
+    write_json(scene / "transforms.json", {"frames": [{"file_path": f"images/{i:06d}.png"} for i in range(2)]})
+    inputs = image_inputs(scene)
+    record = {"backend": "pydnet", "model": "net-a", "checkpoint": "/w/a.tflite", "checkpoint_id": "c0ffee"}
+    write_json(
+        scene / "priors" / "net" / "prior.json", {**record, "sense": "depth", "status": "complete", "inputs": inputs}
+    )
+    align_scene(scene, prior="net", fit="robust", output="aligned/k1", beyond_reach=0.5)
+    base = tmp_path / "w" / "runs" / "s" / "m" / "random" / "seed0" / "rgb"
+    write_json(base / "manifest.json", {"stages": {"align": {"outputs": {"depth_dir": "aligned/k1"}}}})
+    job = Job("baseline", "s", str(scene), "m", "random", 0, str(base))
+    rec = study.prior_record(job)
+    assert (rec["prior_model"], rec["prior_checkpoint_id"], rec["backend"]) == ("net-a", "c0ffee", "pydnet")
+    assert (rec["space"], rec["fit"], rec["beyond_reach"], rec["bound_shift"]) == ("depth", "robust", 0.5, False)
+    assert rec["mae"] == pytest.approx(0.0, abs=1e-4) and rec["left_out_fraction"] == 0.0
