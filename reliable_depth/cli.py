@@ -12,7 +12,8 @@ from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError
-from reliable_depth.pipeline import PipelineConfig, run_pipeline
+from reliable_depth.protocol.config import PipelineConfig
+from reliable_depth.protocol.run import run_pipeline
 
 
 @dataclass(kw_only=True)

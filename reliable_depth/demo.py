@@ -71,7 +71,6 @@ def demo_rows(cfg: SweepConfig):
         if row[0] not in [r[0] for r in unique]:
             unique.append(row)
     return unique
-    return rows
 
 
 def run_demo(output: Path, device: str = "auto") -> str:

@@ -12,10 +12,8 @@ import json
 import math
 import os
 import tempfile
-import zipfile
-import zlib
 from pathlib import Path
-from typing import Any, Iterator, Optional
+from typing import Any, Dict, Iterator, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -122,6 +120,30 @@ def sha1_file(path: Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
+HASHES: Dict[str, Tuple[int, int, str]] = {}
+"""sha256 of files already read in this process, by resolved path, with the size and mtime_ns they had then."""
+
+
+def file_hash(path: Path) -> str:
+    """sha256 of a file's bytes (what stage keys and records are made of); size + mtime_ns only decide whether a hash
+    taken earlier (`HASHES`) can be reused."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    where = str(path.resolve())
+    cached = HASHES.get(where)
+    if cached is not None and tuple(cached[:2]) == (st.st_size, st.st_mtime_ns):
+        return cached[2]
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    HASHES[where] = (st.st_size, st.st_mtime_ns, h.hexdigest())
+    return h.hexdigest()
+
+
 def ensure_writable_dir(path: Path, what: str = "output folder") -> Path:
     """Create folder `path` (and its parents) and check that files can be created in it, before any work starts.
 
@@ -144,42 +166,6 @@ def ensure_writable_dir(path: Path, what: str = "output folder") -> Path:
     except OSError as err:
         raise DataError(f"{path}: {what} is not writable ({err.strerror or err})") from err
     return path
-
-
-def check_checkpoint(path: Path) -> None:
-    """Check that `path` is a complete torch checkpoint that weights-only loading opens; DataError otherwise.
-
-    torch.save writes a zip archive whose central directory is at the end, so a torn or truncated write loses it;
-    each member's CRC catches damage inside; the weights-only unpickling (memory-mapped: storages are not read)
-    catches an archive that is not a checkpoint. Cost: one read of the file, no tensor copies.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: checkpoint not found")
-    if path.stat().st_size == 0:
-        raise DataError(f"{path}: torn or truncated checkpoint (empty file)")
-    with open(path, "rb") as f:
-        head = f.read(4)
-    if head != b"PK\x03\x04":
-        raise DataError(f"{path}: not a checkpoint (not a torch zip archive)")
-    try:
-        with zipfile.ZipFile(path) as archive:
-            if not any(n == "data.pkl" or n.endswith("/data.pkl") for n in archive.namelist()):
-                raise DataError(f"{path}: not a checkpoint (a zip archive without data.pkl)")
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, EOFError, OSError, zlib.error) as err:
-        raise DataError(f"{path}: torn or truncated checkpoint ({err})") from err
-    if bad is not None:
-        raise DataError(f"{path}: torn or truncated checkpoint (member {bad} fails its CRC)")
-    import torch
-
-    try:
-        torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except Exception as err:  # UnpicklingError for disallowed globals, RuntimeError for a malformed record
-        # torch's message starts with advice to load unsafely; only its "WeightsUnpickler error" line is the cause.
-        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
-        cause = next((line for line in lines if "WeightsUnpickler error" in line), lines[0] if lines else repr(err))
-        raise DataError(f"{path}: not a checkpoint that weights-only loading opens ({cause})") from err
 
 
 def read_depth(path: Path) -> np.ndarray:

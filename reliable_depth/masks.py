@@ -11,28 +11,27 @@ Kinds, each written to SCENE/masks/NAME/<stem>.png (255 = supervise) with SCENE/
           valid prior; epsilon is the quantile that makes the mask cover `target_fraction` of all training pixels
           (by default the low mask's fraction at tau), so the two are compared at a matched pixel count.
 
-Renders are cached per checkpoint in SCENE/renders/<key>/ so that several masks from one model render it once.
+Renders are cached per checkpoint content in SCENE/renders/<sha>/ so that several masks from one model render it
+once. Loading a run and its checkpoint checks live in reliable_depth.checkpoints.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
-import re
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, Iterator, List, Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from reliable_depth.data.scene import MASKS_DIR, RENDERS_DIR
+from reliable_depth.checkpoints import load_pipeline, read_run_config, run_checkpoint
+from reliable_depth.data.scene import MASKS_DIR, RENDERS_DIR, Scene
 from reliable_depth.io import (
     DataError,
     atomic_path,
-    check_checkpoint,
     ensure_writable_dir,
+    file_hash,
     json_number,
     read_depth,
     read_json,
@@ -44,99 +43,14 @@ from reliable_depth.io import (
 MaskKind = Literal["low", "high", "random", "dim"]
 
 
-_LOADED: Optional[Dict] = None
-
-
-@contextmanager
-def loads_shared() -> Iterator[None]:
-    """Inside the block, `load_pipeline` loads each run once: the mask, the RGB-only evaluation and the mask's
-    validation read one model instead of loading it three times (about 0.3 s a load on the GPU at 1242x375, a third
-    of the pipeline's time outside training). Nothing is kept after the block, so no model stays on the GPU during
-    the next training."""
-    global _LOADED
-    outer = _LOADED
-    _LOADED = {} if outer is None else outer
-    try:
-        yield
-    finally:
-        _LOADED = outer
-
-
-def _checkpoints_key(config_path: Path) -> Tuple:
-    ckpts = config_path.parent / "nerfstudio_models"
-    files = sorted(ckpts.glob("step-*.ckpt")) if ckpts.is_dir() else []
-    return (str(config_path.resolve()), *((f.name, f.stat().st_mtime_ns) for f in files))
-
-
-def _read_run_config(config_path: Path):
-    """The TrainerConfig of a run's config.yml (what eval_setup reads), without setting anything up."""
-    import yaml
-    from nerfstudio.engine.trainer import TrainerConfig
-
-    config_path = Path(config_path)
-    if not config_path.is_file():
-        raise DataError(f"{config_path}: run config not found")
-    try:
-        config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
-    except (yaml.YAMLError, UnicodeDecodeError, AttributeError, TypeError, ImportError) as err:
-        raise DataError(f"{config_path}: not a readable nerfstudio run config ({err})") from err
-    if not isinstance(config, TrainerConfig):
-        raise DataError(f"{config_path}: not a nerfstudio run config (got {type(config).__name__})")
-    return config
-
-
-STEP_CKPT = re.compile(r"step-(\d+)\.ckpt")
-
-
-def run_checkpoint(config_path: Path, config=None) -> Path:
-    """The checkpoint eval_setup will load for a run (its load_step, else the latest step-*.ckpt), checked with
-    `io.check_checkpoint`: a missing, torn or foreign file is a DataError before the slow pipeline setup."""
-    config = config if config is not None else _read_run_config(config_path)
-    folder = Path(config.get_checkpoint_dir())
-    if not folder.is_dir():
-        raise DataError(f"{folder}: checkpoint folder of {config_path} not found")
-    names = sorted(p.name for p in folder.iterdir())
-    # nerfstudio parses a step out of every name in the folder; anything else there breaks its loader.
-    stray = [n for n in names if not STEP_CKPT.fullmatch(n)]
-    if stray:
-        raise DataError(f"{folder / stray[0]}: not a step-NNNNNNNNN.ckpt file in the checkpoint folder")
-    if config.load_step is not None:
-        path = folder / f"step-{config.load_step:09d}.ckpt"
-    elif names:
-        path = folder / max(names, key=lambda n: int(STEP_CKPT.fullmatch(n).group(1)))
-    else:
-        raise DataError(f"{folder}: no checkpoint (step-*.ckpt) of {config_path}")
-    check_checkpoint(path)
-    return path
+VALIDATION_TAUS: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+"""Thresholds of the mask validation table (the paper's grid and global supervision)."""
 
 
 def run_scene(config) -> Path:
     """The scene folder a run was trained on."""
     scene = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
     return scene.parent if scene.suffix == ".json" else scene
-
-
-def load_pipeline(config_path: Path):
-    """The trained pipeline of a run (either method) with its datasets, via nerfstudio's eval_setup.
-
-    The config and its checkpoint are checked first (seconds before the setup would fail)."""
-    from nerfstudio.utils.eval_utils import eval_setup
-
-    config_path = Path(config_path)
-    key = _checkpoints_key(config_path) if _LOADED is not None and config_path.exists() else None
-    if key is not None and key in _LOADED:
-        return _LOADED[key]
-    run_checkpoint(config_path)
-    config, pipeline, checkpoint, step = eval_setup(config_path, test_mode="test")
-    loaded = (config, pipeline, Path(checkpoint), step)
-    if key is not None:
-        _LOADED[key] = loaded
-    return loaded
-
-
-def _render_key(checkpoint: Path) -> str:
-    stat = checkpoint.stat()
-    return hashlib.sha1(f"{checkpoint.resolve()}:{stat.st_size}:{stat.st_mtime_ns}".encode()).hexdigest()[:12]
 
 
 def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
@@ -148,7 +62,7 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     dm = pipeline.datamanager
     dataset = dm.train_dataset if split == "train" else dm.eval_dataset
     scene = run_scene(config)
-    folder = scene / RENDERS_DIR / _render_key(checkpoint)
+    folder = scene / RENDERS_DIR / file_hash(checkpoint)[:16]  # by content: a moved run keeps its renders
     ensure_writable_dir(folder / split, "render folder")
     record = {
         "config": _relative(config_path, folder),
@@ -263,7 +177,7 @@ def build_mask(
         raise DataError(f"--seed must be an integer, got {seed!r}")
     if target_fraction is not None and not (isinstance(target_fraction, (int, float)) and 0 < target_fraction <= 1):
         raise DataError(f"--target-fraction must be in (0, 1], got {target_fraction!r}")
-    config = _read_run_config(config_path)
+    config = read_run_config(config_path)
     run_checkpoint(config_path, config)
     scene = run_scene(config)
     out = ensure_writable_dir(scene / MASKS_DIR / name, "mask folder")
@@ -398,13 +312,16 @@ def validate_masks(
     scene: Path,
     mask_name: str,
     split: str = "train",
-    taus: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0),
+    taus: Tuple[float, ...] = VALIDATION_TAUS,
     prior_dir: str = "depth_prior",
     lidar_dir: str = "lidar_depth",
     dim_tau: Optional[float] = None,
+    config_path: Optional[Path] = None,
 ) -> Dict:
     """Validate the photometric mask of `mask_name`'s RGB-only model at every tau on `split`, and compare it with
-    the static DIM proxy at a matched pixel fraction. Arguments are checked before anything is read."""
+    the static DIM proxy at a matched pixel fraction. Arguments are checked before anything is read.
+
+    `config_path`: the RGB-only run (default: the one mask.json names) whose renders are thresholded."""
     scene = Path(scene)
     check_taus(taus)
     if split not in ("train", "test"):
@@ -413,14 +330,13 @@ def validate_masks(
         check_taus((dim_tau,), "dim_tau")
     record = mask_record(scene, mask_name)
     folder = Path(record["renders"])
+    config_path = Path(config_path or record["config"])
     for d in (prior_dir, lidar_dir):
         if not (scene / d).is_dir():
             raise DataError(f"{scene / d}: folder not found (validate-mask compares {prior_dir} with {lidar_dir})")
-    if not (folder / split).is_dir() or not any((folder / split).glob("*.npz")):
-        folder, _ = render_views(Path(record["config"]), split)
-    meta = read_json(scene / "transforms.json")
-    key = "train_filenames" if split == "train" else "test_filenames"
-    stems = [Path(f).stem for f in meta[key]]
+    stems = Scene.at(scene).stems(split)
+    if not all((folder / split / f"{s}.npz").is_file() for s in stems):
+        folder, _ = render_views(config_path, split)
     errors, rendered = load_renders(folder, split, stems)
     prior = [read_depth(scene / prior_dir / f"{s}.npy") for s in stems]
     lidar = [read_depth(scene / lidar_dir / f"{s}.npy") for s in stems]

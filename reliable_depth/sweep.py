@@ -1,11 +1,11 @@
 """`reliable-depth sweep`: grids (scenes x methods x inits x seeds x variants x taus x lambdas) and the matched-ratio
-ablation, every job one call of the pipeline's protocol (`reliable_depth.pipeline.run_protocol`).
+ablation, every job one call of the protocol (`reliable_depth.protocol.run.run_protocol`).
 
 One RGB-only baseline per (scene, method, init, seed) is trained and shared by every supervised job of its group; it
 also builds the group's masks, so jobs running in parallel never write the same files. A supervised job starts only
 after its baseline finished. Jobs run in sequence, N at a time on each local GPU (`executor: local-gpus`,
-`jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and inputs (see
-reliable_depth/pipeline.py), so a rerun skips exactly what is finished under the same settings and redoes what a
+`jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and the content of its
+inputs (see reliable_depth/protocol/graph.py), so a rerun skips exactly what is finished under the same settings and redoes what a
 changed config touches; results.md is rewritten after each job.
 """
 
@@ -25,10 +25,9 @@ import yaml
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.decode import decode, to_plain
 from reliable_depth.io import DataError, read_json, write_json, write_text
-from reliable_depth.pipeline import (
+from reliable_depth.protocol.config import (
     METHODS,
     AlignConfig,
-    Layout,
     MaskConfig,
     Method,
     PipelineConfig,
@@ -37,8 +36,8 @@ from reliable_depth.pipeline import (
     TrainConfig,
     ValidationConfig,
     model_options,
-    run_protocol,
 )
+from reliable_depth.protocol.run import Layout, run_protocol
 
 Executor = Literal["sequential", "local-gpus", "slurm", "submitit-local"]
 
@@ -200,7 +199,7 @@ def load_sweep_config(path: Path) -> SweepConfig:
 
 def check_inputs(cfg: SweepConfig) -> None:
     """Input paths exist and overrides name real config fields (before any training)."""
-    from reliable_depth.pipeline import TrainSettings, trainer_config
+    from reliable_depth.protocol.training import trainer_config
 
     for i, s in enumerate(cfg.scenes):
         if s.data is not None and not (Path(s.data) / "transforms.json").exists():
@@ -209,9 +208,7 @@ def check_inputs(cfg: SweepConfig) -> None:
             raise DataError(f"scenes[{i}].kitti: no sequence {s.kitti.sequence!r} under {s.kitti.root}")
     cfg.prior.check_files("prior")
     for m, over in cfg.overrides.items():
-        s = TrainSettings(method=m, scene=Path("."), iters=cfg.train.iters, depth_lambda=0.0, mask_name=None, seed=0)
-        s.overrides = over
-        trainer_config(s, Path("/tmp/_check"))
+        trainer_config(dataclasses.replace(cfg.train, method=m, overrides=over), Path("."), Path("/tmp/_check"))
 
 
 @dataclass

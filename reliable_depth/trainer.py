@@ -2,7 +2,8 @@
 
 Differences from `nerfstudio.engine.trainer.Trainer` (nerfstudio 1.1.5):
 - `save_checkpoint` writes to a temporary file beside the target and renames it into place, so a kill inside a save
-  never leaves a torn `step-*.ckpt`; it keeps the latest `keep_checkpoints` files (nerfstudio keeps one or all).
+  never leaves a torn `step-*.ckpt`; it keeps the latest `keep_checkpoints` files (nerfstudio keeps one or all) and
+  every pinned one (`reliable_depth.checkpoints.rotate`).
 - The checkpoint also holds what an uninterrupted run would still have in memory: the Python / numpy / torch random
   states, the full-image datamanager's queue of unseen training cameras and Splatfacto's densification statistics.
   `_load_checkpoint` restores them, so a resumed run draws the same images and noise as one that never stopped.
@@ -18,12 +19,14 @@ import signal
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Type
+from typing import Dict, Optional, Type
 
 import numpy as np
 import torch
 from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
+
+from reliable_depth import checkpoints
 
 KILL_ENV = "RELIABLE_DEPTH_KILL_AT"
 
@@ -33,13 +36,6 @@ def _kill_point(where: str, step: int) -> None:
     spec = os.environ.get(KILL_ENV)
     if spec and spec == f"{where}:{step}":
         os.kill(os.getpid(), signal.SIGKILL)
-
-
-def checkpoint_steps(folder: Path) -> List[int]:
-    """Steps of the finished checkpoints in a nerfstudio_models folder, ascending (temporary files excluded)."""
-    if not Path(folder).is_dir():
-        return []
-    return sorted(int(p.stem[5:]) for p in Path(folder).glob("step-*.ckpt") if p.stem[5:].isdigit())
 
 
 def _rng_state() -> Dict:
@@ -94,7 +90,7 @@ class ReliableTrainer(Trainer):
         """nerfstudio's checkpoint content plus the run state, written atomically; older checkpoints pruned."""
         _kill_point("before", step)
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        ckpt_path: Path = self.checkpoint_dir / f"step-{step:09d}.ckpt"
+        ckpt_path: Path = self.checkpoint_dir / checkpoints.name(step)
         state = {
             "step": step,
             "pipeline": self.pipeline.module.state_dict()
@@ -119,8 +115,7 @@ class ReliableTrainer(Trainer):
             if os.path.exists(tmp):
                 os.unlink(tmp)
         keep = 1 if self.config.save_only_latest_checkpoint else max(1, self.config.keep_checkpoints)
-        for old in checkpoint_steps(self.checkpoint_dir)[:-keep]:
-            (self.checkpoint_dir / f"step-{old:09d}.ckpt").unlink(missing_ok=True)
+        checkpoints.rotate(self.checkpoint_dir, keep)
         _kill_point("after", step)
 
     def _load_checkpoint(self) -> None:
@@ -131,11 +126,11 @@ class ReliableTrainer(Trainer):
         if self.config.load_dir is not None:
             step: Optional[int] = self.config.load_step
             if step is None:
-                steps = checkpoint_steps(self.config.load_dir)
-                if not steps:
+                found = checkpoints.steps(self.config.load_dir)
+                if not found:
                     raise FileNotFoundError(f"{self.config.load_dir}: no step-*.ckpt to resume from")
-                step = steps[-1]
-            load_path = Path(self.config.load_dir) / f"step-{step:09d}.ckpt"
+                step = found[-1]
+            load_path = Path(self.config.load_dir) / checkpoints.name(step)
         else:
             load_path = Path(self.config.load_checkpoint)
         loaded = torch.load(load_path, map_location="cpu")

@@ -23,7 +23,6 @@ from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
 from reliable_depth.data.kitti import KittiFragment, SplitSpec, prepare_kitti
 from reliable_depth.io import (
     DataError,
-    check_checkpoint,
     ensure_writable_dir,
     json_number,
     read_image,
@@ -31,6 +30,7 @@ from reliable_depth.io import (
     write_json,
     write_npy,
 )
+from reliable_depth.checkpoints import check as check_checkpoint
 from reliable_depth.masks import build_mask, check_taus, validate_masks
 from reliable_depth.prior import PrecomputedBackend, PyDNetBackend, prior_key, run_prior
 

@@ -7,7 +7,8 @@
     SCENE/depth_prior/                      aligned prior written by `reliable-depth align` (the default for ns-train)
     SCENE/aligned/<key>/                    aligned priors of pipeline/sweep runs, one folder per alignment key
     SCENE/masks/<name>/                     reliability mask sets (build-mask, pipeline)
-    SCENE/renders/<key>/                    renders of a trained model (shared by its masks)
+    SCENE/renders/<key>/                    renders of a trained model (shared by its masks), keyed by the
+                                            checkpoint's content
 
 These folder names are declared here once; the stage modules import them.
 
@@ -16,10 +17,9 @@ Splits come from nerfstudio's own dataparser, so they are what training sees wha
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional
+from typing import List, Optional
 
 from reliable_depth.io import DataError
 
@@ -32,23 +32,6 @@ MASKS_DIR = "masks"
 RENDERS_DIR = "renders"
 CLIPPED_DIR = "clipped"
 """Inside an aligned-prior folder: <stem>.png, 255 where the aligned prior was clipped at max_depth."""
-
-
-def fingerprint(paths: Iterable[Path]) -> str:
-    """Hash of the names, sizes and modification times of files (folders: every file below them).
-
-    Cheap enough to take on every run and changes when a file is rewritten, replaced or removed.
-    """
-    h = hashlib.sha1()
-    for p in sorted(Path(p) for p in paths):
-        files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else [p]
-        for f in files:
-            if not f.exists():
-                h.update(f"{f}:missing".encode())
-                continue
-            st = f.stat()
-            h.update(f"{f.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
-    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -96,27 +79,40 @@ class Scene:
 
     def stems(self, split: str) -> List[str]:
         """Image stems of a split as nerfstudio's dataparser reads them (train, val or test)."""
-        return list(self._splits()[split])
+        return [p.stem for p in self.images(split)]
 
-    def _splits(self) -> Dict[str, List[str]]:
+    def images(self, split: str) -> List[Path]:
+        """Image files of a split as nerfstudio's dataparser reads them (train, val or test)."""
         cache = self.__dict__.get("_split_cache")
         if cache is None:
-            cache = {
-                split: [Path(f).stem for f in self._dataparser_filenames(split)] for split in ("train", "val", "test")
-            }
+            cache = {split: self._dataparser_filenames(split) for split in ("train", "val", "test")}
             object.__setattr__(self, "_split_cache", cache)
-        return cache
+        return list(cache[split])
 
     def _dataparser_filenames(self, split: str) -> List[Path]:
         from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
         parser = NerfstudioDataParserConfig(data=self.root, load_3D_points=False).setup()
-        return list(parser.get_dataparser_outputs(split=split).image_filenames)
+        return [Path(f) for f in parser.get_dataparser_outputs(split=split).image_filenames]
 
-    def input_files(self) -> List[Path]:
-        """The files a training reads from the scene (poses, images, seed points), for stage keys."""
-        files = [self.transforms]
-        for name in ("images", "points3D.ply", "sparse_pc.ply"):
-            if (self.root / name).exists():
-                files.append(self.root / name)
-        return files
+    def all_images(self) -> List[Path]:
+        """Every image of the scene (train and test; val is test in nerfstudio's split)."""
+        return list(dict.fromkeys(self.images("train") + self.images("test")))
+
+    def per_view(self, folder: Path, split: str, suffix: str = ".npy") -> List[Path]:
+        """FOLDER/<stem><suffix> of each view of a split (depth maps, masks, anchors)."""
+        return [Path(folder) / f"{s}{suffix}" for s in self.stems(split)]
+
+    def seed_points(self) -> List[Path]:
+        """The seed-point files a training of init lidar reads (transforms.json's ply_file_path, or a COLMAP model's
+        points3D), for its key."""
+        import json
+
+        meta = json.loads(self.transforms.read_text())
+        if "ply_file_path" in meta:
+            return [self.root / meta["ply_file_path"]]
+        model = self.root / "colmap" / "sparse" / "0"
+        return [p for p in (model / "points3D.bin", model / "points3D.txt") if p.exists()][:1]
+
+    def renders_dir(self, key: str) -> Path:
+        return self.root / RENDERS_DIR / key

@@ -1,0 +1,239 @@
+"""Stage records, content keys, content hashes and the output folder's lock (as in Make / Bazel / DVC).
+
+A stage declares what it reads (files, hashed by content, under labels that do not depend on where the folders
+lie) and which upstream stages' outputs it takes. Its key is sha256 of (stage name, its settings as canonical JSON,
+the content hash of every file it reads, the digests of its upstream stages' outputs). Its record in
+FOLDER/manifest.json lists its outputs with their content hashes, relative to the run folder or the scene. A stage
+is skipped only when the record holds the same key and every recorded output still has its hash; otherwise it is
+rebuilt (told which outputs changed, so a training can set a replaced checkpoint aside). A rebuilt stage whose
+outputs come out the same leaves its dependents alone; one whose outputs differ reruns exactly what reads them.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import socket
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple
+
+from reliable_depth.decode import to_plain
+from reliable_depth.io import HASHES as _HASHES
+from reliable_depth.io import DataError, file_hash, read_json, write_json
+
+Log = Callable[[str], None]
+HASH_CACHE = ".hash_cache.json"
+"""Per output folder: sha256 of files by (path, size, mtime_ns), so unchanged files are not read again."""
+
+
+def canonical(obj: Any) -> str:
+    return json.dumps(to_plain(obj), sort_keys=True, separators=(",", ":"), default=str)
+
+
+def digest(obj: Any) -> str:
+    return hashlib.sha256(canonical(obj).encode()).hexdigest()
+
+
+def files_below(paths: Iterable[Path]) -> List[Path]:
+    """The files of `paths`, folders expanded to every file below them (hidden temporary files excluded)."""
+    out: List[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            out += sorted(f for f in p.rglob("*") if f.is_file() and not f.name.startswith("."))
+        else:
+            out.append(p)
+    return out
+
+
+def labelled(root: Path, files: Iterable[Path], prefix: str = "") -> Dict[str, Path]:
+    """{prefix + path relative to root: path}: input labels that stay the same when the folders move."""
+    root = Path(root)
+    return {prefix + os.path.relpath(f, root): Path(f) for f in files_below(files)}
+
+
+@dataclass
+class Records:
+    """FOLDER/manifest.json: the record of every stage run with FOLDER as its output folder.
+
+    `writable` False: a folder another job owns (a sweep's shared baseline); its stages must be current."""
+
+    folder: Path
+    writable: bool = True
+    data: Dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.folder = Path(self.folder)
+        self.path = self.folder / "manifest.json"
+        self.data = read_json(self.path) if self.path.exists() else {"stages": {}}
+        if not isinstance(self.data, dict) or not isinstance(self.data.get("stages"), dict):
+            raise DataError(f"{self.path}: not a stage manifest (expected an object with 'stages'); remove it")
+        cache = self.folder / HASH_CACHE
+        try:
+            for where, (size, mtime, sha) in read_json(cache).items():
+                _HASHES.setdefault(where, (size, mtime, sha))
+        except (DataError, ValueError, TypeError, AttributeError):
+            pass  # no cache or an unreadable one: files are hashed again
+
+    def get(self, stage: str) -> Optional[Dict]:
+        return self.data["stages"].get(stage)
+
+    def put(self, stage: str, record: Dict) -> None:
+        self.data["stages"][stage] = record
+        write_json(self.path, self.data)
+        write_json(self.folder / HASH_CACHE, {k: list(v) for k, v in _HASHES.items()})
+
+
+@dataclass
+class Roots:
+    """The folders recorded output paths are relative to: the stage's output folder ("run:") and the scene."""
+
+    run: Path
+    scene: Path
+
+    def label(self, path: Path) -> str:
+        path = Path(path).resolve()
+        for name in ("run", "scene"):
+            try:
+                return f"{name}:{path.relative_to(Path(getattr(self, name)).resolve())}"
+            except ValueError:
+                continue
+        raise ValueError(f"{path}: an output outside the run folder and the scene")
+
+    def path(self, label: str) -> Path:
+        name, rel = label.split(":", 1)
+        return Path(getattr(self, name)) / rel
+
+
+@dataclass
+class Job:
+    """What a stage's build function is told: its key and the recorded outputs that changed (empty: a first or a
+    changed-input run)."""
+
+    key: str
+    stale: List[Path]
+
+
+def run_stage(
+    records: Records,
+    roots: Roots,
+    stage: str,
+    build: Callable[[Job], Tuple[Dict, List[Path]]],
+    settings: Any = None,
+    reads: Optional[Mapping[str, Path]] = None,
+    upstream: Iterable[Dict] = (),
+    log: Log = print,
+) -> Dict:
+    """Run `build` unless `records` holds this stage with the same key and unchanged outputs; returns its output
+    values with "stage", "key", "digest" and "at" (the records' folder) added; downstream stages pass it as
+    upstream.
+
+    `build(job)` returns (values, output paths: files or folders, inside the run folder or the scene).
+    """
+    inputs = {label: file_hash(p) for label, p in sorted((reads or {}).items())}
+    up = {u["stage"]: u["digest"] for u in upstream}
+    key = digest({"stage": stage, "settings": settings, "reads": inputs, "upstream": up})
+    record = records.get(stage)
+    stale: List[Path] = []
+    if record is None:
+        why = "first run"
+    elif record["key"] != key:
+        why = _what_changed(record, settings, inputs, up)
+    else:
+        for label, sha in record["files"].items():
+            path = roots.path(label)
+            if not path.is_file() or file_hash(path) != sha:
+                stale.append(path)
+        if not stale:
+            log(f"[skip] {stage}: done ({record['seconds']:.1f} s, key {key[:12]})")
+            return {**record["outputs"], "stage": stage, "key": key, "digest": record["digest"], "at": records.folder}
+        why = f"outputs changed: {roots.label(stale[0])}" + (f" and {len(stale) - 1} more" if len(stale) > 1 else "")
+    if not records.writable:
+        raise DataError(
+            f"{records.path}: stage {stage} of this shared folder is not current ({why}); rerun the job that owns "
+            f"{records.folder}"
+        )
+    log(f"[run ] {stage} ({why})")
+    t = time.perf_counter()
+    values, paths = build(Job(key, stale))
+    seconds = time.perf_counter() - t
+    files = {roots.label(f): file_hash(f) for f in files_below(paths)}
+    new = {
+        "key": key,
+        "settings": to_plain(settings),
+        "reads": inputs,
+        "upstream": up,
+        "outputs": values,
+        "files": files,
+        "digest": digest({"outputs": values, "files": files}),
+        "seconds": seconds,
+    }
+    records.put(stage, new)
+    log(f"[done] {stage} in {seconds:.1f} s")
+    return {**values, "stage": stage, "key": key, "digest": new["digest"], "at": records.folder}
+
+
+def output(record: Dict, name: str) -> Path:
+    """A path output of a stage (stored relative to the folder whose manifest holds the stage)."""
+    return Path(record["at"]) / record[name]
+
+
+def _what_changed(record: Dict, settings: Any, inputs: Dict[str, str], up: Dict[str, str]) -> str:
+    if canonical(record.get("settings")) != canonical(settings):
+        return "settings changed"
+    old = record.get("reads", {})
+    changed = sorted(k for k in set(old) | set(inputs) if old.get(k) != inputs.get(k))
+    if changed:
+        return f"inputs changed: {changed[0]}" + (f" and {len(changed) - 1} more" if len(changed) > 1 else "")
+    old_up = record.get("upstream", {})
+    names = sorted(k for k in set(old_up) | set(up) if old_up.get(k) != up.get(k))
+    return f"upstream changed: {', '.join(names)}" if names else "settings or inputs changed"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The lock of an output folder
+
+_HELD: Dict[str, str] = {}
+"""Folders this process holds (resolved path -> "shared" / "exclusive"): a folder below an exclusively held one is
+covered by that lock."""
+LOCK_FILE = ".lock"
+
+
+def _covered(folder: Path) -> bool:
+    return any(_HELD.get(str(p)) == "exclusive" for p in (folder, *folder.parents))
+
+
+@contextmanager
+def locked(folder: Path, shared: bool = False, wait: bool = False) -> Iterator[None]:
+    """Hold FOLDER/.lock while the block runs: exclusive for the process that writes the folder, shared for jobs that
+    only read it (a sweep's baseline). A folder held by another process is a DataError naming the holder (`wait`:
+    block until it is free instead)."""
+    folder = Path(folder).resolve()
+    if _covered(folder):
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
+        try:
+            fcntl.flock(fd, mode if wait else mode | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = path.read_text().strip() or "another process"
+            raise DataError(f"{folder}: in use by {holder}; wait for it to finish or use another --output") from None
+        if not shared:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} since {time.strftime('%H:%M:%S')}".encode())
+        _HELD[str(folder)] = "shared" if shared else "exclusive"
+        try:
+            yield
+        finally:
+            _HELD.pop(str(folder), None)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)

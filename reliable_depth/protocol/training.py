@@ -1,0 +1,180 @@
+"""The protocol's trainings: `TrainConfig` (+ the supervised model's depth settings) -> nerfstudio's TrainerConfig,
+a training that resumes only its own key's checkpoints, and ns-eval's computation."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from pathlib import Path
+from typing import Dict, Iterator, List, Optional
+
+from reliable_depth import checkpoints
+from reliable_depth.io import DataError, read_json, write_json
+from reliable_depth.protocol.config import SupervisionConfig, TrainConfig, model_options
+from reliable_depth.protocol.graph import Log
+
+TRAIN_KEY_FILE = "train_key.json"
+
+
+def trainer_config(
+    train: TrainConfig,
+    scene: Path,
+    out_dir: Path,
+    supervision: Optional[SupervisionConfig] = None,
+    mask: Optional[str] = None,
+    depth_dir: Optional[str] = None,
+):
+    """The (reliable) TrainerConfig of a training, writing into out_dir/METHOD/run/{config.yml,nerfstudio_models/}.
+
+    Without `supervision` it is the RGB-only model (depth-lambda 0, no depth target read: it depends on neither the
+    prior nor the alignment)."""
+    from reliable_depth.method_configs import mipnerf360_masked_config, splatfacto_masked_config
+    from reliable_depth.trainer import as_reliable
+
+    make = splatfacto_masked_config if train.method == "splatfacto-masked" else mipnerf360_masked_config
+    config = as_reliable(make(train.iters))
+    device = train.resolved_device()
+    config.machine.device_type = device.split(":")[0]
+    config.machine.seed = train.seed
+    if device == "cpu":
+        config.mixed_precision = False
+    config.vis = "tensorboard"
+    out_dir = Path(out_dir)
+    config.output_dir = out_dir.parent
+    config.experiment_name = out_dir.name
+    config.method_name = train.method
+    config.relative_model_dir = Path(checkpoints.MODELS_DIR)
+    config.timestamp = "run"
+    config.steps_per_save = train.save_every
+    config.steps_per_eval_image = config.steps_per_eval_all_images = train.iters + 1  # evaluation is its own stage
+    config.steps_per_eval_batch = train.iters + 1
+    config.save_only_latest_checkpoint = False  # ReliableTrainer keeps the newest two (and the pinned ones)
+    dataparser = config.pipeline.datamanager.dataparser
+    config.pipeline.datamanager.data = Path(scene)
+    dataparser.depth_dir = depth_dir if supervision is not None else None
+    dataparser.mask_name = mask
+    model = config.pipeline.model
+    if train.method == "splatfacto-masked":
+        random = train.init == "random"
+        model.random_init = random
+        dataparser.load_3D_points = not random
+        if random:
+            model.num_random, model.random_scale = train.random_points, train.random_scale
+    if supervision is not None:
+        for name, value in model_options(train.method, supervision.model).items():
+            setattr(model, name, value)
+    model.depth_lambda = supervision.lam if supervision is not None else 0.0
+    for dotted, value in train.overrides.items():
+        target = config
+        *parents, leaf = dotted.split(".")
+        for p in parents:
+            target = getattr(target, p)
+        if not hasattr(target, leaf):
+            raise DataError(f"override {dotted!r}: {type(target).__name__} has no field {leaf!r}")
+        setattr(target, leaf, tuple(value) if isinstance(value, list) else value)
+    return config
+
+
+@contextlib.contextmanager
+def own_event_writers() -> Iterator[None]:
+    """Give one training nerfstudio's event writers to itself, and close them after it.
+
+    nerfstudio keeps its writers in a module-level list that every Trainer.setup appends to and nothing empties: in
+    a process that trains several runs (this pipeline, a sweep) each later run would also log into every earlier
+    run's tensorboard file and print one progress table per earlier run, a cost that grows run by run.
+    """
+    import nerfstudio.configs.base_config  # noqa: F401  (writer and base_config import each other; this order works)
+    from nerfstudio.utils import writer
+
+    saved = list(writer.EVENT_WRITERS)
+    writer.EVENT_WRITERS.clear()
+    try:
+        yield
+    finally:
+        for w in writer.EVENT_WRITERS:
+            if getattr(w, "tb_writer", None) is not None:
+                w.tb_writer.close()
+        writer.EVENT_WRITERS[:] = saved
+        writer.EVENT_STORAGE.clear()
+
+
+def _claim(out_dir: Path, key: str, log: Log) -> None:
+    """out_dir is this key's: a folder trained under another key is moved aside to out_dir.stale-<its key>."""
+    key_file = out_dir / TRAIN_KEY_FILE
+    if out_dir.exists() and any(out_dir.iterdir()):
+        old = read_json(key_file).get("key") if key_file.exists() else "unkeyed"
+        if old != key:
+            stale = out_dir.with_name(f"{out_dir.name}.stale-{old[:10]}")
+            n = 1
+            while stale.exists():
+                stale, n = out_dir.with_name(f"{out_dir.name}.stale-{old[:10]}-{n}"), n + 1
+            os.replace(out_dir, stale)
+            log(f"       {out_dir} held a training of another key ({old[:10]}); moved to {stale.name}")
+    write_json(key_file, {"key": key})
+
+
+def train(config, key: str, stale: List[Path] = (), log: Log = print) -> Path:
+    """Train a TrainerConfig (from `trainer_config`), or resume the same key's run from its newest readable
+    checkpoint; returns the run's config.yml.
+
+    `key` (the stage key: settings and the content of every file the training reads) is kept in
+    out_dir/train_key.json; `stale` are recorded checkpoints whose content changed since: they are set aside and the
+    training resumes from the newest one left. config.yml is written without load_step, so ns-eval, ns-viewer and
+    the protocol's loader take the newest checkpoint (the rotation may delete the one a resume started from).
+    """
+    from nerfstudio.scripts.train import _set_random_seed
+
+    from reliable_depth.compat import register_prebuilt_gsplat
+
+    register_prebuilt_gsplat()
+    out_dir = Path(config.output_dir) / config.experiment_name
+    _claim(out_dir, key, log)
+    base = Path(config.get_base_dir())
+    for path in stale:
+        if path.is_file() and path.parent == base / checkpoints.MODELS_DIR:
+            checkpoints.set_aside(path, "differs from the recorded checkpoint", log)
+    found = checkpoints.resumable_steps(base, log)
+    iters = config.max_num_iterations
+    if found and found[-1] >= iters - 1:
+        return base / "config.yml"
+    config.save_config()  # before load_step is set
+    if found:
+        config.load_dir = base / checkpoints.MODELS_DIR
+        config.load_step = found[-1]
+        config.max_num_iterations = iters - (found[-1] + 1)
+        log(f"       resuming {base.name} of {out_dir.name} from step {found[-1]}")
+    _set_random_seed(config.machine.seed)
+    with own_event_writers():
+        t0 = time.perf_counter()
+        trainer = config.setup(local_rank=0, world_size=1)
+        trainer.setup()
+        t1 = time.perf_counter()
+        trainer.train()
+    seconds = {"setup": t1 - t0, "train_and_save": time.perf_counter() - t1, "iterations": config.max_num_iterations}
+    import torch
+
+    if torch.cuda.is_available() and config.machine.device_type == "cuda":
+        seconds["peak_gpu_memory_bytes"] = int(torch.cuda.max_memory_allocated())
+    write_json(base / "timing.json", seconds)
+    return base / "config.yml"
+
+
+def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = None) -> Dict:
+    """ns-eval's computation for a run: mean and std of the test-view metrics, plus the eval images."""
+    from reliable_depth.protocol.graph import file_hash
+
+    t0 = time.perf_counter()
+    config, pipeline, checkpoint, _ = checkpoints.load_pipeline(Path(config_path))
+    t1 = time.perf_counter()
+    metrics = pipeline.get_average_eval_image_metrics(output_path=images_dir, get_std=True)
+    record = {
+        "experiment_name": config.experiment_name,
+        "method_name": config.method_name,
+        "checkpoint": os.path.relpath(checkpoint, Path(out_json).parent),
+        "checkpoint_sha256": file_hash(checkpoint),
+        "results": metrics,
+        "seconds": {"load": t1 - t0, "metrics_and_images": time.perf_counter() - t1},
+    }
+    write_json(out_json, record)
+    return record
