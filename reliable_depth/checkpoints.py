@@ -169,21 +169,27 @@ def here(config, config_path: Path):
     return config
 
 
-def repair_run_config(config_path: Path) -> bool:
-    """Rewrite a moved run's config.yml with its current folder (ns-eval / ns-viewer read output_dir from it) and
-    without a load_step (the rotation may have removed that step); True when it was rewritten."""
+def repair_run_config(config_path: Path, scene: Optional[Path] = None) -> bool:
+    """Rewrite a run's config.yml when it names another folder than where it lies (a moved run folder: ns-eval and
+    ns-viewer read output_dir from it), another scene than `scene` (moved with it), or a load_step (the rotation
+    may have removed that step); True when it was rewritten."""
     import yaml
 
     from reliable_depth.io import write_text
 
     config_path = Path(config_path)
-    raw = yaml.load(config_path.read_text(), Loader=yaml.Loader)
-    stale = Path(raw.get_base_dir()).resolve() != config_path.resolve().parent or raw.load_step is not None
-    if stale:
-        config = here(raw, config_path)
-        config.load_dir, config.load_step = None, None
-        write_text(config_path, yaml.dump(config))
-    return stale
+    config = yaml.load(config_path.read_text(), Loader=yaml.Loader)
+    dm = config.pipeline.datamanager
+    moved = Path(config.get_base_dir()).resolve() != config_path.resolve().parent
+    other_scene = scene is not None and dm.data is not None and Path(dm.data).resolve() != Path(scene).resolve()
+    if not (moved or other_scene or config.load_step is not None):
+        return False
+    config = here(config, config_path)
+    config.load_dir, config.load_step = None, None
+    if other_scene:
+        dm.data = Path(scene).resolve()
+    write_text(config_path, yaml.dump(config))
+    return True
 
 
 def run_checkpoint(config_path: Path, config=None) -> Path:

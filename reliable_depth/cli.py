@@ -12,7 +12,8 @@ from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.io import DataError
-from reliable_depth.protocol.config import PipelineConfig
+from reliable_depth.masks import VALIDATION_TAUS
+from reliable_depth.protocol.config import AlignConfig, PipelineConfig
 from reliable_depth.protocol.run import run_pipeline
 
 
@@ -72,50 +73,43 @@ class Prior:
         print(f"{run.folder}: {len(run.computed)} computed, {len(run.skipped)} already done ({backend.sense}-like)")
 
 
-@dataclass
-class _PriorFit:
-    """Which raw prior of a scene, and how its per-image scale and shift are fitted (align and its reports)."""
+@dataclass(kw_only=True)
+class _ScenePrior:
+    """Which raw prior of a scene."""
 
     data: Path
     """Scene folder."""
     prior: Optional[str] = None
     """Which SCENE/priors/NAME (the only one if omitted)."""
+
+
+@dataclass(kw_only=True)
+class _PriorFit(_ScenePrior):
+    """Which raw prior of a scene, and how its per-image scale and shift are fitted (the alignment reports)."""
+
     space: Optional[Literal["depth", "disparity"]] = None
     """Fit d = s r + t (depth) or 1/d = s r + t (disparity). Default: from the prior's recorded sense."""
     fit: Literal["lsq", "robust"] = "lsq"
     """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
 
 
-@dataclass
-class Align(_PriorFit):
-    """Fit a per-image scale and shift of a raw prior to the metric anchors; aligned depth to SCENE/depth_prior/."""
+@dataclass(kw_only=True)
+class Align(_ScenePrior, AlignConfig):
+    """Fit a per-image scale and shift of a raw prior to the metric anchors; aligned depth to SCENE/depth_prior/.
 
-    max_depth: float = 80.0
-    """Clip aligned depth to (0, max-depth] metres."""
+    Takes the pipeline's alignment settings whole (`AlignConfig`), plus the anchor subsampling of the reports."""
+
     num_anchors: Optional[int] = None
     """Fit on this many random anchors per frame (all if omitted); the rest are scored as held out."""
     seed: int = 0
     """Seed for --num-anchors."""
     output: str = "depth_prior"
     """Output folder name inside the scene (what reliable-depth-data --depth-dir reads)."""
-    anchors: str = "lidar_depth"
-    """Folder of sparse metric anchor depth maps (prepare-kitti writes lidar_depth/)."""
 
     def main(self) -> None:
-        from reliable_depth.alignment import align_scene
         from reliable_depth.report import fmt
 
-        rec = align_scene(
-            self.data,
-            self.prior,
-            self.space,
-            self.fit,
-            self.max_depth,
-            self.num_anchors,
-            self.seed,
-            self.output,
-            self.anchors,
-        )
+        rec = self.run(self.data, self.prior, self.output, self.num_anchors, self.seed)
         o = rec["overall"]
         print(
             f"aligned {o['prior']} ({o['sense']}-like) in {o['space']} space with {o['fit']}: {o['frames_ok']} ok, "
@@ -207,7 +201,7 @@ class ValidateMask:
     """A mask set built by build-mask: its RGB-only model's renders are thresholded at each tau."""
     split: Literal["train", "test"] = "train"
     """Views to validate on (test views are rendered on demand)."""
-    taus: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+    taus: Tuple[float, ...] = VALIDATION_TAUS
     """Thresholds."""
     output: Optional[Path] = None
     """Folder for the tables (default SCENE/reports/validate_MASK_SPLIT)."""
@@ -330,12 +324,22 @@ Commands = Union[
 
 
 def entrypoint() -> None:
+    from reliable_depth.sweep import JobFailures
+
     command = tyro.cli(Commands)  # type: ignore[arg-type]
     try:
         command.main()
     except DataError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except JobFailures as err:  # the jobs' own errors were logged as they failed
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print(
+            "interrupted; finished stages and checkpoints are kept: rerun the same command to resume", file=sys.stderr
+        )
+        sys.exit(130)
 
 
 if __name__ == "__main__":

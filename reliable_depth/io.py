@@ -7,6 +7,7 @@ interrupted run never leaves a truncated file where a finished one is expected.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import math
@@ -23,6 +24,23 @@ class DataError(ValueError):
     """Bad or missing input data; the message names the file and the problem."""
 
 
+def one_line_data_errors() -> None:
+    """In nerfstudio's commands (ns-train, ns-eval, ns-viewer), a DataError ends the process with its one line and
+    exit code 2 instead of a traceback (the reliable-depth commands catch it themselves)."""
+    import sys
+
+    previous = sys.excepthook
+
+    def hook(kind, err, tb):
+        if issubclass(kind, DataError):
+            print(f"error: {err}", file=sys.stderr, flush=True)
+            os._exit(2)
+        previous(kind, err, tb)
+
+    if Path(sys.argv[0]).name.startswith("ns-") and getattr(sys.excepthook, "__name__", "") != "hook":
+        sys.excepthook = hook
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary path beside `path` (same suffix); rename it to `path` if the block succeeds."""
@@ -33,6 +51,10 @@ def atomic_path(path: Path) -> Iterator[Path]:
     try:
         yield Path(tmp)
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise DataError(f"{path}: could not be written, no space left ({err.strerror})") from None
+        raise
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

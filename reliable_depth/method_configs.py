@@ -19,9 +19,12 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from reliable_depth.data.datamanagers import ReliableDepthFullImageDatamanagerConfig, ReliableDepthRayDataManagerConfig
 from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
+from reliable_depth.io import one_line_data_errors
 from reliable_depth.models.evaluation import ReliableDepthPipelineConfig
 from reliable_depth.models.mipnerf360_masked import MipNerf360MaskedModelConfig
 from reliable_depth.models.splatfacto_masked import SplatfactoMaskedModelConfig
+
+one_line_data_errors()  # nerfstudio imports this module when ns-train / ns-eval / ns-viewer start
 
 SPLATFACTO_ITERATIONS = 30000
 MIPNERF360_ITERATIONS = 50000

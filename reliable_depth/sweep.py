@@ -25,6 +25,7 @@ import yaml
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.decode import decode, to_plain
 from reliable_depth.io import DataError, read_json, write_json, write_text
+from reliable_depth.masks import VALIDATION_TAUS
 from reliable_depth.protocol.config import (
     METHODS,
     AlignConfig,
@@ -106,7 +107,7 @@ class SweepConfig:
     """Backbones."""
     inits: List[Literal["lidar", "random"]] = field(default_factory=lambda: ["lidar"])
     """Initialisations of splatfacto-masked (train.init); each has its own RGB-only baseline."""
-    taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0])
+    taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: list(VALIDATION_TAUS))
     """Mask thresholds (1.0 = global supervision; auto = chosen per baseline on its training views)."""
     lambdas: List[float] = field(default_factory=lambda: [0.05, 0.10, 0.15])
     """Depth loss weights (lambda = 0 is the shared RGB-only baseline)."""

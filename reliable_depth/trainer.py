@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import tempfile
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ from nerfstudio.engine.trainer import Trainer, TrainerConfig
 from nerfstudio.utils.rich_utils import CONSOLE
 
 from reliable_depth import checkpoints
+from reliable_depth.io import DataError
 
 KILL_ENV = "RELIABLE_DEPTH_KILL_AT"
 
@@ -108,7 +110,11 @@ class ReliableTrainer(Trainer):
         fd, tmp = tempfile.mkstemp(prefix=f"{ckpt_path.stem}.", suffix=".tmp", dir=tmp_dir)
         os.close(fd)
         try:
-            torch.save(state, tmp)
+            try:
+                torch.save(state, tmp)
+            except (RuntimeError, OSError) as err:  # a full disk surfaces as torch's "unexpected pos ..."
+                free = shutil.disk_usage(tmp_dir).free
+                raise DataError(f"{ckpt_path}: could not write the checkpoint ({free} bytes free): {err}") from None
             _kill_point("during", step)  # the temporary file is complete but not yet renamed
             os.replace(tmp, ckpt_path)
         finally:

@@ -19,6 +19,7 @@ import torch
 
 from reliable_depth import alignment
 from reliable_depth.alignment import align_scene, anchor_density
+from reliable_depth.checkpoints import check as check_checkpoint
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
 from reliable_depth.data.kitti import KittiFragment, SplitSpec, prepare_kitti
 from reliable_depth.io import (
@@ -30,7 +31,6 @@ from reliable_depth.io import (
     write_json,
     write_npy,
 )
-from reliable_depth.checkpoints import check as check_checkpoint
 from reliable_depth.masks import build_mask, check_taus, validate_masks
 from reliable_depth.prior import PrecomputedBackend, PyDNetBackend, prior_key, run_prior
 
@@ -430,3 +430,125 @@ def test_write_json_refuses_nan(tmp_path):
     assert not path.exists() and not list(tmp_path.iterdir())
     write_json(path, {"n/a": json_number(float("nan")), "x": json_number(np.float64(2.5))})
     assert json.loads(path.read_text()) == {"n/a": None, "x": 2.5}
+
+
+# --- issue 21, point 10: one line and exit 2 where a traceback used to be --------------------------------------------
+
+
+def _ns_train(scene, out, *flags):
+    """ns-train splatfacto-masked for 2 CPU iterations on `scene` (a subprocess: nerfstudio's own command)."""
+    import subprocess
+
+    cmd = [str(Path(sys.executable).parent / "ns-train"), "splatfacto-masked", "--machine.device-type", "cpu"]
+    cmd += ["--vis", "tensorboard", "--max-num-iterations", "2", "--output-dir", str(out), *flags]
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1")
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+
+
+@pytest.mark.parametrize("case", ["negative depth-lambda", "wrong-size mask", "wrong-size depth"])
+def test_ns_train_refuses_in_one_line(scene, tmp_path, case):
+    """Failed on main: ns-train trained with depth-lambda -1, and a wrong-size mask or depth map was a traceback."""
+    work = tmp_path / "scene"
+    shutil.copytree(scene, work)
+    stem = Path(json.loads((work / "transforms.json").read_text())["train_filenames"][0]).stem
+    data = ["reliable-depth-data", "--data", str(work), "--depth-dir", "lidar_depth"]
+    flags, names = ["--pipeline.model.depth-lambda", "0.1"], stem
+    if case == "negative depth-lambda":
+        flags, names = ["--pipeline.model.depth-lambda", "-1"], "--pipeline.model.depth-lambda"
+    elif case == "wrong-size mask":
+        (work / "masks" / "m").mkdir(parents=True)
+        for f in json.loads((work / "transforms.json").read_text())["train_filenames"]:
+            write_image(work / "masks" / "m" / f"{Path(f).stem}.png", np.full((7, 9), 255, np.uint8))
+        data += ["--mask-name", "m"]
+    else:
+        np.save(work / "lidar_depth" / f"{stem}.npy", np.ones((7, 9), np.float32))
+    proc = _ns_train(work, tmp_path / "out", *flags, *data)
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert len(lines) == 1 and names in lines[0] and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+
+
+@pytest.mark.parametrize(
+    "edit,match",
+    [
+        (lambda frames: frames.append(dict(frames[0])), r"frames\[\d+\] lists images/\S+ again \(as frames\[0\]\)"),
+        (lambda frames: frames[1].pop("file_path"), r"frames\[1\] has no file_path"),
+    ],
+)
+def test_transforms_frames_are_checked(scene, tmp_path, edit, match):
+    """Failed on main: a frame listed twice was accepted silently, a frame without file_path was a KeyError."""
+    from reliable_depth.data.dataparser import ReliableDepthDataParserConfig
+    from reliable_depth.data.scene import Scene
+
+    work = tmp_path / "scene"
+    shutil.copytree(scene, work)
+    meta = json.loads((work / "transforms.json").read_text())
+    edit(meta["frames"])
+    (work / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(DataError, match=match):
+        Scene.at(work)
+    with pytest.raises(DataError, match=match):
+        ReliableDepthDataParserConfig(data=work).setup().get_dataparser_outputs("train")
+
+
+def test_a_full_disk_is_one_line(scene, tmp_path, monkeypatch):
+    """Failed on main: a checkpoint save on a full disk ended in torch's "unexpected pos" traceback, a JSON record in
+    an OSError."""
+    import errno
+
+    from reliable_depth import io
+    from reliable_depth.protocol.config import TrainConfig
+    from reliable_depth.protocol.training import train, trainer_config
+
+    def full(*args, **kwargs):
+        raise RuntimeError(
+            "[enforce fail at inline_container.cc:783] . PytorchStreamWriter failed writing file "
+            "data/0: file write failed ... unexpected pos 64 vs 0"
+        )
+
+    monkeypatch.setattr(torch, "save", full)
+    config = trainer_config(TrainConfig(iters=2, save_every=1, device="cpu"), scene, tmp_path / "m")
+    with pytest.raises(DataError, match=r"step-000000000.ckpt: could not write the checkpoint \(\d+ bytes free\)"):
+        train(config, "k", log=lambda *_: None)
+
+    def no_space(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(io.os, "replace", no_space)
+    with pytest.raises(DataError, match=r"r.json: could not be written, no space left \(No space left on device\)"):
+        write_json(tmp_path / "r.json", {"a": 1})
+
+
+@pytest.mark.parametrize("manifest", [[1, 2], {"stages": {"prior": [1]}}, {"stages": []}])
+def test_a_manifest_of_the_wrong_structure(scene, tmp_path, manifest):
+    """Failed on main: an AttributeError / TypeError from the manifest's reader."""
+    from reliable_depth.protocol.config import PipelineConfig, TrainConfig
+    from reliable_depth.protocol.run import run_pipeline
+
+    (tmp_path / "run" / "rgb").mkdir(parents=True)
+    (tmp_path / "run" / "rgb" / "manifest.json").write_text(json.dumps(manifest))
+    cfg = PipelineConfig(data=scene, output=tmp_path / "run", train=TrainConfig(iters=2, device="cpu"))
+    with pytest.raises(DataError, match=r"rgb/manifest.json: "):
+        run_pipeline(cfg, log=lambda *_: None)
+
+
+def test_ctrl_c_and_a_failed_sweep_end_in_one_line(tmp_path, capsys, monkeypatch):
+    """Failed on main: Ctrl-C and the end of a failed sweep printed tracebacks."""
+    from reliable_depth import cli as cli_module
+    from reliable_depth.sweep import JobFailures
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_module.Report, "main", interrupted)
+    code, text = cli(["report", "--runs", tmp_path, "--output", tmp_path / "r"], capsys)
+    assert code == 130 and text.strip().splitlines() == [
+        "interrupted; finished stages and checkpoints are kept: rerun the same command to resume"
+    ]
+
+    def failed(self):
+        raise JobFailures("1 job(s) failed:\n  sfnd/splatfacto-masked/lidar/seed0/rgb: RuntimeError: boom")
+
+    monkeypatch.setattr(cli_module.Sweep, "main", failed)
+    code, text = cli(["sweep", "--config", tmp_path / "s.yaml"], capsys)
+    assert code == 1 and "Traceback" not in text and text.startswith("error: 1 job(s) failed:")

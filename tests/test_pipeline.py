@@ -14,14 +14,9 @@ import pytest
 import torch
 
 from reliable_depth.io import DataError
-from reliable_depth.pipeline import (
-    PipelineConfig,
-    SupervisionConfig,
-    TrainConfig,
-    TrainSettings,
-    run_pipeline,
-    train,
-)
+from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
+from reliable_depth.protocol.run import run_pipeline
+from reliable_depth.protocol.training import train, trainer_config
 
 BIN = Path(sys.executable).parent
 
@@ -55,6 +50,24 @@ def quiet(*_):
     pass
 
 
+def training(scene, out, iters=16, lam=0.0, save_every=8):
+    """A TrainerConfig of one training of the bundled scene (supervised by its LiDAR when lam > 0)."""
+    cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu")
+    sup = SupervisionConfig(lam=lam) if lam > 0 else None
+    return trainer_config(cfg, scene, out, sup, depth_dir="lidar_depth")
+
+
+def train_in_subprocess(kill_at, *args):
+    """`train(training(*args), key "k")` in a child process killed at `kill_at` (RELIABLE_DEPTH_KILL_AT)."""
+    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT=kill_at)
+    code = (
+        "from pathlib import Path; from reliable_depth.protocol.training import train; "
+        "from test_pipeline import training; "
+        f"train(training(Path({str(args[0])!r}), Path({str(args[1])!r}), *{args[2:]!r}), 'k')"
+    )
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, cwd=Path(__file__).parent)
+
+
 def test_resume_after_kills_at_chosen_points(scene, tmp_path):
     """SIGKILL inside the RGB-only model's step-8 checkpoint save (the temporary file complete, not renamed): the
     rerun finds no torn checkpoint, resumes from scratch of that stage's folder, and skips every finished stage."""
@@ -82,20 +95,13 @@ def test_resume_after_kills_at_chosen_points(scene, tmp_path):
 
 
 def test_torn_latest_checkpoint_falls_back_to_the_previous_one(scene, tmp_path):
-    s = TrainSettings("splatfacto-masked", scene, 16, 0.0, None, 0, depth_dir="lidar_depth", device="cpu", save_every=4)
-    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:12")
-    code = (
-        "import sys; from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
-        f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.0, None, 0, depth_dir='lidar_depth', "
-        f"device='cpu', save_every=4), Path({str(tmp_path / 'm')!r}))"
-    )
-    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == -9
+    assert train_in_subprocess("after:12", scene, tmp_path / "m", 16, 0.0, 4).returncode == -9
     ckpts = tmp_path / "m" / "splatfacto-masked" / "run" / "nerfstudio_models"
     assert [p.name for p in sorted(ckpts.glob("step-*.ckpt"))] == ["step-000000008.ckpt", "step-000000012.ckpt"]
     latest = ckpts / "step-000000012.ckpt"
     latest.write_bytes(latest.read_bytes()[: latest.stat().st_size // 2])  # a torn file, as an old save could leave
     logs = []
-    train(s, tmp_path / "m", log=logs.append)
+    train(training(scene, tmp_path / "m", 16, 0.0, 4), "k", log=logs.append)
     assert any("step-000000012.ckpt is torn or unreadable" in line for line in logs)
     assert any("resuming" in line and "from step 8" in line for line in logs)
     assert (ckpts / "step-000000015.ckpt").exists() and (ckpts.parent / "torn_checkpoints" / latest.name).exists()
@@ -110,19 +116,10 @@ def _gaussians(run: Path) -> dict:
 def test_a_resumed_training_continues_exactly(scene, tmp_path):
     """Killed right after the step-8 save and resumed: the parameters move after the resume and the final model is
     the uninterrupted run's (Splatfacto's load used to leave the optimizers on orphaned tensors: nothing moved)."""
-    s = TrainSettings(
-        "splatfacto-masked", scene, 16, 0.05, None, 0, depth_dir="lidar_depth", device="cpu", save_every=8
-    )
-    train(s, tmp_path / "straight", log=quiet)
-    env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:8")
-    code = (
-        "from pathlib import Path; from reliable_depth.pipeline import TrainSettings, train; "
-        f"train(TrainSettings('splatfacto-masked', Path({str(scene)!r}), 16, 0.05, None, 0, depth_dir='lidar_depth', "
-        f"device='cpu', save_every=8), Path({str(tmp_path / 'resumed')!r}))"
-    )
-    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True).returncode == -9
+    train(training(scene, tmp_path / "straight", 16, 0.05), "k", log=quiet)
+    assert train_in_subprocess("after:8", scene, tmp_path / "resumed", 16, 0.05).returncode == -9
     at_kill = _gaussians(tmp_path / "resumed")
-    train(s, tmp_path / "resumed", log=quiet)
+    train(training(scene, tmp_path / "resumed", 16, 0.05), "k", log=quiet)
     final, straight = _gaussians(tmp_path / "resumed"), _gaussians(tmp_path / "straight")
     for name in ("means", "scales", "opacities", "features_dc"):
         assert not torch.equal(final[name], at_kill[name]), f"{name} did not change after the resume"
@@ -163,7 +160,7 @@ def test_changed_inputs_rerun_and_alignments_do_not_overwrite_each_other(scene, 
     logs = []
     run_pipeline(settings(scene, out, iters=8), log=logs.append)
     text = "\n".join(logs)
-    assert "[run ] align (outputs changed)" in text and "[skip] train_rgb" in text
+    assert "[run ] align (outputs changed" in text and "[skip] train_rgb" in text
     np.testing.assert_array_equal(np.load(f), original)
     # The supervised model was trained on exactly this content (same alignment key): kept.
     assert "[skip] train_masked" in text
@@ -174,7 +171,7 @@ def test_changed_inputs_rerun_and_alignments_do_not_overwrite_each_other(scene, 
     logs.clear()
     run_pipeline(cfg, log=logs.append)
     text = "\n".join(logs)
-    assert "[run ] align (settings or inputs changed)" in text and "[run ] train_masked" in text
+    assert "[run ] align (settings changed)" in text and "[run ] train_masked" in text
     assert "[skip] train_rgb" in text  # the RGB-only model never reads the prior
     other = json.loads((out / "rgb" / "manifest.json").read_text())["stages"]["align"]
     assert other["outputs"]["depth_dir"] != rgb["align"]["outputs"]["depth_dir"]
@@ -212,7 +209,7 @@ def test_output_that_is_a_file_is_refused(scene, tmp_path):
 def test_auto_tau_follows_its_criterion_and_is_reported(scene, tmp_path, monkeypatch):
     from nerfstudio.utils import eval_utils
 
-    from reliable_depth.pipeline import evaluate
+    from reliable_depth.protocol.training import evaluate
     from reliable_depth.report import experiment_report
 
     loads = []
@@ -250,15 +247,12 @@ def test_each_training_logs_only_into_its_own_run(scene, tmp_path):
     import nerfstudio.configs.base_config  # noqa: F401  (before writer: the two import each other)
     from nerfstudio.utils import writer
 
-    def s(lam):
-        return TrainSettings("splatfacto-masked", scene, 12, lam, None, 0, depth_dir="lidar_depth", device="cpu")
-
     before = list(writer.EVENT_WRITERS)  # other tests' trainers may have left theirs
-    first = train(s(0.0), tmp_path / "first", log=quiet).parent
+    first = train(training(scene, tmp_path / "first", 12, 0.0), "a", log=quiet).parent
     events = sorted(first.glob("events.out.tfevents.*"))
     assert events and writer.EVENT_WRITERS == before
     size = events[0].stat().st_size
-    second = train(s(0.1), tmp_path / "second", log=quiet).parent
+    second = train(training(scene, tmp_path / "second", 12, 0.1), "b", log=quiet).parent
     assert events[0].stat().st_size == size  # the second run wrote nothing into the first run's log
     assert sorted(first.glob("events.out.tfevents.*")) == events and list(second.glob("events.out.tfevents.*"))
     assert json.loads((second / "timing.json").read_text())["iterations"] == 12
@@ -298,7 +292,7 @@ def test_the_prior_stage_builds_depth_anything_on_the_runs_device(monkeypatch):
     """Issue 13, defect 1: the pipeline built Depth Anything V2 without a device, so on a GPU machine the paper's
     prior ran on the CPU. PriorConfig.setup passes the run's device."""
     from reliable_depth import prior
-    from reliable_depth.pipeline import PriorConfig
+    from reliable_depth.protocol.config import PriorConfig
 
     seen = {}
 

@@ -22,7 +22,7 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, Nerfst
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from reliable_depth.data.scene import CLIPPED_DIR, MASKS_DIR
+from reliable_depth.data.scene import CLIPPED_DIR, MASKS_DIR, check_frames
 from reliable_depth.io import DataError
 
 """Subfolder of the depth folder with one clip mask per prior, <stem>.png (255 = clipped at max_depth)."""
@@ -121,6 +121,7 @@ class ReliableDepthDataParser(Nerfstudio):
 
     def _generate_dataparser_outputs(self, split: str = "train") -> DataparserOutputs:
         scene = self.config.data if self.config.data.is_dir() else self.config.data.parent
+        check_frames(scene / "transforms.json", self._load_meta(scene))
         from_colmap = self._colmap_points_instead_of_prompt(scene)
         outputs = super()._generate_dataparser_outputs(split)
         if from_colmap:

@@ -112,7 +112,10 @@ def load_nerfstudio_depth(path: Path, height: int, width: int, unit_scale: float
 
 def check_depth_targets(metadata: Dict, depth_lambda: float) -> None:
     """For a model's setup: raise when depth supervision is asked for (depth_lambda > 0) but the dataset has no depth
-    target. Call with the model's `metadata` (the train dataset's, `self.kwargs["metadata"]`)."""
+    target, or the weight is negative or not finite. Call with the model's `metadata` (the train dataset's,
+    `self.kwargs["metadata"]`)."""
+    if isinstance(depth_lambda, bool) or not np.isfinite(depth_lambda) or depth_lambda < 0:
+        raise DataError(f"--pipeline.model.depth-lambda: must be a finite number >= 0, got {depth_lambda!r}")
     if depth_lambda > 0 and not metadata.get("has_depth_targets", False):
         reason = metadata.get("depth_target_missing") or "the dataset has no depth targets"
         raise DataError(

@@ -34,6 +34,22 @@ CLIPPED_DIR = "clipped"
 """Inside an aligned-prior folder: <stem>.png, 255 where the aligned prior was clipped at max_depth."""
 
 
+def check_frames(transforms: Path, meta) -> None:
+    """transforms.json's frames: a list of objects, each with a file_path, none listed twice (DataError naming the
+    file and the frame otherwise: nerfstudio would raise a KeyError, or train twice on one image)."""
+    frames = meta.get("frames") if isinstance(meta, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise DataError(f"{transforms}: expected a non-empty list 'frames'")
+    seen: Dict[str, int] = {}
+    for i, frame in enumerate(frames):
+        path = frame.get("file_path") if isinstance(frame, dict) else None
+        if not isinstance(path, str) or not path:
+            raise DataError(f"{transforms}: frames[{i}] has no file_path")
+        if path in seen:
+            raise DataError(f"{transforms}: frames[{i}] lists {path} again (as frames[{seen[path]}])")
+        seen[path] = i
+
+
 @dataclass(frozen=True)
 class Scene:
     """One scene folder; every stage asks it for paths instead of spelling them."""
@@ -46,6 +62,9 @@ class Scene:
         root = root.parent if root.suffix == ".json" else root
         if not (root / "transforms.json").exists():
             raise DataError(f"{root}: not a scene (no transforms.json); run prepare-kitti or ns-process-data first")
+        from reliable_depth.io import read_json
+
+        check_frames(root / "transforms.json", read_json(root / "transforms.json"))
         return Scene(root.resolve())
 
     @property

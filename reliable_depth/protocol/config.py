@@ -15,6 +15,7 @@ import tyro
 
 from reliable_depth.decode import field_types
 from reliable_depth.io import DataError
+from reliable_depth.masks import VALIDATION_TAUS
 
 Method = Literal["splatfacto-masked", "mipnerf360-masked"]
 METHODS = ("splatfacto-masked", "mipnerf360-masked")
@@ -121,7 +122,7 @@ class ValidationConfig:
 
     split: Literal["train", "test"] = "test"
     """Views of the mask validation table (a report; nothing is chosen from it)."""
-    taus: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
+    taus: Tuple[float, ...] = VALIDATION_TAUS
     """Thresholds of the mask validation table."""
     auto_grid: Tuple[float, ...] = (0.10, 0.12, 0.14, 0.16, 0.18, 0.20, 0.22, 0.24, 0.26, 0.28, 0.30)
     """Candidate thresholds of tau auto."""

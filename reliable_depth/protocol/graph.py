@@ -80,7 +80,15 @@ class Records:
             pass  # no cache or an unreadable one: files are hashed again
 
     def get(self, stage: str) -> Optional[Dict]:
-        return self.data["stages"].get(stage)
+        record = self.data["stages"].get(stage)
+        if isinstance(record, dict) and "fingerprint" in record:
+            return None  # a record of the former, fingerprint-keyed manifest: the stage runs again
+        fields = {"key": str, "files": dict, "outputs": dict, "digest": str, "seconds": (int, float)}
+        if record is not None and not (
+            isinstance(record, dict) and all(isinstance(record.get(k), t) for k, t in fields.items())
+        ):
+            raise DataError(f"{self.path}: stages.{stage} is not a stage record of this version; remove it to rerun")
+        return record
 
     def put(self, stage: str, record: Dict) -> None:
         self.data["stages"][stage] = record

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -52,14 +53,13 @@ class RunResult:
     peak_gpu_memory_bytes: Optional[int] = None
     seconds_per_iteration: Optional[float] = None
 
-    def write(self, path: Path) -> None:
-        import os
-
+    def record(self, path: Path) -> Dict:
+        """result.json's content at `path` (the scene's path relative to it: a run folder moves with its scene)."""
         record = to_plain(self)
         record["lambda"] = record.pop("lam")
         record["scene_path"] = os.path.relpath(Path(self.scene_path).resolve(), Path(path).parent.resolve())
         record["run"] = "."
-        write_json(path, record)
+        return record
 
 
 @dataclass

@@ -149,7 +149,7 @@ def train_stage(
         return {"config": at.rel(config_path), "checkpoint": at.rel(ckpt)}, [ckpt]
 
     record = at.run(stage, build, settings, reads)
-    if at.records.writable and checkpoints.repair_run_config(output(record, "config")):
+    if at.records.writable and checkpoints.repair_run_config(output(record, "config"), scene.root):
         at.log(f"       {record['config']}: paths and load_step brought up to date (ns-eval / ns-viewer read them)")
     return record
 
@@ -174,12 +174,13 @@ def eval_stage(at: At, stage: str, trained: Dict, out_dir: Path, depth_dir: Opti
 
 def result_stage(at: At, stage: str, result, evaluation: Dict, path: Path) -> Dict:
     """What `report` reads (RUN/<model>/result.json): an output like any other, rebuilt when edited."""
+    record = result.record(path)
 
     def build(job: Job):
-        result.write(path)
+        write_json(path, record)
         return {"result": at.rel(path)}, [path]
 
-    return at.run(stage, build, settings=result, upstream=[evaluation])
+    return at.run(stage, build, settings=record, upstream=[evaluation])
 
 
 def mask_name(method: str, cfg: MaskConfig, key: str) -> str:
