@@ -213,10 +213,14 @@ def test_sweep_with_submitit_local_executor_reuses_the_baseline(tmp_path, scene)
     assert [j.kind for j in jobs] == ["baseline", "supervised", "supervised"]
     results = _results(tmp_path / "out")
     assert len(results) == 3
-    # One RGB-only model, trained once, reused by every tau: the supervised jobs' masks come from its key.
-    base = json.loads((Path(jobs[0].baseline) / "result.json").read_text())
+    # One RGB-only model, trained once, reused by every tau: the supervised jobs' masks come from its checkpoint.
+    from reliable_depth.masks import mask_record
+
+    final = next((Path(jobs[0].baseline) / "model").rglob("step-000000011.ckpt"))
     masks = [json.loads(Path(r).read_text())["mask_name"] for r in results if "rgb" not in Path(r).parts]
-    assert len(masks) == 2 and all(base["key"][:8] in m for m in masks)
+    assert len(masks) == 2 and all(
+        Path(mask_record(scene, m)["checkpoint"]).resolve() == final.resolve() for m in masks
+    )
     table = (tmp_path / "out" / "results.md").read_text()
     assert table.count("\n") == 2 + 3 and "RGB-only" in table
     # every job is the pipeline's protocol: its mask is validated like `pipeline`'s (sweeps used to skip it)
@@ -285,23 +289,21 @@ def test_a_failed_job_does_not_stop_the_others(tmp_path, scene):
     text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential", jobs=1)
     # a mask kind 'dim' needs the aligned prior: fine; break one job by a tau the mask cannot use
     path.write_text(text)
-    from reliable_depth import pipeline
+    from reliable_depth.protocol import run
 
-    real = pipeline.mask_stage
-    calls = []
+    real = run.mask_stage
 
-    def flaky(scene_, manifest, stage, method, rgb, tau, *a, **k):
-        calls.append(tau)
-        if stage == "mask" and tau == 0.5:
+    def flaky(at, stage, cfg, *a, **k):
+        if stage == "mask" and cfg.tau == 0.5:
             raise RuntimeError("boom")
-        return real(scene_, manifest, stage, method, rgb, tau, *a, **k)
+        return real(at, stage, cfg, *a, **k)
 
-    pipeline.mask_stage = flaky
+    run.mask_stage = flaky
     try:
         with pytest.raises(JobFailures, match=r"1 job\(s\) failed:\n.*tau0.5.*boom"):
             run_sweep(path, log=lambda *_: None)
     finally:
-        pipeline.mask_stage = real
+        run.mask_stage = real
     assert len(_results(tmp_path / "out")) == 2  # the baseline and the tau 1 job finished
 
 
