@@ -255,5 +255,6 @@ def test_a_second_process_on_an_output_folder_stops_naming_the_holder(copy):
     with locked(run):  # this process is the first pipeline
         proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, TORCHDYNAMO_DISABLE="1"))
     assert proc.returncode == 2
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
     assert len(lines) == 1 and lines[0].startswith(f"error: {run.resolve()}: in use by pid {os.getpid()} on ")
+    assert "Traceback" not in proc.stderr and "[run ]" not in proc.stdout

@@ -80,9 +80,8 @@ class AlignConfig:
 
     def run(self, scene: Path, prior: Optional[str], output: str, num_anchors: Optional[int] = None, seed: int = 0):
         """`alignment.align_scene` with these settings (the one place they are unpacked); returns its record."""
-        from reliable_depth.alignment import align_scene
+        from reliable_depth.alignment import align_scene  # it checks the values itself, naming the flags
 
-        self.check()
         return align_scene(
             scene,
             prior=prior,
