@@ -11,6 +11,7 @@ import tyro
 from typing_extensions import Annotated
 
 from reliable_depth.data.kitti import KittiFragment
+from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR
 from reliable_depth.io import DataError
 from reliable_depth.masks import VALIDATION_TAUS
 from reliable_depth.protocol.config import AlignConfig, PipelineConfig
@@ -103,7 +104,7 @@ class Align(_ScenePrior, AlignConfig):
     """Fit on this many random anchors per frame (all if omitted); the rest are scored as held out."""
     seed: int = 0
     """Seed for --num-anchors."""
-    output: str = "depth_prior"
+    output: str = DEFAULT_ALIGNED_DIR
     """Output folder name inside the scene (what reliable-depth-data --depth-dir reads)."""
 
     def main(self) -> None:
@@ -175,7 +176,7 @@ class BuildMask:
     """Seed of --kind random."""
     target_fraction: Optional[float] = None
     """Pixel fraction of --kind dim (default: the low mask's fraction at tau)."""
-    prior_dir: str = "depth_prior"
+    prior_dir: str = DEFAULT_ALIGNED_DIR
     """Aligned prior folder (for --kind dim)."""
 
     def main(self) -> None:
@@ -205,7 +206,7 @@ class ValidateMask:
     """Thresholds."""
     output: Optional[Path] = None
     """Folder for the tables (default SCENE/reports/validate_MASK_SPLIT)."""
-    prior_dir: str = "depth_prior"
+    prior_dir: str = DEFAULT_ALIGNED_DIR
     """Aligned prior folder."""
 
     def main(self) -> None:

@@ -8,6 +8,7 @@ from typing import Optional
 
 import numpy as np
 
+from reliable_depth.data.scene import MASKS_DIR
 from reliable_depth.report import _pyplot, _same, aggregate, fmt, save_figure
 
 
@@ -130,7 +131,7 @@ def mask_overlays(results, path: Path, frames: int = 3) -> None:
     masks = []
     for r in results:
         if r.get("mask_kind") == "low" and r.get("mask_name"):
-            masks.append((r["tau"], Path(r["scene_path"]) / "masks" / r["mask_name"]))
+            masks.append((r["tau"], Path(r["scene_path"]) / MASKS_DIR / r["mask_name"]))
     masks = sorted({(t, str(p)) for t, p in masks})
     if not masks:
         return

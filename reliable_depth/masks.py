@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from reliable_depth.checkpoints import load_pipeline, read_run_config, run_checkpoint
-from reliable_depth.data.scene import MASKS_DIR, RENDERS_DIR, Scene
+from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR, LIDAR_DIR, MASKS_DIR, RENDERS_DIR, Scene
 from reliable_depth.io import (
     DataError,
     atomic_path,
@@ -161,7 +161,7 @@ def build_mask(
     kind: MaskKind = "low",
     seed: int = 0,
     target_fraction: Optional[float] = None,
-    prior_dir: str = "depth_prior",
+    prior_dir: str = DEFAULT_ALIGNED_DIR,
 ) -> Dict:
     """Build one mask set from an RGB-only run and write it into the run's scene; returns mask.json's content.
 
@@ -313,8 +313,8 @@ def validate_masks(
     mask_name: str,
     split: str = "train",
     taus: Tuple[float, ...] = VALIDATION_TAUS,
-    prior_dir: str = "depth_prior",
-    lidar_dir: str = "lidar_depth",
+    prior_dir: str = DEFAULT_ALIGNED_DIR,
+    lidar_dir: str = LIDAR_DIR,
     dim_tau: Optional[float] = None,
     config_path: Optional[Path] = None,
 ) -> Dict:

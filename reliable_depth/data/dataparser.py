@@ -22,7 +22,7 @@ from nerfstudio.data.dataparsers.nerfstudio_dataparser import Nerfstudio, Nerfst
 from nerfstudio.plugins.registry_dataparser import DataParserSpecification
 from nerfstudio.utils.rich_utils import CONSOLE
 
-from reliable_depth.data.scene import CLIPPED_DIR, MASKS_DIR, check_frames
+from reliable_depth.data.scene import CLIPPED_DIR, DEFAULT_ALIGNED_DIR, LIDAR_DIR, MASKS_DIR, check_frames
 from reliable_depth.io import DataError
 
 """Subfolder of the depth folder with one clip mask per prior, <stem>.png (255 = clipped at max_depth)."""
@@ -48,12 +48,12 @@ class ReliableDepthDataParserConfig(NerfstudioDataParserConfig):
     """
 
     _target: Type = field(default_factory=lambda: ReliableDepthDataParser)
-    depth_dir: Optional[str] = "depth_prior"
+    depth_dir: Optional[str] = DEFAULT_ALIGNED_DIR
     """Folder of the scene holding the depth target per image, <image stem>.npy, float32 z-depth in metres,
     0 = invalid. `reliable-depth align` writes depth_prior/ (with clip masks in depth_prior/clipped/); the LiDAR
     depth of `prepare-kitti` (lidar_depth/) works too. A missing folder means no depth target (per-frame
     depth_file_path of transforms.json is used if present); None ignores the folder."""
-    gt_depth_dir: Optional[str] = "lidar_depth"
+    gt_depth_dir: Optional[str] = LIDAR_DIR
     """Folder of ground-truth z-depth in metres (<stem>.npy, 0 = no return) for the depth metrics of test views.
     Skipped when the folder does not exist."""
     mask_name: Optional[str] = None

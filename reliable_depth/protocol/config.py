@@ -13,6 +13,7 @@ from typing import Any, Dict, Literal, Optional, Tuple, Union
 
 import tyro
 
+from reliable_depth.data.scene import LIDAR_DIR
 from reliable_depth.decode import field_types
 from reliable_depth.io import DataError
 from reliable_depth.masks import VALIDATION_TAUS
@@ -71,7 +72,7 @@ class AlignConfig:
     """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
     max_depth: float = 80.0
     """Clip of the aligned prior (metres for LiDAR anchors, COLMAP units for COLMAP anchors)."""
-    anchors: str = "lidar_depth"
+    anchors: str = LIDAR_DIR
     """Anchor folder of the scene: lidar_depth (prepare-kitti) or colmap_depth (colmap-anchors)."""
 
     def check(self, where: str = "align") -> None:
