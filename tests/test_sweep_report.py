@@ -202,6 +202,10 @@ def test_report_reproduces_hand_checked_tables(tmp_path):
     assert (tmp_path / "report" / "psnr_heatmap_02_splatfacto-masked.png").stat().st_size > 1000
 
 
+def manifest_stages(folder: Path) -> dict:
+    return json.loads((folder / "manifest.json").read_text())["stages"]
+
+
 def _results(out: Path):
     return sorted((out / "runs").rglob("result.json"))
 
@@ -221,6 +225,9 @@ def test_sweep_with_submitit_local_executor_reuses_the_baseline(tmp_path, scene)
     assert len(masks) == 2 and all(
         Path(mask_record(scene, m)["checkpoint"]).resolve() == final.resolve() for m in masks
     )
+    # the jobs took the masks their baseline built for them (one mask folder each, not one more per job)
+    built = {s["outputs"]["name"] for n, s in manifest_stages(Path(jobs[0].baseline)).items() if n.startswith("mask_")}
+    assert set(masks) <= built
     table = (tmp_path / "out" / "results.md").read_text()
     assert table.count("\n") == 2 + 3 and "RGB-only" in table
     # every job is the pipeline's protocol: its mask is validated like `pipeline`'s (sweeps used to skip it)

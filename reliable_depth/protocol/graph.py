@@ -135,16 +135,19 @@ def run_stage(
     reads: Optional[Mapping[str, Path]] = None,
     upstream: Iterable[Dict] = (),
     log: Log = print,
+    kind: Optional[str] = None,
 ) -> Dict:
     """Run `build` unless `records` holds this stage with the same key and unchanged outputs; returns its output
     values with "stage", "key", "digest" and "at" (the records' folder) added; downstream stages pass it as
     upstream.
 
-    `build(job)` returns (values, output paths: files or folders, inside the run folder or the scene).
+    `build(job)` returns (values, output paths: files or folders, inside the run folder or the scene). `kind`
+    (default: the stage's name) is what the key names: stages of one kind with the same settings and inputs (a
+    sweep baseline's masks and its jobs' mask stage) have one key, so they find each other's outputs.
     """
     inputs = {label: file_hash(p) for label, p in sorted((reads or {}).items())}
     up = {u["stage"]: u["digest"] for u in upstream}
-    key = digest({"stage": stage, "settings": settings, "reads": inputs, "upstream": up})
+    key = digest({"stage": kind or stage, "settings": settings, "reads": inputs, "upstream": up})
     record = records.get(stage)
     stale: List[Path] = []
     if record is None:

@@ -33,9 +33,9 @@ class At:
     records: Records
     log: Log = print
 
-    def run(self, stage: str, build, settings=None, reads=None, upstream=()) -> Dict:
+    def run(self, stage: str, build, settings=None, reads=None, upstream=(), kind=None) -> Dict:
         roots = Roots(self.records.folder, self.scene.root)
-        return run_stage(self.records, roots, stage, build, settings, reads, upstream, self.log)
+        return run_stage(self.records, roots, stage, build, settings, reads, upstream, self.log, kind)
 
     def rel(self, path: Path) -> str:
         """A path as the records store it: relative to their folder (the run folder can move)."""
@@ -215,7 +215,7 @@ def mask_stage(at: At, stage: str, cfg: MaskConfig, method: str, rgb: Dict, dept
         values = {"name": name, "fraction": meta["overall_fraction"], "tau": float(cfg.tau), "kind": cfg.kind}
         return values, files
 
-    return at.run(stage, build, settings=settings, reads=reads, upstream=[rgb])
+    return at.run(stage, build, settings=settings, reads=reads, upstream=[rgb], kind="mask")
 
 
 def _hashes(files: List[Path]) -> Optional[Dict[str, str]]:
