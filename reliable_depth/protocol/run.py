@@ -170,7 +170,7 @@ def run_protocol(
         result.supervised = train_stage(
             at, "train_masked", t, sup_dir / "model", cfg.supervision, result.mask, depth_dir
         )
-        result.supervised_eval = eval_stage(at, "eval_masked", result.supervised, sup_dir, depth_dir)
+        result.supervised_eval = eval_stage(at, "eval_masked", result.supervised, sup_dir)
         sup_result = RunResult(
             tau=result.tau,
             lam=cfg.supervision.lam,

@@ -140,13 +140,14 @@ def train_stage(
         if mask is not None:
             reads.update(at.views(scene.mask_dir(mask["name"]), "train", "mask", ".png"))
     config = trainer_config(cfg, scene.root, out_dir, supervision, mask["name"] if mask else None, depth_dir)
+    config_depth_dir = config.pipeline.datamanager.dataparser.depth_dir  # what its evaluation loads
 
     def build(job: Job):
         config_path = train(config, job.key, job.stale, at.log)
         ckpt = checkpoints.final(config_path, cfg.iters)
         if not ckpt.exists():
             raise RuntimeError(f"{ckpt}: training ended without its final checkpoint")
-        return {"config": at.rel(config_path), "checkpoint": at.rel(ckpt)}, [ckpt]
+        return {"config": at.rel(config_path), "checkpoint": at.rel(ckpt), "depth_dir": config_depth_dir}, [ckpt]
 
     record = at.run(stage, build, settings, reads)
     if at.records.writable and checkpoints.repair_run_config(output(record, "config"), scene.root):
@@ -154,12 +155,12 @@ def train_stage(
     return record
 
 
-def eval_stage(at: At, stage: str, trained: Dict, out_dir: Path, depth_dir: Optional[str] = None) -> Dict:
+def eval_stage(at: At, stage: str, trained: Dict, out_dir: Path) -> Dict:
     """Stages 4 and 8: ns-eval's metrics of the exact checkpoint file a training recorded, on the test views."""
     ckpt = output(trained, "checkpoint")
     reads = {"checkpoint": ckpt, **at.images("test"), **at.ground_truth("test")}
-    if depth_dir is not None:
-        reads.update(at.depth(depth_dir, "test"))  # the eval images show the prior
+    if trained.get("depth_dir") is not None:  # the folder its config.yml names: the eval images show the prior
+        reads.update(at.depth(trained["depth_dir"], "test"))
 
     def build(job: Job):
         out = Path(out_dir) / "eval.json"
