@@ -1,11 +1,11 @@
 """`reliable-depth sweep`: grids (scenes x methods x inits x seeds x variants x taus x lambdas) and the matched-ratio
-ablation, every job one call of the pipeline's protocol (`reliable_depth.pipeline.run_protocol`).
+ablation, every job one call of the protocol (`reliable_depth.protocol.run.run_protocol`).
 
 One RGB-only baseline per (scene, method, init, seed) is trained and shared by every supervised job of its group; it
 also builds the group's masks, so jobs running in parallel never write the same files. A supervised job starts only
 after its baseline finished. Jobs run in sequence, N at a time on each local GPU (`executor: local-gpus`,
-`jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and inputs (see
-reliable_depth/pipeline.py), so a rerun skips exactly what is finished under the same settings and redoes what a
+`jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and the content of its
+inputs (see reliable_depth/protocol/graph.py), so a rerun skips exactly what is finished under the same settings and redoes what a
 changed config touches; results.md is rewritten after each job.
 """
 
@@ -24,11 +24,12 @@ import yaml
 
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.decode import decode, to_plain
+from reliable_depth.gpu_slots import _visible_devices, auto_jobs_per_gpu, free_gpu_memory
 from reliable_depth.io import DataError, read_json, write_json, write_text
-from reliable_depth.pipeline import (
+from reliable_depth.masks import VALIDATION_TAUS
+from reliable_depth.protocol.config import (
     METHODS,
     AlignConfig,
-    Layout,
     MaskConfig,
     Method,
     PipelineConfig,
@@ -37,8 +38,8 @@ from reliable_depth.pipeline import (
     TrainConfig,
     ValidationConfig,
     model_options,
-    run_protocol,
 )
+from reliable_depth.protocol.run import Layout, run_protocol
 
 Executor = Literal["sequential", "local-gpus", "slurm", "submitit-local"]
 
@@ -107,7 +108,7 @@ class SweepConfig:
     """Backbones."""
     inits: List[Literal["lidar", "random"]] = field(default_factory=lambda: ["lidar"])
     """Initialisations of splatfacto-masked (train.init); each has its own RGB-only baseline."""
-    taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0])
+    taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: list(VALIDATION_TAUS))
     """Mask thresholds (1.0 = global supervision; auto = chosen per baseline on its training views)."""
     lambdas: List[float] = field(default_factory=lambda: [0.05, 0.10, 0.15])
     """Depth loss weights (lambda = 0 is the shared RGB-only baseline)."""
@@ -200,7 +201,7 @@ def load_sweep_config(path: Path) -> SweepConfig:
 
 def check_inputs(cfg: SweepConfig) -> None:
     """Input paths exist and overrides name real config fields (before any training)."""
-    from reliable_depth.pipeline import TrainSettings, trainer_config
+    from reliable_depth.protocol.training import trainer_config
 
     for i, s in enumerate(cfg.scenes):
         if s.data is not None and not (Path(s.data) / "transforms.json").exists():
@@ -209,9 +210,7 @@ def check_inputs(cfg: SweepConfig) -> None:
             raise DataError(f"scenes[{i}].kitti: no sequence {s.kitti.sequence!r} under {s.kitti.root}")
     cfg.prior.check_files("prior")
     for m, over in cfg.overrides.items():
-        s = TrainSettings(method=m, scene=Path("."), iters=cfg.train.iters, depth_lambda=0.0, mask_name=None, seed=0)
-        s.overrides = over
-        trainer_config(s, Path("/tmp/_check"))
+        trainer_config(dataclasses.replace(cfg.train, method=m, overrides=over), Path("."), Path("/tmp/_check"))
 
 
 @dataclass
@@ -407,39 +406,6 @@ def _raise_failures(failures) -> None:
     if failures:
         lines = "\n".join(f"  {job.label()}: {why}" for job, why in failures)
         raise JobFailures(f"{len(failures)} job(s) failed:\n{lines}")
-
-
-def _visible_devices() -> List[Optional[str]]:
-    """CUDA device indices visible to this process ([None] when there is none: jobs then run on the CPU)."""
-    import torch
-
-    n = torch.cuda.device_count()
-    return [str(i) for i in range(n)] if n else [None]
-
-
-def free_gpu_memory(device: str) -> Optional[int]:
-    """Free memory of a GPU in bytes, from nvidia-smi (no CUDA context in this process), else None."""
-    try:
-        out = subprocess.run(
-            ["nvidia-smi", f"--id={device}", "--query-gpu=memory.free", "--format=csv,noheader,nounits"],
-            capture_output=True,
-            text=True,
-            timeout=30,
-        )
-        return int(out.stdout.strip().splitlines()[0]) * (1 << 20)
-    except (OSError, ValueError, IndexError, subprocess.SubprocessError):
-        return None
-
-
-CUDA_CONTEXT_BYTES = 1 << 30
-"""Memory a training process holds beyond torch's allocations (CUDA context, cuBLAS workspaces, gsplat)."""
-
-
-def auto_jobs_per_gpu(peak_bytes: Optional[int], free_bytes: Optional[int], limit: int = 8) -> int:
-    """Jobs per GPU from one job's measured peak and the card's free memory (90 %), at least 1, at most `limit`."""
-    if not peak_bytes or not free_bytes:
-        return 1
-    return max(1, min(limit, int(0.9 * free_bytes // (peak_bytes + CUDA_CONTEXT_BYTES))))
 
 
 def _spawn(cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple) -> Tuple[subprocess.Popen, Any, Path]:
