@@ -7,19 +7,19 @@ from __future__ import annotations
 
 from benchmarks.gpu_phases.pipeline import ITERS, SMOKE_ITERS
 from benchmarks.gpu_phases.rasterizers import pair
-from benchmarks.gpu_phases.shared import Context, pipeline_models, settings
+from benchmarks.gpu_phases.shared import Context, bench_train, pipeline_models, settings
 from benchmarks.parity import compare_gradients, compare_renders, view_params
 
 
 def rgb_checkpoint(ctx: Context):
     """(config.yml, where it came from)."""
-    from reliable_depth.pipeline import train
-
     models = pipeline_models(ctx)
     if models is not None:
         return models["rgb_config"], models["source"]
     iters = ctx.size(ITERS, SMOKE_ITERS)
-    return train(settings(ctx, iters, 0.0), ctx.work / "rgb_for_parity", ctx.log), f"own training ({iters} iterations)"
+    return bench_train(
+        ctx, settings(ctx, iters, 0.0), ctx.work / "rgb_for_parity"
+    ), f"own training ({iters} iterations)"
 
 
 def run(ctx: Context) -> None:

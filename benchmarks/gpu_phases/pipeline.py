@@ -8,7 +8,7 @@ import shutil
 import time
 
 from benchmarks.common import read_optional
-from benchmarks.gpu_phases.shared import Context, aligned_scene, pipeline_models, settings
+from benchmarks.gpu_phases.shared import Context, aligned_scene, bench_train, pipeline_models, settings
 
 ITERS, SMOKE_ITERS = 3000, 10
 
@@ -16,15 +16,9 @@ ITERS, SMOKE_ITERS = 3000, 10
 def run(ctx: Context) -> None:
     from reliable_depth.io import read_json
     from reliable_depth.masks import build_mask
-    from reliable_depth.pipeline import (
-        MaskConfig,
-        PipelineConfig,
-        SupervisionConfig,
-        TrainConfig,
-        evaluate,
-        run_pipeline,
-        train,
-    )
+    from reliable_depth.protocol.config import MaskConfig, PipelineConfig, SupervisionConfig, TrainConfig
+    from reliable_depth.protocol.run import run_pipeline
+    from reliable_depth.protocol.training import evaluate
 
     scene = aligned_scene(ctx)
     run_dir, global_dir = ctx.work / "pipeline", ctx.work / "global"
@@ -34,7 +28,7 @@ def run(ctx: Context) -> None:
 
     # Kernels loaded and the allocator grown, so that the pipeline's first stage does not pay for it.
     t = time.perf_counter()
-    train(settings(ctx, ctx.size(100, 10), 0.1), ctx.work / "warmup", ctx.log)
+    bench_train(ctx, settings(ctx, ctx.size(100, 10), 0.1), ctx.work / "warmup")
     ctx.record["warmup_seconds"] = time.perf_counter() - t
 
     config = PipelineConfig(
@@ -71,7 +65,7 @@ def run(ctx: Context) -> None:
 
     # Global supervision (tau = 1, lambda 0.1, the pipeline's aligned prior): the other reference of the ratio.
     t = time.perf_counter()
-    glob = train(settings(ctx, iters, 0.1, depth_dir=models["depth_dir"]), global_dir / "model", ctx.log)
+    glob = bench_train(ctx, settings(ctx, iters, 0.1, depth_dir=models["depth_dir"]), global_dir / "model")
     pipe["global_train_seconds"] = time.perf_counter() - t
     pipe["train_global_breakdown"] = read_optional(glob.parent / "timing.json")
     pipe["global_tau1"] = evaluate(glob, global_dir / "eval.json")["results"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional
 
 from benchmarks.common import save_json
 
@@ -77,21 +77,44 @@ def aligned_scene(ctx: Context) -> Path:
     return folder
 
 
-def settings(ctx: Context, iters: int, lam: float, mask: Optional[str] = None, **kw):
-    """A splatfacto-masked training of the bench scene (seed 0, no intermediate checkpoints)."""
-    from reliable_depth.pipeline import TrainSettings
+@dataclass
+class BenchTraining:
+    """A splatfacto-masked training of the bench scene: the protocol's TrainConfig, its supervision (None: RGB-only),
+    mask and depth folder."""
 
-    return TrainSettings(
-        method="splatfacto-masked",
-        scene=aligned_scene(ctx),
-        iters=iters,
-        depth_lambda=lam,
-        mask_name=mask,
-        seed=0,
-        device=ctx.device,
-        save_every=10**9,
-        **kw,
-    )
+    train: Any
+    supervision: Any
+    mask: Optional[str]
+    depth_dir: str
+
+
+def settings(
+    ctx: Context,
+    iters: int,
+    lam: float,
+    mask: Optional[str] = None,
+    depth_dir: str = "depth_prior",
+    overrides: Optional[Dict] = None,
+) -> BenchTraining:
+    """Seed 0, no intermediate checkpoints; lam 0 is the RGB-only model (no depth target read)."""
+    from reliable_depth.protocol.config import SupervisionConfig, TrainConfig
+
+    train = TrainConfig(iters=iters, seed=0, device=ctx.device, save_every=10**9, overrides=dict(overrides or {}))
+    return BenchTraining(train, SupervisionConfig(lam=lam) if lam > 0 else None, mask, depth_dir)
+
+
+def bench_config(ctx: Context, s: BenchTraining, folder: Path):
+    """The nerfstudio TrainerConfig of `s`, writing under `folder`."""
+    from reliable_depth.protocol.training import trainer_config
+
+    return trainer_config(s.train, aligned_scene(ctx), folder, s.supervision, s.mask, s.depth_dir)
+
+
+def bench_train(ctx: Context, s: BenchTraining, folder: Path) -> Path:
+    """Train `s` under `folder` (a second call resumes or reuses it); returns its config.yml."""
+    from reliable_depth.protocol.training import train
+
+    return train(bench_config(ctx, s, folder), "bench", log=ctx.log)
 
 
 def pipeline_models(ctx: Context) -> Optional[Dict]:
@@ -123,14 +146,13 @@ def short_models(ctx: Context) -> Dict:
     """An RGB-only model, its tau 0.18 mask and a masked model of 500 iterations each (smoke: 10), trained here when
     the pipeline phase did not run first (train() resumes: a second phase in the same run reuses them)."""
     from reliable_depth.masks import build_mask
-    from reliable_depth.pipeline import train
 
     iters = ctx.size(500, 10)
     folder = ctx.work / "short"
-    rgb = train(settings(ctx, iters, 0.0), folder / "rgb", ctx.log)
+    rgb = bench_train(ctx, settings(ctx, iters, 0.0), folder / "rgb")
     mask = "timing_tau0.18"
     build_mask(rgb, 0.18, mask)  # renders are cached per checkpoint: a second phase rebuilds it in a second
-    masked = train(settings(ctx, iters, 0.1, mask), folder / "masked", ctx.log)
+    masked = bench_train(ctx, settings(ctx, iters, 0.1, mask), folder / "masked")
     return {
         "source": f"short trainings ({iters} iterations)",
         "rgb_config": rgb,

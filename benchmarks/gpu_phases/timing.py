@@ -3,7 +3,7 @@
 each step seeded alike; with densification (the issue's setting) and without (identical Gaussian sets), then a
 kernel profile of stock and the masked variant. Keys: timing, timing_mask, profile.
 
-Every configuration comes from reliable_depth.pipeline.trainer_config (30000-iteration schedules, as stock
+Every configuration comes from reliable_depth.protocol.training.trainer_config (30000-iteration schedules, as stock
 Splatfacto); stock Splatfacto is that configuration with stock's pipeline and optimizers (the GPU only: it calls
 .cuda()). Rasterizer calls are counted with reliable_depth.rasterizer.BACKEND_CALLS, which counts the calls of the
 package's dispatcher: the masked variants' calls, not stock Splatfacto's (it calls gsplat directly).
@@ -21,7 +21,7 @@ from typing import Dict
 import numpy as np
 
 from benchmarks.common import paired_stats, run_iteration
-from benchmarks.gpu_phases.shared import Context, models, settings
+from benchmarks.gpu_phases.shared import Context, bench_config, models, settings
 
 SCHEDULE_ITERS = 30000
 """The schedule the variants are configured for (stock Splatfacto's), whatever number of steps is timed."""
@@ -33,8 +33,6 @@ MASKED = "splatfacto-masked lambda=0.1 tau=0.18 mask"
 
 def variant_configs(ctx: Context, mask_name: str, densify: bool) -> Dict:
     """name -> TrainerConfig of each variant, writing under WORK/timing/<densify|fixed>/<name>."""
-    from reliable_depth.pipeline import trainer_config
-
     overrides = {} if densify else {"pipeline.model.warmup_length": 10**9}  # refinement never starts
     masked = {
         "splatfacto-masked lambda=0": (0.0, None),
@@ -44,10 +42,10 @@ def variant_configs(ctx: Context, mask_name: str, densify: bool) -> Dict:
     folder = ctx.work / "timing" / ("densify" if densify else "fixed")
     configs = {}
     if ctx.device == "cuda":
-        configs[STOCK] = stock_config(trainer_config(settings(ctx, SCHEDULE_ITERS, 0.0), folder / "stock"), densify)
+        configs[STOCK] = stock_config(bench_config(ctx, settings(ctx, SCHEDULE_ITERS, 0.0), folder / "stock"), densify)
     for name, (lam, mask) in masked.items():
         s = settings(ctx, SCHEDULE_ITERS, lam, mask, overrides=overrides)
-        configs[name] = trainer_config(s, folder / name.replace(" ", "_").replace("=", ""))
+        configs[name] = bench_config(ctx, s, folder / name.replace(" ", "_").replace("=", ""))
     return configs
 
 
