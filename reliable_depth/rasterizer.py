@@ -38,6 +38,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from reliable_depth._raster_kernels.autograd import Project, SHColors
 from reliable_depth.compat import gsplat_torch_impl
 
 _fully_fused_projection = gsplat_torch_impl("_fully_fused_projection")
@@ -125,20 +126,27 @@ def rasterization_torch(
         raise ValueError(f"Unknown rasterize_mode {rasterize_mode!r}")
 
     C = viewmats.shape[0]
-    covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
-    radii, means2d, depths, conics, compensations = _fully_fused_projection(
-        means,
-        covars,
-        viewmats,
-        Ks,
-        width,
-        height,
-        eps2d=eps2d,
-        near_plane=near_plane,
-        far_plane=far_plane,
-        calc_compensations=rasterize_mode == "antialiased",
-        camera_model=camera_model,  # type: ignore[arg-type]
-    )
+    module = _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree)
+    if module is not None:
+        radii, means2d, depths, conics, compensations = Project.apply(
+            means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
+            rasterize_mode == "antialiased", module,
+        )  # fmt: skip
+    else:
+        covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
+        radii, means2d, depths, conics, compensations = _fully_fused_projection(
+            means,
+            covars,
+            viewmats,
+            Ks,
+            width,
+            height,
+            eps2d=eps2d,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            calc_compensations=rasterize_mode == "antialiased",
+            camera_model=camera_model,  # type: ignore[arg-type]
+        )
     if radius_clip > 0:
         radii = torch.where(radii.float() <= radius_clip, torch.zeros_like(radii), radii)
     opacities = opacities.repeat(C, 1)
@@ -147,6 +155,9 @@ def rasterization_torch(
 
     if sh_degree is None:
         colors = colors.expand(C, -1, -1) if colors.dim() == 2 else colors
+    elif module is not None:
+        campos = torch.inverse(viewmats.detach())[:, :3, 3].to(means.dtype)
+        colors = SHColors.apply((sh_degree + 1) ** 2, colors, means, campos, module)
     else:
         shs = colors.expand(C, -1, -1, -1) if colors.dim() == 3 else colors
         campos = torch.inverse(viewmats)[:, None, :3, 3]
@@ -209,6 +220,22 @@ def rasterization_torch(
         "n_cameras": C,
     }
     return render_colors, render_alphas, meta
+
+
+def _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree):
+    """The compiled kernels when they cover this call (pinhole, float32/64, SH degree <= 3, no camera gradient),
+    else None: projection and SH then run on gsplat's torch reference pieces."""
+    if camera_model != "pinhole" or composite_kernel() != "cpp":
+        return None
+    if means.dtype not in (torch.float32, torch.float64) or any(t.dtype != means.dtype for t in (quats, scales)):
+        return None
+    if torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad):
+        return None
+    if sh_degree is not None and (sh_degree > 3 or colors.shape[-1] != 3 or colors.dim() not in (3, 4)):
+        return None
+    from reliable_depth._raster_kernels import load_composite_kernel
+
+    return load_composite_kernel()
 
 
 @torch.no_grad()
@@ -309,18 +336,22 @@ def composite_tiles(
         raise ValueError(f"Unknown compositing kernel {kernel!r} (expected 'cpp' or 'torch')")
     tile_width = math.ceil(width / tile_size)
     tile_height = math.ceil(height / tile_size)
-    with torch.no_grad():
-        tile_ids, gauss_ids = intersect_tiles(
-            means2d, footprint(conics, opacities, radii), depths, tile_size, tile_width, tile_height
-        )
-        tile_counts = torch.bincount(tile_ids, minlength=tile_width * tile_height)
-    geometry = (width, height, tile_size, tile_counts, gauss_ids, absgrad_out)
+    module = None
     if kernel == "cpp":
         from reliable_depth._raster_kernels import load_composite_kernel
 
         module = load_composite_kernel()
         if module is None:
             raise RuntimeError("composite_tiles(kernel='cpp'): the C++ compositing kernel is unavailable")
+    with torch.no_grad():
+        half = footprint(conics, opacities, radii)
+        if module is not None:  # the same intersections and order, by a counting sort
+            tile_counts, gauss_ids = module.intersect_tiles(means2d, half, depths, tile_size, tile_width, tile_height)
+        else:
+            tile_ids, gauss_ids = intersect_tiles(means2d, half, depths, tile_size, tile_width, tile_height)
+            tile_counts = torch.bincount(tile_ids, minlength=tile_width * tile_height)
+    geometry = (width, height, tile_size, tile_counts, gauss_ids, absgrad_out)
+    if kernel == "cpp":
         extents = pixel_extents(conics.detach(), opacities.detach(), radii)
         out_colors, out_alpha = _CppComposite.apply(means2d, conics, colors, opacities, extents, geometry, module)
     else:

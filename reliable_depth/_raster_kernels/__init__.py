@@ -1,11 +1,13 @@
-"""The compiled CPU compositing kernel (composite.cpp), built on first use with the system C++ compiler and cached.
+"""The compiled CPU kernels (compositing, projection, SH, tile intersection, SSIM), built on first use with the system
+C++ compiler and cached.
 
-`load_composite_kernel()` returns a `CompositeKernel` (forward and backward on torch tensors), or None, with the
-reason in `LOAD_ERROR`, when there is no compiler or the build fails; the rasterizer then composites with its
-pure-torch path. The source has no torch headers and a plain C ABI, so it builds in about a second and loads with
+`load_composite_kernel()` returns a `CompositeKernel` (each kernel's forward and backward on torch tensors), or None,
+with the reason in `LOAD_ERROR`, when there is no compiler or the build fails; the rasterizer then runs its
+pure-torch path. The sources have no torch headers and a plain C ABI, so they build in a few seconds and load with
 ctypes (no Python extension, no ninja, no coupling to torch's C++ ABI). The library is cached under
 `$RELIABLE_DEPTH_KERNEL_CACHE` (default `$XDG_CACHE_HOME/reliable_depth` or `~/.cache/reliable_depth`), named by
-the hash of its source and compiler flags: an edited source builds anew, an unchanged one loads at once.
+the hash of its sources, compiler flags and this CPU's flags (the build targets the machine it runs on): an edited
+source builds anew, an unchanged one loads at once.
 """
 
 from __future__ import annotations
@@ -22,8 +24,11 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-SOURCE = Path(__file__).resolve().parent / "composite.cpp"
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread")
+HERE = Path(__file__).resolve().parent
+SOURCE = HERE / "composite.cpp"
+SOURCES = (SOURCE, HERE / "project.cpp", HERE / "tiles.cpp", HERE / "ssim.cpp")
+HEADERS = (HERE / "common.h",)
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-march=native", "-fno-math-errno")
 _KERNEL = None
 _TRIED = False
 LOAD_ERROR: Optional[str] = None
@@ -36,9 +41,18 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "reliable_depth"
 
 
+def _cpu_flags() -> str:
+    """This CPU's feature flags (-march=native builds for them): a cache shared with another CPU builds anew."""
+    try:
+        return next((x for x in Path("/proc/cpuinfo").read_text().splitlines() if x.startswith("flags")), "")
+    except OSError:
+        return ""
+
+
 def build(compiler: str) -> Path:
     """The shared library for this source and compiler, compiled unless already cached."""
-    key = hashlib.sha256(SOURCE.read_bytes() + " ".join((compiler,) + FLAGS).encode()).hexdigest()[:16]
+    text = b"".join(p.read_bytes() for p in SOURCES + HEADERS) + " ".join((compiler,) + FLAGS).encode()
+    key = hashlib.sha256(text + _cpu_flags().encode()).hexdigest()[:16]
     target = cache_dir() / f"composite_{key}.so"
     if target.exists():
         return target
@@ -47,9 +61,9 @@ def build(compiler: str) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        proc = subprocess.run([compiler, *FLAGS, str(SOURCE), "-o", tmp], capture_output=True, text=True)
+        proc = subprocess.run([compiler, *FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} failed on {SOURCE}: {proc.stderr.strip()[-1500:]}")
+            raise RuntimeError(f"{compiler} failed on {HERE}: {proc.stderr.strip()[-1500:]}")
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
@@ -63,21 +77,34 @@ class CompositeKernel:
     def __init__(self, path: Path):
         self.path = path
         self.lib = ctypes.CDLL(str(path))
-        p, i = ctypes.c_void_p, ctypes.c_int64
-        for suffix in ("f32", "f64"):
-            fwd = getattr(self.lib, f"rd_composite_forward_{suffix}")
-            fwd.argtypes = [p] * 8 + [i] * 6 + [p] * 3
-            fwd.restype = None
-            bwd = getattr(self.lib, f"rd_composite_backward_{suffix}")
-            bwd.argtypes = [p] * 8 + [i] * 6 + [p] * 5
-            bwd.restype = None
+        p, i, d = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+        signatures = {
+            "rd_composite_forward": [p] * 8 + [i] * 6 + [p] * 3,
+            "rd_composite_backward": [p] * 8 + [i] * 6 + [p] * 5,
+            "rd_project_forward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 5,
+            "rd_project_backward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 7,
+            "rd_sh_forward": [i] * 4 + [p, i, p, p, i, p],
+            "rd_sh_backward": [i] * 4 + [p, i, p, p, p, i, p, p],
+            "rd_count_tiles": [p, p] + [i] * 4 + [p],
+            "rd_fill_tiles": [p, p, p] + [i] * 4 + [p, p],
+            "rd_ssim_forward": [p, p, i, i, i, p, d, d, i, p, p],
+            "rd_ssim_backward": [p, p, i, i, i, p, p, d, i, p],
+        }
+        for name, argtypes in signatures.items():
+            for suffix in ("f32", "f64"):
+                fn = getattr(self.lib, f"{name}_{suffix}")
+                fn.argtypes = argtypes
+                fn.restype = None
+
+    def _fn(self, name: str, dtype: torch.dtype):
+        return getattr(self.lib, f"{name}_{self._suffix(dtype)}")
 
     @staticmethod
-    def _ptrs(*tensors: Tensor):
+    def _ptrs(*tensors: Optional[Tensor]):
         for t in tensors:
-            if t.device.type != "cpu" or not t.is_contiguous():
+            if t is not None and (t.device.type != "cpu" or not t.is_contiguous()):
                 raise ValueError("composite kernel: inputs must be contiguous CPU tensors")
-        return [ctypes.c_void_p(t.data_ptr()) for t in tensors]
+        return [ctypes.c_void_p(None if t is None else t.data_ptr()) for t in tensors]
 
     def _suffix(self, dtype: torch.dtype) -> str:
         if dtype not in (torch.float32, torch.float64):
@@ -116,6 +143,81 @@ class CompositeKernel:
         tail = self._ptrs(T_final, last, v_colors, v_alphas, v_isect)
         fn(*ptrs, len(order), D, width, height, tile_size, torch.get_num_threads(), *tail)
         return v_isect
+
+    def project_forward(self, means, quats, scales, viewmats, Ks, width, height, eps2d, near, far, compensations):
+        """gsplat's fully_fused_projection (pinhole): radii [C, N] int32, means2d, depths, conics, compensations."""
+        C, N, dt = viewmats.shape[0], means.shape[0], means.dtype
+        radii = torch.empty(C, N, dtype=torch.int32)
+        means2d, depths, conics = means.new_empty(C, N, 2), means.new_empty(C, N), means.new_empty(C, N, 3)
+        comps = means.new_empty(C, N) if compensations else None
+        self._fn("rd_project_forward", dt)(
+            *self._ptrs(means, quats, scales, viewmats, Ks), C, N, width, height, eps2d, near, far,
+            torch.get_num_threads(), *self._ptrs(radii, means2d, depths, conics, comps),
+        )  # fmt: skip
+        return radii, means2d, depths, conics, comps
+
+    def project_backward(self, means, quats, scales, viewmats, Ks, width, height, eps2d, near, far, v_m2d, v_d, v_con,
+                         v_comp):  # fmt: skip
+        """Gradients [C, N, 3], [C, N, 4], [C, N, 3] of means, quats and scales, per camera."""
+        C, N, dt = viewmats.shape[0], means.shape[0], means.dtype
+        v_means, v_quats, v_scales = means.new_empty(C, N, 3), means.new_empty(C, N, 4), means.new_empty(C, N, 3)
+        self._fn("rd_project_backward", dt)(
+            *self._ptrs(means, quats, scales, viewmats, Ks), C, N, width, height, eps2d, near, far,
+            torch.get_num_threads(), *self._ptrs(v_m2d, v_d, v_con, v_comp, v_means, v_quats, v_scales),
+        )  # fmt: skip
+        return v_means, v_quats, v_scales
+
+    def sh_forward(self, n_bases, coeffs, means, campos):
+        """Colours [C, N, 3] = max(SH(coeffs, dirs) + 0.5, 0); coeffs [N, K, 3] (all cameras) or [C, N, K, 3]."""
+        C, N, K = campos.shape[0], means.shape[0], coeffs.shape[-2]
+        stride = 0 if coeffs.dim() == 3 else N * K * 3
+        colors = means.new_empty(C, N, 3)
+        self._fn("rd_sh_forward", means.dtype)(
+            C, N, K, n_bases, *self._ptrs(coeffs), stride, *self._ptrs(means, campos), torch.get_num_threads(),
+            *self._ptrs(colors),
+        )  # fmt: skip
+        return colors
+
+    def sh_backward(self, n_bases, coeffs, means, campos, v_colors):
+        """Gradients [C, N, K, 3] of the coefficients and [C, N, 3] of the means, per camera."""
+        C, N, K = campos.shape[0], means.shape[0], coeffs.shape[-2]
+        stride = 0 if coeffs.dim() == 3 else N * K * 3
+        v_coeffs, v_means = means.new_empty(C, N, K, 3), means.new_empty(C, N, 3)
+        self._fn("rd_sh_backward", means.dtype)(
+            C, N, K, n_bases, *self._ptrs(coeffs), stride, *self._ptrs(means, campos, v_colors),
+            torch.get_num_threads(), *self._ptrs(v_coeffs, v_means),
+        )  # fmt: skip
+        return v_coeffs, v_means
+
+    def intersect_tiles(self, means2d, half_extents, depths, tile_size, tile_width, tile_height):
+        """Tile counts [tiles] and Gaussian ids [M], sorted by tile then depth (the torch `intersect_tiles` order)."""
+        xy, half, z = (t.to(means2d.dtype).contiguous() for t in (means2d, half_extents, depths))
+        counts = torch.empty(tile_width * tile_height, dtype=torch.int64)
+        ts, tw, th = tile_size, tile_width, tile_height
+        self._fn("rd_count_tiles", xy.dtype)(*self._ptrs(xy, half), len(xy), ts, tw, th, *self._ptrs(counts))
+        offsets = torch.cumsum(counts, 0) - counts
+        ids = torch.empty(int(counts.sum()), dtype=torch.int64)
+        self._fn("rd_fill_tiles", xy.dtype)(*self._ptrs(xy, half, z), len(xy), ts, tw, th, *self._ptrs(offsets, ids))
+        return counts, ids
+
+    def ssim_forward(self, x, y, win, c1, c2):
+        """Per-row sums of the SSIM map of [H, W, C] images and the map's derivatives [C, 3, H - 10, W - 10]."""
+        H, W, C = x.shape
+        coef = x.new_empty(C, 3, H - 10, W - 10)
+        row_sums = x.new_empty(H - 10)
+        self._fn("rd_ssim_forward", x.dtype)(
+            *self._ptrs(x, y), H, W, C, *self._ptrs(win), c1, c2, torch.get_num_threads(), *self._ptrs(coef, row_sums)
+        )
+        return row_sums, coef
+
+    def ssim_backward(self, x, y, win, coef, scale):
+        """dL/dy [H, W, C] for L = scale * sum of the SSIM map."""
+        H, W, C = x.shape
+        dy = torch.empty_like(y)
+        self._fn("rd_ssim_backward", x.dtype)(
+            *self._ptrs(x, y), H, W, C, *self._ptrs(win, coef), scale, torch.get_num_threads(), *self._ptrs(dy)
+        )
+        return dy
 
 
 def load_composite_kernel() -> Optional[CompositeKernel]:

@@ -14,25 +14,21 @@
 // extents [N, 2] (pixel half extents), tile_offsets [n_tiles + 1], flatten_ids [M] (depth-sorted per tile),
 // order [n_order] (the tiles to process); images [H, W, (D)] row-major.
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
-#include <thread>
 #include <vector>
+
+#include "common.h"
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
 template <typename F>
 void run_tiles(int64_t n_order, int64_t n_threads, F&& body) {
-  std::atomic<int64_t> next(0);
-  auto worker = [&]() {
-    for (int64_t j = next++; j < n_order; j = next++) body(j);
-  };
-  n_threads = std::max<int64_t>(1, std::min(n_threads, n_order));
-  std::vector<std::thread> pool;
-  for (int64_t t = 1; t < n_threads; ++t) pool.emplace_back(worker);
-  worker();
-  for (auto& th : pool) th.join();
+  rd::parallel_for(n_order, n_threads, body);
 }
 
 constexpr double kAlphaThreshold = 1.0 / 255.0;
@@ -61,13 +57,59 @@ inline S skip_above(S o) {
   return (S)(std::log(std::max((double)o, 1e-30) * 255.0) + 1e-3);
 }
 
+// sigma and exp(-sigma) of one Gaussian over the pixel centres px[0, n) of a row at offset dy. float32 with AVX2:
+// eight pixels at a time with a Cephes-style exp (within 2 ulp of expf; the buffers hold n rounded up to 8);
+// otherwise one pixel at a time with std::exp (float64: the precision the parity tests check the rules in).
+constexpr int64_t kLanes = 8;
+
+template <typename S>
+inline void row_sigma(S mx, S dy, S a, S b, S c, const S* px, int64_t n, S* sig, S* vis) {
+  for (int64_t t = 0; t < n; ++t) {
+    const S dx = mx - px[t];
+    sig[t] = S(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy;
+    vis[t] = std::exp(-sig[t]);
+  }
+}
+
+#if defined(__AVX2__) && defined(__FMA__)
+inline __m256 exp_neg8(__m256 s) {
+  const __m256 x = _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), s), _mm256_set1_ps(-87.0f));
+  const __m256 fn = _mm256_floor_ps(_mm256_fmadd_ps(x, _mm256_set1_ps(1.44269504088896341f), _mm256_set1_ps(0.5f)));
+  __m256 r = _mm256_fnmadd_ps(fn, _mm256_set1_ps(0.693359375f), x);
+  r = _mm256_fmadd_ps(fn, _mm256_set1_ps(2.12194440e-4f), r);
+  __m256 p = _mm256_set1_ps(1.9875691500E-4f);
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507E-3f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073E-3f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894E-2f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459E-1f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201E-1f));
+  const __m256 e = _mm256_add_ps(_mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0f));
+  const __m256i k = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(fn), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(e, _mm256_castsi256_ps(k));
+}
+
+template <>
+inline void row_sigma<float>(float mx, float dy, float a, float b, float c, const float* px, int64_t n, float* sig,
+                             float* vis) {
+  const __m256 vmx = _mm256_set1_ps(mx), va = _mm256_set1_ps(a);
+  const __m256 cdy = _mm256_set1_ps(c * dy * dy), bdy = _mm256_set1_ps(b * dy), half = _mm256_set1_ps(0.5f);
+  for (int64_t t = 0; t < n; t += kLanes) {
+    const __m256 dx = _mm256_sub_ps(vmx, _mm256_loadu_ps(px + t));
+    // 0.5 (a dx^2 + c dy^2) + b dx dy
+    const __m256 s = _mm256_fmadd_ps(bdy, dx, _mm256_mul_ps(half, _mm256_fmadd_ps(_mm256_mul_ps(va, dx), dx, cdy)));
+    _mm256_storeu_ps(sig + t, s);
+    _mm256_storeu_ps(vis + t, exp_neg8(s));
+  }
+}
+#endif
+
 template <typename S>
 void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                   const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height,
                   int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol) {
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   run_tiles(n_order, n_threads, [&](int64_t j) {
-    thread_local std::vector<S> T, acc;
+    thread_local std::vector<S> T, acc, px, sig, vis;
     thread_local std::vector<int64_t> last;
     thread_local std::vector<char> done;
     {
@@ -79,6 +121,15 @@ void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S*
       acc.assign(npix * D, S(0));
       last.assign(npix, offs[tile]);
       done.assign(npix, 0);
+      px.resize(tw + kLanes);  // row_sigma may read and write up to kLanes - 1 past a row's end
+      sig.resize(tw + kLanes);
+      vis.resize(tw + kLanes);
+      for (int64_t lx = 0; lx < tw + kLanes; ++lx) px[lx] = (S)(ox + lx + 0.5);
+      // Plain pointers: thread_local vectors read in the loop would cost a TLS lookup per access.
+      S *const T_ = T.data(), *const acc_ = acc.data(), *const px_ = px.data(), *const sig_ = sig.data();
+      S* const vis_ = vis.data();
+      int64_t* const last_ = last.data();
+      char* const done_ = done.data();
       int64_t n_done = 0;
       for (int64_t i = offs[tile]; i < offs[tile + 1] && n_done < npix; ++i) {
         const int64_t g = ids[i];
@@ -86,26 +137,27 @@ void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S*
         const S a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = op[g];
         const S sigma_max = skip_above<S>(o);
         const Rect r = pixel_rect<S>(mx, my, ext[2 * g], ext[2 * g + 1], ox, oy, tw, th);
+        const int64_t n = r.x1 - r.x0 + 1;
         for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
           const S dy = my - (S)(oy + ly + 0.5);
-          for (int64_t lx = r.x0; lx <= r.x1; ++lx) {
-            const int64_t p = ly * tw + lx;
-            if (done[p]) continue;
-            const S dx = mx - (S)(ox + lx + 0.5);
-            const S sigma = S(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy;
+          row_sigma<S>(mx, dy, a, b, c, px_ + r.x0, n, sig_, vis_);
+          for (int64_t t = 0; t < n; ++t) {
+            const int64_t p = ly * tw + r.x0 + t;
+            if (done_[p]) continue;
+            const S sigma = sig_[t];
             if (sigma < S(0) || sigma > sigma_max) continue;
-            const S alpha = std::min((S)kMaxAlpha, o * std::exp(-sigma));
+            const S alpha = std::min((S)kMaxAlpha, o * vis_[t]);
             if (alpha < (S)kAlphaThreshold) continue;
-            const S next_T = T[p] * (S(1) - alpha);
+            const S next_T = T_[p] * (S(1) - alpha);
             if (next_T <= (S)kTransmittanceEps) {
-              done[p] = 1;
+              done_[p] = 1;
               ++n_done;
               continue;
             }
-            const S w = alpha * T[p];
-            for (int64_t k = 0; k < D; ++k) acc[p * D + k] += w * col[g * D + k];
-            T[p] = next_T;
-            last[p] = i + 1;
+            const S w = alpha * T_[p];
+            for (int64_t k = 0; k < D; ++k) acc_[p * D + k] += w * col[g * D + k];
+            T_[p] = next_T;
+            last_[p] = i + 1;
           }
         }
       }
@@ -128,7 +180,7 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
   const int64_t K = 8 + D;  // per intersection: 2 xy + 3 conic + D colour + 1 opacity + 2 |xy|
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   run_tiles(n_order, n_threads, [&](int64_t j) {
-    thread_local std::vector<S> T, Tfin, buf, gc, ga, loc;
+    thread_local std::vector<S> T, Tfin, buf, gc, ga, loc, px, sig, vis;
     thread_local std::vector<int64_t> last;
     loc.resize(K);
     {
@@ -142,6 +194,14 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
       ga.resize(npix);
       gc.resize(npix * D);
       buf.assign(npix * D, S(0));
+      px.resize(tw + kLanes);  // row_sigma may read and write up to kLanes - 1 past a row's end
+      sig.resize(tw + kLanes);
+      vis.resize(tw + kLanes);
+      for (int64_t lx = 0; lx < tw + kLanes; ++lx) px[lx] = (S)(ox + lx + 0.5);
+      S *const T_ = T.data(), *const Tfin_ = Tfin.data(), *const buf_ = buf.data(), *const gc_ = gc.data();
+      S *const ga_ = ga.data(), *const loc_ = loc.data(), *const px_ = px.data(), *const sig_ = sig.data();
+      S* const vis_ = vis.data();
+      int64_t* const last_ = last.data();
       int64_t max_last = offs[tile];
       for (int64_t ly = 0; ly < th; ++ly)
         for (int64_t lx = 0; lx < tw; ++lx) {
@@ -159,42 +219,44 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
         const S* cg = col + g * D;
         const S sigma_max = skip_above<S>(o);
         const Rect r = pixel_rect<S>(mx, my, ext[2 * g], ext[2 * g + 1], ox, oy, tw, th);
-        std::fill(loc.begin(), loc.end(), S(0));
+        const int64_t n = r.x1 - r.x0 + 1;
+        std::fill(loc_, loc_ + K, S(0));
         for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
           const S dy = my - (S)(oy + ly + 0.5);
-          for (int64_t lx = r.x0; lx <= r.x1; ++lx) {
-            const int64_t p = ly * tw + lx;
-            if (i >= last[p]) continue;
-            const S dx = mx - (S)(ox + lx + 0.5);
-            const S sigma = S(0.5) * (a * dx * dx + c * dy * dy) + b * dx * dy;
+          row_sigma<S>(mx, dy, a, b, c, px_ + r.x0, n, sig_, vis_);
+          for (int64_t t = 0; t < n; ++t) {
+            const int64_t p = ly * tw + r.x0 + t;
+            if (i >= last_[p]) continue;
+            const S sigma = sig_[t];
             if (sigma < S(0) || sigma > sigma_max) continue;
-            const S vis = std::exp(-sigma);
-            const S alpha = std::min((S)kMaxAlpha, o * vis);
+            const S dx = mx - px_[r.x0 + t];
+            const S vis_t = vis_[t];
+            const S alpha = std::min((S)kMaxAlpha, o * vis_t);
             if (alpha < (S)kAlphaThreshold) continue;
             const S ra = S(1) / (S(1) - alpha);
-            T[p] *= ra;
-            const S fac = alpha * T[p];
-            S v_alpha = Tfin[p] * ra * ga[p];
+            T_[p] *= ra;
+            const S fac = alpha * T_[p];
+            S v_alpha = Tfin_[p] * ra * ga_[p];
             for (int64_t k = 0; k < D; ++k) {
-              loc[5 + k] += fac * gc[p * D + k];
-              v_alpha += (cg[k] * T[p] - buf[p * D + k] * ra) * gc[p * D + k];
-              buf[p * D + k] += cg[k] * fac;
+              loc_[5 + k] += fac * gc_[p * D + k];
+              v_alpha += (cg[k] * T_[p] - buf_[p * D + k] * ra) * gc_[p * D + k];
+              buf_[p * D + k] += cg[k] * fac;
             }
-            if (o * vis <= (S)kMaxAlpha) {
-              const S v_sigma = -o * vis * v_alpha;
+            if (o * vis_t <= (S)kMaxAlpha) {
+              const S v_sigma = -o * vis_t * v_alpha;
               const S gx = v_sigma * (a * dx + b * dy), gy = v_sigma * (b * dx + c * dy);
-              loc[0] += gx;
-              loc[1] += gy;
-              loc[2] += S(0.5) * v_sigma * dx * dx;
-              loc[3] += v_sigma * dx * dy;
-              loc[4] += S(0.5) * v_sigma * dy * dy;
-              loc[5 + D] += vis * v_alpha;
-              loc[6 + D] += std::abs(gx);
-              loc[7 + D] += std::abs(gy);
+              loc_[0] += gx;
+              loc_[1] += gy;
+              loc_[2] += S(0.5) * v_sigma * dx * dx;
+              loc_[3] += v_sigma * dx * dy;
+              loc_[4] += S(0.5) * v_sigma * dy * dy;
+              loc_[5 + D] += vis_t * v_alpha;
+              loc_[6 + D] += std::abs(gx);
+              loc_[7 + D] += std::abs(gy);
             }
           }
         }
-        std::copy(loc.begin(), loc.end(), out + i * K);
+        std::copy(loc_, loc_ + K, out + i * K);
       }
     }
   });

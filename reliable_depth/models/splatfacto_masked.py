@@ -37,6 +37,7 @@ from reliable_depth.losses import (
     warn_schedule_length,
 )
 from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, depth_eval_images, depth_metrics, offline_lpips
+from reliable_depth.models.ssim import CpuSSIM
 from reliable_depth.rasterizer import rasterization
 
 
@@ -71,6 +72,7 @@ class SplatfactoMaskedModel(SplatfactoModel):
             self.seed_points = (seed[0], seed[1][:0])
         with offline_lpips():
             super().populate_modules()
+        self.ssim = CpuSSIM(self.ssim)  # pytorch_msssim's value; on a CPU through the compiled kernel
         self.seed_points = seed
         if has_colors:
             rgb = seed[1].float() / 255
@@ -95,6 +97,17 @@ class SplatfactoMaskedModel(SplatfactoModel):
         for param in self.gauss_params.values():
             param.data = param.data.new_zeros((n,) + tuple(param.shape[1:]))
         return torch.nn.Module.load_state_dict(self, state, strict=strict, **kwargs)
+
+    def get_gt_img(self, image: torch.Tensor):
+        """Splatfacto's get_gt_img, kept per training image and resolution level (it converts uint8 to float and
+        resizes twice per step: metrics and loss). The entry holds its source, so the address stays its own."""
+        if not self.training:
+            return super().get_gt_img(image)
+        key = (image.data_ptr(), tuple(image.shape), image.dtype, self._get_downscale_factor())
+        cache = self.__dict__.setdefault("_gt_cache", {})
+        if key not in cache:  # the held source keeps its address from being reused by another tensor
+            cache[key] = (image, super().get_gt_img(image))
+        return cache[key][1]
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, list]]:
         """Splatfacto's get_outputs on any device: the same steps, with `reliable_depth.rasterization`."""

@@ -1,0 +1,418 @@
+"""CPU cost of one splatfacto-masked training step, old (a commit's tree) against new (this checkout), in one run.
+
+    python benchmarks/cpu_step.py --out docs/results [--phases profile,steps,train] [--old b81a42b] [--repeats 3]
+
+The step is what `ns-train splatfacto-masked --machine.device-type cpu` runs for the recommended recipe
+(configs/recommended.yaml: inverse-L1 depth term at lambda 0.1, global mask) on the bundled KITTI frames
+(subsample 2, every 5th a test frame), built through `reliable_depth.pipeline.trainer_config` exactly as the
+pipeline and sweeps build it: nerfstudio's Trainer, its datamanager, callbacks (densification) and optimizers.
+Scenes: 621x187 (downscale 1) and 310x93 (downscale 2); inits: Splatfacto's random init with 10,000 Gaussians and
+the LiDAR seed points (60,000).
+
+Phases (each writes OUT/cpu_step_<phase>.json; `--phases` picks them):
+
+- profile: seconds of each part of a step (projection, SH, tiling/sort, compositing forward and backward, RGB loss
+  with SSIM, depth term, optimizer, densification's bookkeeping), each timed alone on the inputs of a real step of
+  the model after warm-up, next to the whole step; the rest of the step is autograd's and the model's glue.
+- steps: seconds per step (median over the timed steps after warm-up, full resolution: num_downscales 0) and the
+  process's peak RSS, old and new alternating cell by cell, each cell in a fresh process, `--repeats` rounds.
+- train: one whole 1000-iteration training per side at 621x187 (random 10k; Splatfacto's default resolution
+  schedule) with its test PSNR (ns-eval's computation), old and new.
+
+The old tree is `git archive`d from the main checkout into a temp dir and run with PYTHONPATH pointing at it; every
+worker is this file run in a subprocess (`--worker JSON`), so both sides time the same code around their
+rasterizer. Machine load is recorded with each cell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+OLD_COMMIT = "b81a42b"
+SIZES = {"621x187": 1, "310x93": 2}
+FIRST_STEP = 101
+"""Timed steps start here: past the first refinement (step 100) and with the full SH degree (3 from step 99 of a
+1000-iteration schedule), as most of a training's steps are."""
+INITS = {"random10k": ("random", 10_000), "lidar60k": ("lidar", 60_000)}
+
+
+# ---------------------------------------------------------------------------------------------- worker side
+
+
+def build_scene(scene: Path, downscale: int) -> Path:
+    """The bundled frames as the recommended recipe's scene (subsample 2, test every 5), prior and alignment."""
+    from reliable_depth.alignment import align_scene
+    from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+    from reliable_depth.prior import PyDNetBackend, run_prior
+
+    if (scene / "depth_prior").is_dir():
+        return scene
+    prepare_kitti(
+        BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), downscale=downscale,
+        max_points=60_000,
+    )  # fmt: skip
+    run_prior(scene, PyDNetBackend())
+    align_scene(scene)
+    return scene
+
+
+def settings(scene: Path, init: str, iters: int, seed: int = 0, full_res: bool = True):
+    from reliable_depth.pipeline import TrainSettings
+
+    kind, n = INITS[init]
+    overrides = {"pipeline.datamanager.dataparser.max_seed_points": 0}
+    if full_res:
+        overrides["pipeline.model.num_downscales"] = 0  # time the full resolution from the first step
+    return TrainSettings(
+        method="splatfacto-masked", scene=scene, iters=iters, depth_lambda=0.1, mask_name=None, seed=seed,
+        init=kind, random_points=n, model={"depth_loss": "inverse-l1"}, overrides=overrides, device="cpu",
+        save_every=10**9,
+    )  # fmt: skip
+
+
+def make_trainer(scene: Path, init: str, out: Path, seed: int = 0):
+    from nerfstudio.scripts.train import _set_random_seed
+
+    from reliable_depth.pipeline import trainer_config
+
+    config = trainer_config(settings(scene, init, 1000, seed), out)
+    config.steps_per_save = 10**9
+    _set_random_seed(seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def run_step(trainer, step: int) -> None:
+    """Callbacks before, `train_iteration`, callbacks after: one step of nerfstudio's Trainer.train."""
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+
+    for cb in trainer.callbacks:
+        cb.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+    trainer.train_iteration(step)
+    for cb in trainer.callbacks:
+        cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+
+
+def rss_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def worker_steps(job: dict) -> dict:
+    import torch
+
+    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run")
+    model = trainer.pipeline.model
+    rss_before = rss_mib()
+    times, cpu = [], []
+    for i in range(job["warmup"] + job["steps"]):
+        t, c = time.perf_counter(), time.process_time()
+        run_step(trainer, FIRST_STEP + i)
+        if i >= job["warmup"]:
+            times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+    return {
+        "seconds_per_step": statistics.median(times),
+        "seconds_all": times,
+        "cpu_seconds_per_step": statistics.median(cpu),
+        "gaussians": int(model.num_points),
+        "threads": torch.get_num_threads(),
+        "rss_before_steps_mib": rss_before,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def _timed(fn, repeats: int) -> dict:
+    """Median wall and CPU seconds (all threads) of fn after one warm-up call."""
+    fn()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return {"wall": statistics.median(wall), "cpu": statistics.median(cpu)}
+
+
+def worker_profile(job: dict) -> dict:
+    import torch
+
+    import reliable_depth.rasterizer as R
+
+    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run")
+    pipeline, model = trainer.pipeline, trainer.pipeline.model
+    step = FIRST_STEP + job["warmup"]
+    for i in range(job["warmup"]):
+        run_step(trainer, FIRST_STEP + i)
+    repeats = job["repeats"]
+    whole = _timed(lambda: run_step(trainer, step), repeats)
+
+    camera, batch = pipeline.datamanager.next_train(step)
+    parts = {}
+    parts["whole_step"] = whole
+    parts["datamanager_next_train"] = _timed(lambda: pipeline.datamanager.next_train(step), repeats)
+    parts["get_gt_img_x2"] = _timed(lambda: [model.get_gt_img(batch["image"]) for _ in range(2)], repeats)
+
+    # Inputs of the rasterization as get_outputs builds them.
+    from nerfstudio.models.splatfacto import get_viewmat
+
+    g = model.gauss_params
+    viewmat = get_viewmat(model.camera_optimizer.apply_to_camera(camera)).detach()
+    K = camera.get_intrinsics_matrices()
+    W, H = int(camera.width.item()), int(camera.height.item())
+    sh_degree = min(model.step // model.config.sh_degree_interval, model.config.sh_degree)
+
+    def leaf(t):
+        return t.detach().clone().requires_grad_()
+
+    means, quats, scales_raw, op_raw = (leaf(g[k]) for k in ("means", "quats", "scales", "opacities"))
+    coeffs = leaf(torch.cat((g["features_dc"][:, None, :], g["features_rest"]), dim=1))
+
+    # The compiled kernels where this tree has them (new), else the torch pieces (old).
+    compiled = R._compiled_module(means, quats, scales_raw, viewmat, K, coeffs, "pinhole", 3) if hasattr(
+        R, "_compiled_module"
+    ) else None  # fmt: skip
+
+    def projection():
+        scales = torch.exp(scales_raw)
+        if compiled is not None:
+            return R.Project.apply(means, quats, scales, viewmat, K, W, H, 0.3, 0.01, 1e10, False, compiled)
+        covars, _ = R._quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
+        return R._fully_fused_projection(means, covars, viewmat, K, W, H, eps2d=0.3, near_plane=0.01, far_plane=1e10)
+
+    def projection_fb():
+        radii, means2d, depths, conics, _ = projection()
+        (means2d.sum() + depths.sum() + conics.sum()).backward()
+
+    parts["projection_fwd"] = _timed(projection, repeats)
+    parts["projection_fwd_bwd"] = _timed(projection_fb, repeats)
+    radii, means2d, depths, conics, _ = (t.detach() if t is not None else None for t in projection())
+    radii = radii.int()
+
+    def sh():
+        if compiled is not None:
+            campos = torch.inverse(viewmat)[:, :3, 3]
+            return R.SHColors.apply((sh_degree + 1) ** 2, coeffs, means, campos, compiled)
+        campos = torch.inverse(viewmat)[:, None, :3, 3]
+        shs = coeffs[None, :, : (sh_degree + 1) ** 2, :]
+        colors = R._spherical_harmonics(sh_degree, means[None] - campos, shs)
+        return torch.clamp_min(colors + 0.5, 0.0)
+
+    parts["sh_fwd"] = _timed(sh, repeats)
+    parts["sh_fwd_bwd"] = _timed(lambda: sh().sum().backward(), repeats)
+    colors = torch.cat([sh().detach(), depths[..., None]], -1)[0]
+    opac = torch.sigmoid(op_raw).squeeze(-1).detach()
+    tw, th = (W + 15) // 16, (H + 15) // 16
+
+    def tiling():
+        if compiled is not None:
+            half = R.footprint(conics[0], opac, radii[0])
+            return compiled.intersect_tiles(means2d[0], half, depths[0], 16, tw, th)
+        tile_ids, gids = R.intersect_tiles(means2d[0], R.footprint(conics[0], opac, radii[0]), depths[0], 16, tw, th)
+        return torch.bincount(tile_ids, minlength=tw * th), gids
+
+    parts["tiling_sort"] = _timed(tiling, repeats)
+    parts["intersections"] = int(tiling()[1].numel())
+    m2, co, cl, op = (leaf(t) for t in (means2d[0], conics[0], colors, opac))
+
+    def composite():
+        return R.composite_tiles(m2, co, cl, op, radii[0], depths[0], W, H, 16)
+
+    parts["composite_fwd_incl_tiling"] = _timed(composite, repeats)
+    v_c, v_a = torch.rand(H, W, 4), torch.rand(H, W, 1)
+    parts["composite_fwd_bwd_incl_tiling"] = _timed(lambda: torch.autograd.backward(composite(), (v_c, v_a)), repeats)
+
+    # The loss on a render of the right size: RGB L1 + SSIM (Splatfacto's), the depth term.
+    outputs = model.get_outputs(camera)
+    pred = leaf(outputs["rgb"])
+    gt = model.get_gt_img(batch["image"])
+
+    def rgb_loss():
+        l1 = torch.abs(gt - pred).mean()
+        sim = 1 - model.ssim(gt.permute(2, 0, 1)[None], pred.permute(2, 0, 1)[None])
+        return (1 - model.config.ssim_lambda) * l1 + model.config.ssim_lambda * sim
+
+    parts["rgb_loss_fwd"] = _timed(rgb_loss, repeats)
+    parts["rgb_loss_fwd_bwd"] = _timed(lambda: rgb_loss().backward(), repeats)
+    out_d = {
+        "accumulated_depth": leaf(outputs["accumulated_depth"]),
+        "accumulation": leaf(outputs["accumulation"]),
+    }
+    parts["depth_term_fwd_bwd"] = _timed(lambda: model.depth_loss(out_d, batch).backward(), repeats)
+
+    # The model's own forward + loss + backward (no optimizer, no callbacks): what autograd's glue adds on top.
+    def model_fb():
+        model.train()
+        o = model.get_outputs(camera)
+        losses = model.get_loss_dict(o, batch, model.get_metrics_dict(o, batch))
+        sum(losses.values()).backward()
+
+    parts["model_fwd_loss_bwd"] = _timed(model_fb, repeats)
+    optimizers = trainer.optimizers
+    parts["optimizer_step"] = _timed(optimizers.optimizer_step_all, repeats)
+    parts["zero_grad"] = _timed(optimizers.zero_grad_all, repeats)
+    o = model.get_outputs(camera)
+    losses = model.get_loss_dict(o, batch, model.get_metrics_dict(o, batch))
+    sum(losses.values()).backward()
+    strat = model.strategy
+    state = {k: (v.clone() if hasattr(v, "clone") else v) for k, v in model.strategy_state.items()}
+
+    def post_backward():
+        model.strategy_state.update({k: (v.clone() if hasattr(v, "clone") else v) for k, v in state.items()})
+        strat.step_post_backward(model.gauss_params, model.optimizers, model.strategy_state, step + 1,
+                                 model.info, packed=False)  # fmt: skip
+
+    parts["densification_bookkeeping"] = _timed(post_backward, repeats)
+    parts["gaussians"] = int(model.num_points)
+    parts["sh_degree"] = sh_degree
+    return parts
+
+
+def worker_train(job: dict) -> dict:
+    from reliable_depth.pipeline import evaluate, train
+
+    s = settings(Path(job["scene"]), job["init"], job["iters"], job.get("seed", 0), full_res=False)
+    out = Path(job["tmp"]) / "train"
+    t = time.perf_counter()
+    config = train(s, out, log=lambda *a: None)
+    seconds = time.perf_counter() - t
+    record = evaluate(config, out / "eval.json")
+    timing = json.loads((config.parent / "timing.json").read_text())
+    return {
+        "seconds_total": seconds,
+        "seconds_train_and_save": timing["train_and_save"],
+        "psnr": record["results"]["psnr"],
+        "ssim": record["results"]["ssim"],
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def worker(job: dict) -> dict:
+    import torch
+
+    import reliable_depth
+
+    start = os.getloadavg()
+    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train}[job["phase"]]
+    rec = fn(job)
+    rec.update(
+        side=job["side"], size=job["size"], init=job["init"], load_average_before=start,
+        load_average_after=os.getloadavg(), reliable_depth=str(Path(reliable_depth.__file__).parent),
+        torch_threads=torch.get_num_threads(),
+    )  # fmt: skip
+    return rec
+
+
+# ---------------------------------------------------------------------------------------------- driver side
+
+
+def old_tree(commit: str, where: Path) -> Path:
+    """`git archive` of the commit from the main checkout (the one holding this worktree's objects)."""
+    dest = where / f"old_{commit}"
+    if not (dest / "reliable_depth").is_dir():
+        dest.mkdir(parents=True, exist_ok=True)
+        archive = where / f"{commit}.tar"
+        subprocess.run(["git", "-C", str(REPO), "archive", "-o", str(archive), commit], check=True)
+        with tarfile.open(archive) as tar:
+            tar.extractall(dest)
+    return dest
+
+
+def spawn(job: dict, tree: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    with tempfile.TemporaryDirectory() as tmp:
+        job = dict(job, tmp=tmp)
+        proc = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(job)],
+            env=env, cwd=tmp, capture_output=True, text=True,
+        )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {job['phase']} {job['side']} failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def machine() -> dict:
+    import torch
+
+    model = next(
+        (x.split(":", 1)[1].strip() for x in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in x), ""
+    )
+    return {
+        "cpus": os.cpu_count(), "cpu_model": model, "torch": torch.__version__, "python": platform.python_version(),
+        "load_average_at_start": os.getloadavg(),
+    }  # fmt: skip
+
+
+def save(path: Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=REPO / "docs" / "results")
+    ap.add_argument("--phases", default="profile,steps,train")
+    ap.add_argument("--old", default=OLD_COMMIT, help="commit of the old side ('none': new side only)")
+    ap.add_argument("--sides", default="old,new")
+    ap.add_argument("--sizes", default=",".join(SIZES))
+    ap.add_argument("--inits", default=",".join(INITS))
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--iters", type=int, default=1000)
+    ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    args.work.mkdir(parents=True, exist_ok=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    trees = {"new": REPO}
+    if "old" in args.sides.split(","):
+        trees["old"] = old_tree(args.old, args.work)
+    sides = [s for s in args.sides.split(",") if s in trees]
+    scenes = {size: build_scene(args.work / f"scene_ds{ds}", ds) for size, ds in SIZES.items()}
+    for phase in args.phases.split(","):
+        records = []
+        cells = [(size, init) for size in args.sizes.split(",") for init in args.inits.split(",")]
+        if phase == "train":
+            cells = [("621x187", "random10k")]
+        rounds = args.repeats if phase == "steps" else 1
+        for r in range(rounds):
+            for size, init in cells:
+                for side in sides if r % 2 == 0 else sides[::-1]:  # alternate who goes first
+                    job = {
+                        "phase": phase, "side": side, "size": size, "init": init, "scene": str(scenes[size]),
+                        "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
+                    }  # fmt: skip
+                    rec = spawn(job, trees[side])
+                    rec["round"] = r
+                    records.append(rec)
+                    print(json.dumps({k: v for k, v in rec.items() if k != "seconds_all"}), flush=True)
+                    save(
+                        args.out / f"cpu_step_{phase}.json",
+                        {"machine": machine(), "old_commit": args.old, "records": records},
+                    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
