@@ -27,7 +27,7 @@ from torch import Tensor
 HERE = Path(__file__).resolve().parent
 SOURCE = HERE / "composite.cpp"
 SOURCES = (SOURCE, HERE / "project.cpp", HERE / "tiles.cpp", HERE / "ssim.cpp")
-HEADERS = (HERE / "common.h",)
+HEADERS = (HERE / "common.h", HERE / "composite_avx2.h")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-pthread", "-march=native", "-fno-math-errno")
 _KERNEL = None
 _TRIED = False

@@ -16,12 +16,14 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <type_traits>
 #include <vector>
 
 #include "common.h"
 
 #if defined(__AVX2__) && defined(__FMA__)
-#include <immintrin.h>
+#include "composite_avx2.h"
+#define RD_AVX2 1
 #endif
 
 namespace {
@@ -57,9 +59,9 @@ inline S skip_above(S o) {
   return (S)(std::log(std::max((double)o, 1e-30) * 255.0) + 1e-3);
 }
 
-// sigma and exp(-sigma) of one Gaussian over the pixel centres px[0, n) of a row at offset dy. float32 with AVX2:
-// eight pixels at a time with a Cephes-style exp (within 2 ulp of expf; the buffers hold n rounded up to 8);
-// otherwise one pixel at a time with std::exp (float64: the precision the parity tests check the rules in).
+// sigma and exp(-sigma) of one Gaussian over the pixel centres px[0, n) of a row at offset dy (the buffers hold
+// kLanes more). float32 with AVX2 runs composite_avx2.h instead; this scalar path keeps std::exp (float64: the
+// precision the parity tests check the rules in).
 constexpr int64_t kLanes = 8;
 
 template <typename S>
@@ -71,42 +73,18 @@ inline void row_sigma(S mx, S dy, S a, S b, S c, const S* px, int64_t n, S* sig,
   }
 }
 
-#if defined(__AVX2__) && defined(__FMA__)
-inline __m256 exp_neg8(__m256 s) {
-  const __m256 x = _mm256_max_ps(_mm256_sub_ps(_mm256_setzero_ps(), s), _mm256_set1_ps(-87.0f));
-  const __m256 fn = _mm256_floor_ps(_mm256_fmadd_ps(x, _mm256_set1_ps(1.44269504088896341f), _mm256_set1_ps(0.5f)));
-  __m256 r = _mm256_fnmadd_ps(fn, _mm256_set1_ps(0.693359375f), x);
-  r = _mm256_fmadd_ps(fn, _mm256_set1_ps(2.12194440e-4f), r);
-  __m256 p = _mm256_set1_ps(1.9875691500E-4f);
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507E-3f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073E-3f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894E-2f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459E-1f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201E-1f));
-  const __m256 e = _mm256_add_ps(_mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0f));
-  const __m256i k = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(fn), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(e, _mm256_castsi256_ps(k));
-}
-
-template <>
-inline void row_sigma<float>(float mx, float dy, float a, float b, float c, const float* px, int64_t n, float* sig,
-                             float* vis) {
-  const __m256 vmx = _mm256_set1_ps(mx), va = _mm256_set1_ps(a);
-  const __m256 cdy = _mm256_set1_ps(c * dy * dy), bdy = _mm256_set1_ps(b * dy), half = _mm256_set1_ps(0.5f);
-  for (int64_t t = 0; t < n; t += kLanes) {
-    const __m256 dx = _mm256_sub_ps(vmx, _mm256_loadu_ps(px + t));
-    // 0.5 (a dx^2 + c dy^2) + b dx dy
-    const __m256 s = _mm256_fmadd_ps(bdy, dx, _mm256_mul_ps(half, _mm256_fmadd_ps(_mm256_mul_ps(va, dx), dx, cdy)));
-    _mm256_storeu_ps(sig + t, s);
-    _mm256_storeu_ps(vis + t, exp_neg8(s));
-  }
-}
-#endif
 
 template <typename S>
 void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                   const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height,
                   int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol) {
+#ifdef RD_AVX2
+  if constexpr (std::is_same_v<S, float>) {
+    if (D <= rd_avx2::kMaxD)
+      return rd_avx2::forward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
+                                    n_threads, oc, oT, ol, pixel_rect<float>, skip_above<float>);
+  }
+#endif
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   run_tiles(n_order, n_threads, [&](int64_t j) {
     thread_local std::vector<S> T, acc, px, sig, vis;
@@ -177,6 +155,13 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
                    const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width,
                    int64_t height, int64_t tile_size, int64_t n_threads, const S* Tf, const int64_t* ll, const S* vc,
                    const S* va, S* out) {
+#ifdef RD_AVX2
+  if constexpr (std::is_same_v<S, float>) {
+    if (D <= rd_avx2::kMaxD)
+      return rd_avx2::backward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
+                                     n_threads, Tf, ll, vc, va, out, pixel_rect<float>, skip_above<float>);
+  }
+#endif
   const int64_t K = 8 + D;  // per intersection: 2 xy + 3 conic + D colour + 1 opacity + 2 |xy|
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   run_tiles(n_order, n_threads, [&](int64_t j) {
