@@ -129,6 +129,7 @@ def worker_steps(job: dict) -> dict:
             cpu.append(time.process_time() - c)
     return {
         "seconds_per_step": statistics.median(times),
+        "seconds_per_step_min": min(times),
         "seconds_all": times,
         "cpu_seconds_per_step": statistics.median(cpu),
         "gaussians": int(model.num_points),
@@ -139,7 +140,8 @@ def worker_steps(job: dict) -> dict:
 
 
 def _timed(fn, repeats: int) -> dict:
-    """Median wall and CPU seconds (all threads) of fn after one warm-up call."""
+    """Median and minimum wall seconds and median CPU seconds (all threads) of fn after one warm-up call (the
+    minimum is the least disturbed by other jobs on the machine)."""
     fn()
     wall, cpu = [], []
     for _ in range(repeats):
@@ -147,7 +149,7 @@ def _timed(fn, repeats: int) -> dict:
         fn()
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-    return {"wall": statistics.median(wall), "cpu": statistics.median(cpu)}
+    return {"wall": statistics.median(wall), "wall_min": min(wall), "cpu": statistics.median(cpu)}
 
 
 def worker_profile(job: dict) -> dict:

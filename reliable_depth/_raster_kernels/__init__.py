@@ -50,8 +50,16 @@ def _cpu_flags() -> str:
 
 
 def build(compiler: str) -> Path:
-    """The shared library for this source and compiler, compiled unless already cached."""
-    text = b"".join(p.read_bytes() for p in SOURCES + HEADERS) + " ".join((compiler,) + FLAGS).encode()
+    """The shared library for these sources and compiler, compiled unless already cached: with OpenMP (torch's
+    threads) where the compiler has it, else with std::threads."""
+    try:
+        return _build(compiler, FLAGS + ("-fopenmp",))
+    except RuntimeError:
+        return _build(compiler, FLAGS)
+
+
+def _build(compiler: str, flags) -> Path:
+    text = b"".join(p.read_bytes() for p in SOURCES + HEADERS) + " ".join((compiler,) + tuple(flags)).encode()
     key = hashlib.sha256(text + _cpu_flags().encode()).hexdigest()[:16]
     target = cache_dir() / f"composite_{key}.so"
     if target.exists():
@@ -61,7 +69,7 @@ def build(compiler: str) -> Path:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        proc = subprocess.run([compiler, *FLAGS, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
+        proc = subprocess.run([compiler, *flags, *map(str, SOURCES), "-o", tmp], capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"{compiler} failed on {HERE}: {proc.stderr.strip()[-1500:]}")
         os.replace(tmp, target)
@@ -201,9 +209,9 @@ class CompositeKernel:
         return counts, ids
 
     def ssim_forward(self, x, y, win, c1, c2):
-        """Per-row sums of the SSIM map of [H, W, C] images and the map's derivatives [C, 3, H - 10, W - 10]."""
+        """Per-row sums of the SSIM map of [H, W, C] images and the map's derivatives [3, H - 10, W - 10, C]."""
         H, W, C = x.shape
-        coef = x.new_empty(C, 3, H - 10, W - 10)
+        coef = x.new_empty(3, H - 10, W - 10, C)
         row_sums = x.new_empty(H - 10)
         self._fn("rd_ssim_forward", x.dtype)(
             *self._ptrs(x, y), H, W, C, *self._ptrs(win), c1, c2, torch.get_num_threads(), *self._ptrs(coef, row_sums)

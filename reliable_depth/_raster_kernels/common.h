@@ -1,5 +1,7 @@
-// What the kernels share: a fixed pool of worker threads over a shared counter (jobs are independent and each
-// writes its own outputs, so results never depend on which thread ran what).
+// What the kernels share: jobs handed to threads one at a time (jobs are independent and each writes its own
+// outputs, so results never depend on which thread ran what). Built with OpenMP, the threads are torch's own
+// (its libgomp, already loaded, serves this library too): a second pool would compete with torch's threads, which
+// spin for a while after each of torch's parallel ops, for the same cores. Without OpenMP, std::threads.
 #pragma once
 #include <algorithm>
 #include <atomic>
@@ -11,6 +13,12 @@ namespace rd {
 
 template <typename F>
 void parallel_for(int64_t n_jobs, int64_t n_threads, F&& body) {
+#ifdef _OPENMP
+  const int threads = (int)std::max<int64_t>(1, std::min(n_threads, n_jobs));
+#pragma omp parallel for schedule(dynamic, 1) num_threads(threads)
+  for (int64_t j = 0; j < n_jobs; ++j) body(j);
+  return;
+#endif
   std::atomic<int64_t> next(0);
   auto worker = [&]() {
     for (int64_t j = next++; j < n_jobs; j = next++) body(j);
