@@ -3,6 +3,7 @@ torch reference, the rasterizer's `intersect_tiles`, pytorch_msssim): values and
 
 from __future__ import annotations
 
+import functools
 import math
 import shutil
 
@@ -13,7 +14,7 @@ from pytorch_msssim import SSIM as MsSSIM
 from reliable_depth._raster_kernels import load_composite_kernel
 from reliable_depth._raster_kernels.autograd import Project, SHColors, ssim_hwc
 from reliable_depth.compat import gsplat_torch_impl
-from reliable_depth.rasterizer import footprint, intersect_tiles, rasterization_torch
+from reliable_depth.rasterizer import composite_tiles, footprint, intersect_tiles, rasterization_torch
 
 pytestmark = pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler")
 
@@ -180,3 +181,21 @@ def test_compiled_rasterization_is_deterministic(module):
     first, second = run(), run()
     for a, b in zip(first, second):
         assert torch.equal(a, b)
+
+
+def test_float32_vectorised_compositing_matches_float64_reference():
+    """The float32 kernel (eight pixels at a time where the CPU has AVX2) against the float64 per-pixel reference on a
+    scene where many pixels terminate early: outputs and gradients to float32 precision."""
+    from test_rasterizer import composite_grads, dense_scene, reference_composite
+
+    W, H, n = 61, 45, 150
+    scene = dense_scene(n, W, H, seed=9)
+    bg = torch.tensor([0.3, 0.1, 0.9, 0.5], dtype=torch.float64)
+    ref = composite_grads(reference_composite, scene, W, H, bg)
+    scene32 = tuple(t.float() if t.is_floating_point() else t for t in scene)
+    cpp = functools.partial(composite_tiles, kernel="cpp")
+    got = composite_grads(cpp, scene32, W, H, bg.float())
+    ref[-1] = composite_grads(cpp, scene, W, H, bg)[-1]  # absgrad: the float64 kernel's (the reference has none)
+    for i, (x, r) in enumerate(zip(got, ref)):
+        assert r.abs().max() > 0, i
+        assert torch.allclose(x.double(), r, atol=2e-4 * r.abs().max().item(), rtol=1e-3), i

@@ -10,6 +10,7 @@
 #include <immintrin.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -52,6 +53,23 @@ inline __m256 lane_mask(int64_t remaining) {
 struct Gauss {
   float mx, my, a, b, c, o, sigma_max;
 };
+
+// The pixels [x0, x1] of a row (offset dy) whose sigma can be <= sigma_max: the solutions of
+// 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= sigma_max (dx = mx - px), widened by a pixel each side so rounding never
+// drops a pixel the rules keep, and clipped to the Gaussian's rectangle. Outside them every pixel is skipped by
+// the sigma > sigma_max rule anyway, so this only saves work (for a rotated, elongated Gaussian most of its
+// rectangle). Returns false where the row has none.
+inline bool row_span(const Gauss& g, float dy, int64_t ox, int64_t& x0, int64_t& x1) {
+  if (!(g.a > 0)) return true;  // not an ellipse: keep the rectangle
+  const double bdy = (double)g.b * dy;
+  const double disc = bdy * bdy - (double)g.a * ((double)g.c * dy * dy - 2.0 * g.sigma_max);
+  if (disc < 0) return false;
+  const double root = std::sqrt(disc);
+  const double dx_lo = (-bdy - root) / g.a, dx_hi = (-bdy + root) / g.a;
+  x0 = std::max<int64_t>(x0, (int64_t)std::ceil(g.mx - dx_hi - 0.5 - ox) - 1);
+  x1 = std::min<int64_t>(x1, (int64_t)std::floor(g.mx - dx_lo - 0.5 - ox) + 1);
+  return x0 <= x1;
+}
 
 // sigma and exp(-sigma) of one Gaussian at eight pixel centres px (row offset dy).
 inline void sigma_vis(const Gauss& g, __m256 px, float dy, __m256& dx, __m256& s, __m256& vis) {
@@ -96,13 +114,15 @@ void forward(const float* xy, const float* con, const float* col, const float* o
       for (int64_t k = 0; k < D; ++k) cg[k] = _mm256_set1_ps(col[gid * D + k]);
       for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
         const float dy = g.my - (float)(oy + ly + 0.5);
-        for (int64_t x = r.x0; x <= r.x1; x += 8) {
+        int64_t x0 = r.x0, x1 = r.x1;
+        if (!row_span(g, dy, ox, x0, x1)) continue;
+        for (int64_t x = x0; x <= x1; x += 8) {
           const int64_t p = ly * tw + x;
           __m256 dx, s, vis, alpha;
           sigma_vis(g, _mm256_loadu_ps(px.data() + x), dy, dx, s, vis);
           const __m256 not_done = _mm256_castsi256_ps(
               _mm256_cmpeq_epi32(_mm256_loadu_si256((const __m256i*)(done.data() + p)), _mm256_setzero_si256()));
-          const __m256 valid = _mm256_and_ps(_mm256_and_ps(lane_mask(r.x1 + 1 - x), not_done), contributes(g, s, vis, alpha));
+          const __m256 valid = _mm256_and_ps(_mm256_and_ps(lane_mask(x1 + 1 - x), not_done), contributes(g, s, vis, alpha));
           if (_mm256_movemask_ps(valid) == 0) continue;
           const __m256 Tv = _mm256_loadu_ps(T.data() + p);
           const __m256 next_T = _mm256_mul_ps(Tv, _mm256_sub_ps(one, alpha));
@@ -182,14 +202,16 @@ void backward(const float* xy, const float* con, const float* col, const float* 
       for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
         const float dyf = g.my - (float)(oy + ly + 0.5);
         const __m256 dy = _mm256_set1_ps(dyf);
-        for (int64_t x = r.x0; x <= r.x1; x += 8) {
+        int64_t x0 = r.x0, x1 = r.x1;
+        if (!row_span(g, dyf, ox, x0, x1)) continue;
+        for (int64_t x = x0; x <= x1; x += 8) {
           const int64_t p = ly * tw + x;
           __m256 dx, s, vis, alpha;
           sigma_vis(g, _mm256_loadu_ps(px.data() + x), dyf, dx, s, vis);
           const __m256 before_last = _mm256_castsi256_ps(
               _mm256_cmpgt_epi32(_mm256_loadu_si256((const __m256i*)(last.data() + p)), rel));
           const __m256 valid =
-              _mm256_and_ps(_mm256_and_ps(lane_mask(r.x1 + 1 - x), before_last), contributes(g, s, vis, alpha));
+              _mm256_and_ps(_mm256_and_ps(lane_mask(x1 + 1 - x), before_last), contributes(g, s, vis, alpha));
           if (_mm256_movemask_ps(valid) == 0) continue;
           const __m256 ra = _mm256_div_ps(one, _mm256_sub_ps(one, alpha));
           const __m256 Told = _mm256_loadu_ps(T.data() + p);
