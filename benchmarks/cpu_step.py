@@ -367,6 +367,76 @@ def save(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+PROFILE_ROWS = (
+    ("whole_step", "whole step (callbacks, forward, loss, backward, optimizer)"),
+    ("projection_fwd_bwd", "projection fwd + bwd"),
+    ("sh_fwd_bwd", "SH colours fwd + bwd"),
+    ("tiling_sort", "tile intersection + sort"),
+    ("composite_fwd_incl_tiling", "compositing fwd (incl. tiling)"),
+    ("composite_fwd_bwd_incl_tiling", "compositing fwd + bwd (incl. tiling)"),
+    ("rgb_loss_fwd_bwd", "RGB loss (L1 + SSIM) fwd + bwd"),
+    ("depth_term_fwd_bwd", "depth term fwd + bwd"),
+    ("get_gt_img_x2", "ground-truth image (2 calls)"),
+    ("optimizer_step", "optimizer (Adam, all groups)"),
+    ("densification_bookkeeping", "densification bookkeeping (step_post_backward)"),
+    ("model_fwd_loss_bwd", "model forward + loss + backward"),
+)
+
+
+def _records(out: Path, phase: str) -> list:
+    path = out / f"cpu_step_{phase}.json"
+    return json.loads(path.read_text())["records"] if path.exists() else []
+
+
+def _head(columns: list, align: str) -> list:
+    """A Markdown table's header and rule; align: one character per column, l or r."""
+    return ["| " + " | ".join(columns) + " |", "|" + "".join("---|" if a == "l" else "---:|" for a in align)]
+
+
+def tables(out: Path) -> str:
+    """Markdown tables of the phases' JSON in OUT (what docs/benchmarks.md quotes)."""
+    lines = []
+    recs = _records(out, "profile")
+    if recs:
+        lines += _head(
+            ["ms (median wall)"] + [f"{r['side']} {r['size']} {r['init']}" for r in recs], "l" + "r" * len(recs)
+        )
+        for key, label in PROFILE_ROWS:
+            cells = [f"{1000 * r[key]['wall']:.1f}" if key in r else "" for r in recs]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines += ["| intersections | " + " | ".join(str(r["intersections"]) for r in recs) + " |", ""]
+    recs = _records(out, "steps")
+    if recs:
+        cols = ["size", "init", "old s / step", "new s / step", "speed-up", "old / new peak RSS (MiB)", "load avg"]
+        lines += _head(cols, "llrrrrl")
+        cells = sorted({(r["size"], r["init"]) for r in recs}, key=lambda c: (-int(c[0].split("x")[0]), c[1]))
+        for size, init in cells:
+            side = {
+                s: [r for r in recs if (r["size"], r["init"], r["side"]) == (size, init, s)] for s in ("old", "new")
+            }
+            if not side["old"] or not side["new"]:
+                continue
+            med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"]) for s in side}
+            rss = {s: max(r["peak_rss_mib"] for r in side[s]) for s in side}
+            load = [round(r["load_average_before"][0], 1) for r in side["old"] + side["new"]]
+            lines.append(
+                f"| {size} | {init} | {med['old']:.3f} | {med['new']:.3f} | {med['old'] / med['new']:.1f}x | "
+                f"{rss['old']:.0f} / {rss['new']:.0f} | {min(load)}-{max(load)} |"
+            )
+        lines.append("")
+    recs = _records(out, "train")
+    if recs:
+        lines += _head(
+            ["side", "seconds (train + save)", "test PSNR", "test SSIM", "peak RSS (MiB)", "load avg"], "lrrrrl"
+        )
+        for r in recs:
+            lines.append(
+                f"| {r['side']} | {r['seconds_train_and_save']:.1f} | {r['psnr']:.3f} | {r['ssim']:.4f} | "
+                f"{r['peak_rss_mib']:.0f} | {r['load_average_before'][0]:.1f} |"
+            )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results")
@@ -380,10 +450,14 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--iters", type=int, default=1000)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
+    ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.tables:
+        print(tables(args.out))
         return 0
     args.work.mkdir(parents=True, exist_ok=True)
     args.out.mkdir(parents=True, exist_ok=True)
