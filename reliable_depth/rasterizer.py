@@ -9,8 +9,9 @@ Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
 - `gsplat/rendering.py::_rasterization` (the torch reference pipeline): `rasterization_torch` makes the same steps
   (covariances, projection, SH colours clamped at -0.5, depth appended as an extra channel, ED = D / alpha).
 - `gsplat/cuda/_torch_impl.py`: `_quat_scale_to_covar_preci`, `_fully_fused_projection` and `_spherical_harmonics`
-  are called as they are (through `reliable_depth.compat.gsplat_torch_impl`); `intersect_tiles` reproduces
-  `_isect_tiles`' intersections and order.
+  are called as they are (through `reliable_depth.compat.gsplat_torch_impl`) on the torch path; with the compiled
+  kernels, `_raster_kernels/project.cpp` computes the same (forward and analytic vjp, autograd `Project` and
+  `SHColors`). `intersect_tiles` reproduces `_isect_tiles`' intersections and order (compiled: a counting sort).
 - `gsplat/cuda/csrc/rasterize_to_pixels_fwd.cu` / `rasterize_to_pixels_bwd.cu`: the compositing rules (alpha =
   min(0.999, o * exp(-sigma)), contributions with sigma < 0 or alpha < 1/255 skipped, a pixel stops when its
   transmittance would fall to 1e-4 or below) and the analytic backward (final transmittance and last contributing
@@ -18,11 +19,11 @@ Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
 
 Compositing (`composite_tiles`) is a `torch.autograd.Function` with that analytic backward, so no per-pair autograd
 graph is kept. Two kernels implement it: a compiled C++ one (`reliable_depth/_raster_kernels`, built on first use
-with the system compiler in about a second and cached; threads take 16x16 tiles, and visit only the pixels inside
-each Gaussian's footprint) and a
-pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
+with the system compiler in a few seconds and cached; torch's threads take 16x16 tiles and visit only the pixels
+of each Gaussian's footprint, float32 eight pixels at a time with AVX2) and a pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
 Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` is the earlier compositing whose
-backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel.
+backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel (torch:
+projection and SH on gsplat's torch pieces too).
 """
 
 from __future__ import annotations
