@@ -9,8 +9,9 @@ Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
 - `gsplat/rendering.py::_rasterization` (the torch reference pipeline): `rasterization_torch` makes the same steps
   (covariances, projection, SH colours clamped at -0.5, depth appended as an extra channel, ED = D / alpha).
 - `gsplat/cuda/_torch_impl.py`: `_quat_scale_to_covar_preci`, `_fully_fused_projection` and `_spherical_harmonics`
-  are called as they are (through `reliable_depth.compat.gsplat_torch_impl`); `intersect_tiles` reproduces
-  `_isect_tiles`' intersections and order.
+  are called as they are (through `reliable_depth.compat.gsplat_torch_impl`) on the torch path; with the compiled
+  kernels, `_raster_kernels/project.cpp` computes the same (forward and analytic vjp, autograd `Project` and
+  `SHColors`). `intersect_tiles` reproduces `_isect_tiles`' intersections and order (compiled: a counting sort).
 - `gsplat/cuda/csrc/rasterize_to_pixels_fwd.cu` / `rasterize_to_pixels_bwd.cu`: the compositing rules (alpha =
   min(0.999, o * exp(-sigma)), contributions with sigma < 0 or alpha < 1/255 skipped, a pixel stops when its
   transmittance would fall to 1e-4 or below) and the analytic backward (final transmittance and last contributing
@@ -18,11 +19,11 @@ Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
 
 Compositing (`composite_tiles`) is a `torch.autograd.Function` with that analytic backward, so no per-pair autograd
 graph is kept. Two kernels implement it: a compiled C++ one (`reliable_depth/_raster_kernels`, built on first use
-with the system compiler in about a second and cached; threads take 16x16 tiles, and visit only the pixels inside
-each Gaussian's footprint) and a
-pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
+with the system compiler in a few seconds and cached; torch's threads take 16x16 tiles and visit only the pixels
+of each Gaussian's footprint, float32 eight pixels at a time with AVX2) and a pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
 Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` is the earlier compositing whose
-backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel.
+backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel (torch:
+projection and SH on gsplat's torch pieces too).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
+from reliable_depth._raster_kernels.autograd import Project, SHColors
 from reliable_depth.compat import gsplat_torch_impl
 
 _fully_fused_projection = gsplat_torch_impl("_fully_fused_projection")
@@ -125,20 +127,27 @@ def rasterization_torch(
         raise ValueError(f"Unknown rasterize_mode {rasterize_mode!r}")
 
     C = viewmats.shape[0]
-    covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
-    radii, means2d, depths, conics, compensations = _fully_fused_projection(
-        means,
-        covars,
-        viewmats,
-        Ks,
-        width,
-        height,
-        eps2d=eps2d,
-        near_plane=near_plane,
-        far_plane=far_plane,
-        calc_compensations=rasterize_mode == "antialiased",
-        camera_model=camera_model,  # type: ignore[arg-type]
-    )
+    module = _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree)
+    if module is not None:
+        radii, means2d, depths, conics, compensations = Project.apply(
+            means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
+            rasterize_mode == "antialiased", module,
+        )  # fmt: skip
+    else:
+        covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
+        radii, means2d, depths, conics, compensations = _fully_fused_projection(
+            means,
+            covars,
+            viewmats,
+            Ks,
+            width,
+            height,
+            eps2d=eps2d,
+            near_plane=near_plane,
+            far_plane=far_plane,
+            calc_compensations=rasterize_mode == "antialiased",
+            camera_model=camera_model,  # type: ignore[arg-type]
+        )
     if radius_clip > 0:
         radii = torch.where(radii.float() <= radius_clip, torch.zeros_like(radii), radii)
     opacities = opacities.repeat(C, 1)
@@ -147,6 +156,9 @@ def rasterization_torch(
 
     if sh_degree is None:
         colors = colors.expand(C, -1, -1) if colors.dim() == 2 else colors
+    elif module is not None:
+        campos = torch.inverse(viewmats.detach())[:, :3, 3].to(means.dtype)
+        colors = SHColors.apply((sh_degree + 1) ** 2, colors, means, campos, module)
     else:
         shs = colors.expand(C, -1, -1, -1) if colors.dim() == 3 else colors
         campos = torch.inverse(viewmats)[:, None, :3, 3]
@@ -209,6 +221,22 @@ def rasterization_torch(
         "n_cameras": C,
     }
     return render_colors, render_alphas, meta
+
+
+def _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree):
+    """The compiled kernels when they cover this call (pinhole, float32/64, SH degree <= 3, no camera gradient),
+    else None: projection and SH then run on gsplat's torch reference pieces."""
+    if camera_model != "pinhole" or composite_kernel() != "cpp":
+        return None
+    if means.dtype not in (torch.float32, torch.float64) or any(t.dtype != means.dtype for t in (quats, scales)):
+        return None
+    if torch.is_grad_enabled() and (viewmats.requires_grad or Ks.requires_grad):
+        return None
+    if sh_degree is not None and (sh_degree > 3 or colors.shape[-1] != 3 or colors.dim() not in (3, 4)):
+        return None
+    from reliable_depth._raster_kernels import load_composite_kernel
+
+    return load_composite_kernel()
 
 
 @torch.no_grad()
@@ -309,18 +337,22 @@ def composite_tiles(
         raise ValueError(f"Unknown compositing kernel {kernel!r} (expected 'cpp' or 'torch')")
     tile_width = math.ceil(width / tile_size)
     tile_height = math.ceil(height / tile_size)
-    with torch.no_grad():
-        tile_ids, gauss_ids = intersect_tiles(
-            means2d, footprint(conics, opacities, radii), depths, tile_size, tile_width, tile_height
-        )
-        tile_counts = torch.bincount(tile_ids, minlength=tile_width * tile_height)
-    geometry = (width, height, tile_size, tile_counts, gauss_ids, absgrad_out)
+    module = None
     if kernel == "cpp":
         from reliable_depth._raster_kernels import load_composite_kernel
 
         module = load_composite_kernel()
         if module is None:
             raise RuntimeError("composite_tiles(kernel='cpp'): the C++ compositing kernel is unavailable")
+    with torch.no_grad():
+        half = footprint(conics, opacities, radii)
+        if module is not None:  # the same intersections and order, by a counting sort
+            tile_counts, gauss_ids = module.intersect_tiles(means2d, half, depths, tile_size, tile_width, tile_height)
+        else:
+            tile_ids, gauss_ids = intersect_tiles(means2d, half, depths, tile_size, tile_width, tile_height)
+            tile_counts = torch.bincount(tile_ids, minlength=tile_width * tile_height)
+    geometry = (width, height, tile_size, tile_counts, gauss_ids, absgrad_out)
+    if kernel == "cpp":
         extents = pixel_extents(conics.detach(), opacities.detach(), radii)
         out_colors, out_alpha = _CppComposite.apply(means2d, conics, colors, opacities, extents, geometry, module)
     else:
