@@ -1,10 +1,10 @@
 """CPU cost of one splatfacto-masked training step, old (a commit's tree) against new (this checkout), in one run.
 
-    python benchmarks/cpu_step.py --out docs/results [--phases profile,steps,train] [--old b81a42b] [--repeats 3]
+    python -m benchmarks cpu_step --out docs/results [--phases profile,steps,train] [--old b81a42b] [--repeats 3]
 
 The step is what `ns-train splatfacto-masked --machine.device-type cpu` runs for the recommended recipe
 (configs/recommended.yaml: inverse-L1 depth term at lambda 0.1, global mask) on the bundled KITTI frames
-(subsample 2, every 5th a test frame), built through `reliable_depth.pipeline.trainer_config` exactly as the
+(subsample 2, every 5th a test frame), built through `reliable_depth.protocol.training.trainer_config` exactly as the
 pipeline and sweeps build it: nerfstudio's Trainer, its datamanager, callbacks (densification) and optimizers.
 Scenes: 621x187 (downscale 1) and 310x93 (downscale 2); inits: Splatfacto's random init with 10,000 Gaussians and
 the LiDAR seed points (60,000).
@@ -69,26 +69,48 @@ def build_scene(scene: Path, downscale: int) -> Path:
     return scene
 
 
-def settings(scene: Path, init: str, iters: int, seed: int = 0, full_res: bool = True):
-    from reliable_depth.pipeline import TrainSettings
-
-    kind, n = INITS[init]
+def _overrides(full_res: bool) -> dict:
     overrides = {"pipeline.datamanager.dataparser.max_seed_points": 0}
     if full_res:
         overrides["pipeline.model.num_downscales"] = 0  # time the full resolution from the first step
+    return overrides
+
+
+def _old_settings(scene: Path, init: str, iters: int, seed: int, full_res: bool):
+    """The recipe's training in the old tree's API (b81a42b: `reliable_depth.pipeline.TrainSettings`)."""
+    from reliable_depth.pipeline import TrainSettings
+
+    kind, n = INITS[init]
     return TrainSettings(
         method="splatfacto-masked", scene=scene, iters=iters, depth_lambda=0.1, mask_name=None, seed=seed,
-        init=kind, random_points=n, model={"depth_loss": "inverse-l1"}, overrides=overrides, device="cpu",
+        init=kind, random_points=n, model={"depth_loss": "inverse-l1"}, overrides=_overrides(full_res),
+        device="cpu", save_every=10**9,
+    )  # fmt: skip
+
+
+def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True):
+    """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or the
+    old tree's `reliable_depth.pipeline`)."""
+    try:
+        from reliable_depth.protocol.config import SupervisionConfig, TrainConfig
+        from reliable_depth.protocol.training import trainer_config
+    except ImportError:
+        from reliable_depth.pipeline import trainer_config
+
+        return trainer_config(_old_settings(scene, init, iters, seed, full_res), out)
+    kind, n = INITS[init]
+    train = TrainConfig(
+        iters=iters, seed=seed, init=kind, random_points=n, overrides=_overrides(full_res), device="cpu",
         save_every=10**9,
     )  # fmt: skip
+    supervision = SupervisionConfig(lam=0.1, model={"depth_loss": "inverse-l1"})
+    return trainer_config(train, scene, out, supervision, None, "depth_prior")
 
 
 def make_trainer(scene: Path, init: str, out: Path, seed: int = 0):
     from nerfstudio.scripts.train import _set_random_seed
 
-    from reliable_depth.pipeline import trainer_config
-
-    config = trainer_config(settings(scene, init, 1000, seed), out)
+    config = training_config(scene, init, 1000, out, seed)
     config.steps_per_save = 10**9
     _set_random_seed(seed)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -286,13 +308,22 @@ def worker_profile(job: dict) -> dict:
     return parts
 
 
-def worker_train(job: dict) -> dict:
-    from reliable_depth.pipeline import evaluate, train
+def _quiet(*_args) -> None:
+    pass
 
-    s = settings(Path(job["scene"]), job["init"], job["iters"], job.get("seed", 0), full_res=False)
+
+def worker_train(job: dict) -> dict:
+    scene, init, iters, seed = Path(job["scene"]), job["init"], job["iters"], job.get("seed", 0)
     out = Path(job["tmp"]) / "train"
     t = time.perf_counter()
-    config = train(s, out, log=lambda *a: None)
+    try:
+        from reliable_depth.protocol.training import evaluate, train
+
+        config = train(training_config(scene, init, iters, out, seed, full_res=False), "cpu_step", log=_quiet)
+    except ImportError:  # the old tree: train(TrainSettings, folder)
+        from reliable_depth.pipeline import evaluate, train
+
+        config = train(_old_settings(scene, init, iters, seed, full_res=False), out, log=_quiet)
     seconds = time.perf_counter() - t
     record = evaluate(config, out / "eval.json")
     timing = json.loads((config.parent / "timing.json").read_text())

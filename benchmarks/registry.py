@@ -24,6 +24,7 @@ from benchmarks.common import in_fresh_process
 TOPICS = {
     "gpu": "benchmarks.gpu",
     "cpu": "benchmarks.cpu",
+    "cpu_step": "benchmarks.cpu_step",
     "throughput": "benchmarks.throughput",
     "depth_losses": "benchmarks.depth_losses",
     "priors": "benchmarks.priors",

@@ -29,18 +29,28 @@ projection and SH on gsplat's torch pieces too).
 from __future__ import annotations
 
 import collections
-import functools
 import math
 import os
 import sys
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
-from torch.utils.checkpoint import checkpoint
 
 from reliable_depth._raster_kernels.autograd import Project, SHColors
 from reliable_depth.compat import gsplat_torch_impl
+
+# The compositing rules and the torch path live in raster_torch; re-exported here, where callers and tests find them.
+from reliable_depth.raster_torch import (  # noqa: F401
+    _LOG_T_EPS,
+    ALPHA_THRESHOLD,
+    MAX_ALPHA,
+    TRANSMITTANCE_EPS,
+    _TorchComposite,
+    composite_tiles_autograd,
+    footprint,
+    pixel_extents,
+)
 
 _fully_fused_projection = gsplat_torch_impl("_fully_fused_projection")
 _quat_scale_to_covar_preci = gsplat_torch_impl("_quat_scale_to_covar_preci")
@@ -48,11 +58,6 @@ _spherical_harmonics = gsplat_torch_impl("_spherical_harmonics")
 
 BACKEND_CALLS: collections.Counter = collections.Counter()
 """Calls of `rasterization` per backend ("gsplat" on CUDA tensors, "torch" otherwise), for benchmarks and tests."""
-
-ALPHA_THRESHOLD = 1.0 / 255.0
-MAX_ALPHA = 0.999
-TRANSMITTANCE_EPS = 1e-4
-_LOG_T_EPS = math.log(TRANSMITTANCE_EPS)
 
 
 def rasterization(
@@ -365,15 +370,6 @@ def composite_tiles(
 
 
 @torch.no_grad()
-def pixel_extents(conics: Tensor, opacities: Tensor, radii: Tensor) -> Tensor:
-    """Half extents [N, 2] beyond which a Gaussian's alpha is below 1/255 (`footprint` before its radius clip).
-
-    Inside a tile the compiled kernel visits only these pixels of a Gaussian: the others are skipped by the rules.
-    Not clipped to gsplat's radius, which only decides the tiles: within a tile gsplat evaluates every pixel.
-    """
-    return footprint(conics, opacities, radii, clip_to_radius=False)
-
-
 def _accumulate(
     per_isect: Tensor, gauss_ids: Tensor, n: int, d: int, absgrad_out: Optional[Tensor]
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -418,339 +414,3 @@ class _CppComposite(torch.autograd.Function):
         )  # fmt: skip
         v_xy, v_conic, v_col, v_op = _accumulate(per_isect, gauss_ids, len(means2d), colors.shape[1], absgrad_out)
         return v_xy, v_conic, v_col, v_op, None, None, None
-
-
-class _TorchComposite(torch.autograd.Function):
-    """The pure-torch kernel: vectorised over tiles x pixels x a depth block, with the same analytic backward.
-
-    Forward runs without autograd and keeps, per depth block, only the block's Gaussian ids and the log
-    transmittance in front of it; backward visits the blocks back to front, recomputes their alphas and carries the
-    colour behind each pixel (gsplat's `buffer`), so its memory is one block's, like the forward's.
-    """
-
-    @staticmethod
-    def forward(ctx, means2d, conics, colors, opacities, geometry, max_chunk_elements, depth_block):
-        width, height, tile_size, tile_counts, gauss_ids, absgrad_out = geometry
-        means2d, conics, colors, opacities = (t.detach() for t in (means2d, conics, colors, opacities))
-        out_colors, out_alpha, log_t_final, chunks = _torch_composite_forward(
-            means2d, conics, colors, opacities, tile_counts, gauss_ids, tile_size, width, max_chunk_elements,
-            depth_block,
-        )  # fmt: skip
-        ctx.save_for_backward(means2d, conics, colors, opacities, log_t_final)
-        ctx.chunks = chunks
-        ctx.geometry = (width, height, tile_size, absgrad_out)
-        return _tiles_to_image(out_colors, width, height, tile_size), _tiles_to_image(
-            out_alpha, width, height, tile_size
-        )
-
-    @staticmethod
-    def backward(ctx, v_colors, v_alpha):
-        means2d, conics, colors, opacities, log_t_final = ctx.saved_tensors
-        width, height, tile_size, absgrad_out = ctx.geometry
-        v_colors = _image_to_tiles(v_colors.to(colors.dtype), tile_size)
-        v_alpha = _image_to_tiles(v_alpha.to(colors.dtype), tile_size)[..., 0]
-        grads = [torch.zeros_like(t) for t in (means2d, conics, colors, opacities)]
-        v_abs = torch.zeros_like(means2d) if absgrad_out is not None else None
-        for tiles, pix, blocks in ctx.chunks:
-            gc_tiles, ga_tiles, t_final = v_colors[tiles], v_alpha[tiles], torch.exp(log_t_final[tiles])
-            behind = torch.zeros_like(ga_tiles)  # sum over the Gaussians behind of w_j (c_j . dL/dC), per pixel
-            for active, g, valid, log_t in reversed(blocks):
-                behind[active] = _torch_block_backward(
-                    means2d, conics, colors, opacities, g, valid, pix[active], log_t, gc_tiles[active],
-                    ga_tiles[active], t_final[active], behind[active], grads, v_abs,
-                )  # fmt: skip
-        if v_abs is not None:
-            absgrad_out.add_(v_abs.to(absgrad_out.dtype))
-        return (*grads, None, None, None)
-
-
-def _image_to_tiles(t: Tensor, tile_size: int) -> Tensor:
-    """[H, W, D] -> [tiles_y * tiles_x, tile_size * tile_size, D], zero padded."""
-    H, W, D = t.shape
-    th, tw = math.ceil(H / tile_size), math.ceil(W / tile_size)
-    t = torch.nn.functional.pad(t, (0, 0, 0, tw * tile_size - W, 0, th * tile_size - H))
-    t = t.reshape(th, tile_size, tw, tile_size, D).permute(0, 2, 1, 3, 4)
-    return t.reshape(th * tw, tile_size * tile_size, D)
-
-
-def _tiles_to_image(t: Tensor, width: int, height: int, tile_size: int) -> Tensor:
-    """[tiles_y * tiles_x, tile_size * tile_size, D] -> [H, W, D]."""
-    tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
-    t = t.reshape(th, tw, tile_size, tile_size, t.shape[-1]).permute(0, 2, 1, 3, 4)
-    return t.reshape(th * tile_size, tw * tile_size, -1)[:height, :width]
-
-
-def _block_alphas(means2d, conics, opacities, g, valid, pix, log_t):
-    """One depth block's per-pair quantities [A, P, B], with the arithmetic of `_composite_block`."""
-    mean = means2d[g]  # [A, B, 2]
-    dx = mean[:, None, :, 0] - pix[:, :, None, 0]  # [A, P, B], mean - pixel as in gsplat
-    dy = mean[:, None, :, 1] - pix[:, :, None, 1]
-    conic = conics[g][:, None]  # [A, 1, B, 3]
-    sigma = 0.5 * (conic[..., 0] * dx * dx + conic[..., 2] * dy * dy) + conic[..., 1] * dx * dy
-    vis = torch.exp(-sigma)
-    raw = opacities[g][:, None, :] * vis
-    alpha = torch.clamp_max(raw, MAX_ALPHA)
-    keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[:, None, :]
-    alpha = torch.where(keep, alpha, 0.0)
-    log_1ma = torch.log1p(-alpha)
-    log_t_incl = log_t[..., None] + torch.cumsum(log_1ma, dim=-1)
-    # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
-    alive = log_t_incl > _LOG_T_EPS
-    T = torch.exp(log_t_incl - log_1ma)
-    weights = torch.where(alive, alpha * T, 0.0)
-    return dx, dy, conic, vis, raw, alpha, keep, alive, log_1ma, log_t_incl, T, weights
-
-
-@torch.no_grad()
-def _torch_composite_forward(
-    means2d, conics, colors, opacities, tile_counts, gauss_ids, tile_size, width, max_chunk_elements, depth_block
-):
-    """Colours [n_tiles, P, D], alpha [n_tiles, P, 1], final log transmittance [n_tiles, P] and the saved blocks."""
-    device, dtype = means2d.device, means2d.dtype
-    D, P, n_tiles = colors.shape[-1], tile_size * tile_size, len(tile_counts)
-    tile_width = math.ceil(width / tile_size)
-    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
-    iy, ix = torch.meshgrid(
-        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
-    )
-    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
-    out_colors = means2d.new_zeros(n_tiles, P, D)
-    out_alpha = means2d.new_zeros(n_tiles, P, 1)
-    log_t_final = means2d.new_zeros(n_tiles, P)  # over the composited Gaussians only: gsplat's T_final
-    chunks: List[Tuple[Tensor, Tensor, list]] = []
-    busy = torch.nonzero(tile_counts).squeeze(-1)
-    busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
-    busy_counts = tile_counts[busy].tolist()
-    i = 0
-    while i < len(busy_counts):
-        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
-        j = i + 1
-        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
-            j += 1
-        tiles = busy[i:j]
-        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
-        pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
-        counts, starts = tile_counts[tiles], tile_starts[tiles]
-        log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block (all Gaussians)
-        log_t_used = means2d.new_zeros(len(tiles), P)  # ... of the composited ones
-        acc_colors = means2d.new_zeros(len(tiles), P, D)
-        acc_alpha = means2d.new_zeros(len(tiles), P, 1)
-        active = torch.arange(len(tiles), device=device)
-        blocks = []
-        for k0 in range(0, busy_counts[j - 1], depth_block):
-            # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
-            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
-            valid = slot[None, :] < counts[active][:, None]  # [A, B]
-            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
-            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
-            blocks.append((active, g, valid, log_t[active]))
-            *_, alive, log_1ma, log_t_incl, _, weights = _block_alphas(
-                means2d, conics, opacities, g, valid, pix[active], log_t[active]
-            )
-            acc_colors[active] += torch.einsum("apb,abd->apd", weights, colors[g] * valid[..., None])
-            acc_alpha[active] += weights.sum(-1, keepdim=True)
-            log_t_used[active] += torch.where(alive, log_1ma, torch.zeros_like(log_1ma)).sum(-1)
-            log_t[active] = log_t_incl[..., -1]
-            still = (log_t_incl[..., -1] > _LOG_T_EPS).any(-1) & (counts[active] > k0 + depth_block)
-            active = active[still]
-            if len(active) == 0:
-                break
-        out_colors[tiles] = acc_colors
-        out_alpha[tiles] = acc_alpha
-        log_t_final[tiles] = log_t_used
-        chunks.append((tiles, pix, blocks))
-        i = j
-    return out_colors, out_alpha, log_t_final, chunks
-
-
-@torch.no_grad()
-def _torch_block_backward(
-    means2d, conics, colors, opacities, g, valid, pix, log_t, v_c, v_a, t_final, behind, grads, v_abs
-) -> Tensor:
-    """Add one depth block's gradients to `grads` (and `v_abs` unless None); returns `behind` including this block.
-
-    dL/dalpha_k = T_k (c_k . v_C) - (behind_k - T_final v_A) / (1 - alpha_k), behind_k = sum_{j > k} w_j (c_j . v_C),
-    as in gsplat's backward (where the background term is folded into v_A by the caller's autograd).
-    """
-    dx, dy, conic, vis, raw, alpha, keep, alive, _, _, T, weights = _block_alphas(
-        means2d, conics, opacities, g, valid, pix, log_t
-    )
-    col = colors[g] * valid[..., None]  # [A, B, D]
-    c_dot = torch.einsum("abd,apd->apb", col, v_c)  # c_k . dL/dC per pair
-    w_dot = weights * c_dot
-    # Exclusive suffix sum within the block, plus everything behind the block.
-    suffix = (behind + w_dot.sum(-1))[..., None] - torch.cumsum(w_dot, -1)
-    v_alpha = T * c_dot - (suffix - (t_final * v_a)[..., None]) / (1.0 - alpha)
-    use = alive & keep & (raw <= MAX_ALPHA)
-    v_sigma = torch.where(use, -raw * v_alpha, 0.0)  # [A, P, B]
-    vs_dx, vs_dy = v_sigma * dx, v_sigma * dy
-    # The conic is constant over a tile's pixels: sum the pixel terms first.
-    s_dx, s_dy = vs_dx.sum(1), vs_dy.sum(1)  # [A, B]
-    ca, cb, cc = conics[g].unbind(-1)
-    v_xy = torch.stack([ca * s_dx + cb * s_dy, cb * s_dx + cc * s_dy], -1)
-    v_conic = torch.stack([0.5 * (vs_dx * dx).sum(1), (vs_dx * dy).sum(1), 0.5 * (vs_dy * dy).sum(1)], -1)
-    v_col = torch.einsum("apb,apd->abd", weights, v_c)
-    v_op = torch.where(use, vis * v_alpha, 0.0).sum(1)
-    flat = g.reshape(-1)
-    grads[0].index_add_(0, flat, v_xy.reshape(-1, 2))
-    grads[1].index_add_(0, flat, v_conic.reshape(-1, 3))
-    grads[2].index_add_(0, flat, v_col.reshape(-1, col.shape[-1]))
-    grads[3].index_add_(0, flat, v_op.reshape(-1))
-    if v_abs is not None:
-        ca, cb, cc = (t[:, None] for t in (ca, cb, cc))
-        abs_xy = torch.stack([(ca * vs_dx + cb * vs_dy).abs().sum(1), (cb * vs_dx + cc * vs_dy).abs().sum(1)], -1)
-        v_abs.index_add_(0, flat, abs_xy.reshape(-1, 2))
-    return behind + w_dot.sum(-1)
-
-
-def composite_tiles_autograd(
-    means2d: Tensor,  # [N, 2]
-    conics: Tensor,  # [N, 3]
-    colors: Tensor,  # [N, D]
-    opacities: Tensor,  # [N]
-    radii: Tensor,  # [N]
-    depths: Tensor,  # [N]
-    width: int,
-    height: int,
-    tile_size: int = 16,
-    background: Optional[Tensor] = None,  # [D]
-    absgrad_out: Optional[Tensor] = None,  # [N, 2], accumulated during backward
-    max_chunk_elements: int = 1 << 22,
-    depth_block: int = 64,
-    recompute_above: int = 1 << 25,
-) -> Tuple[Tensor, Tensor]:
-    """Front-to-back alpha compositing with autograd's backward (the earlier implementation, kept as a reference).
-
-    Returns render_colors [H, W, D] and render_alphas [H, W, 1].
-    """
-    device, dtype = means2d.device, means2d.dtype
-    D = colors.shape[-1]
-    tile_width = math.ceil(width / tile_size)
-    tile_height = math.ceil(height / tile_size)
-    n_tiles = tile_width * tile_height
-    P = tile_size * tile_size
-
-    tile_ids, gauss_ids = intersect_tiles(
-        means2d, footprint(conics, opacities, radii), depths, tile_size, tile_width, tile_height
-    )
-    tile_counts = torch.bincount(tile_ids, minlength=n_tiles)
-    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
-
-    # Pixel centres of a tile, relative to the tile's corner.
-    iy, ix = torch.meshgrid(
-        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
-    )
-    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
-
-    out_colors = means2d.new_zeros(n_tiles, P, D) + colors.sum() * 0.0  # graph stays connected if nothing is hit
-    out_alpha = means2d.new_zeros(n_tiles, P, 1)
-    # Small frames keep their intermediates for backward (fastest); large ones recompute them block by block.
-    recompute = torch.is_grad_enabled() and len(gauss_ids) * P > recompute_above
-    busy = torch.nonzero(tile_counts).squeeze(-1)
-    busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
-    busy_counts = tile_counts[busy].tolist()
-    i = 0
-    while i < len(busy_counts):
-        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
-        j = i + 1
-        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
-            j += 1
-        tiles = busy[i:j]
-        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
-        pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
-        counts, starts = tile_counts[tiles], tile_starts[tiles]
-        log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block
-        acc_colors = means2d.new_zeros(len(tiles), P, D)
-        acc_alpha = means2d.new_zeros(len(tiles), P, 1)
-        active = torch.arange(len(tiles), device=device)
-        for k0 in range(0, busy_counts[j - 1], depth_block):
-            # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
-            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
-            valid = slot[None, :] < counts[active][:, None]  # [A, B]
-            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
-            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
-            block = functools.partial(_composite_block, absgrad_out=absgrad_out)  # not a saved input: hooks add to it
-            block_args = (means2d, conics, opacities, colors, g, valid, pix[active], log_t[active])
-            if recompute:
-                # Recompute the block in backward instead of keeping its [A, P, B] intermediates: memory stays
-                # bounded by one block however many blocks a frame needs.
-                block_colors, block_alpha, log_t_after = checkpoint(block, *block_args, use_reentrant=False)
-            else:
-                block_colors, block_alpha, log_t_after = block(*block_args)
-            acc_colors = acc_colors.index_add(0, active, block_colors)
-            acc_alpha = acc_alpha.index_add(0, active, block_alpha)
-            log_t = log_t.index_put((active,), log_t_after)
-            alive = (log_t_after > _LOG_T_EPS).any(-1) & (counts[active] > k0 + depth_block)
-            active = active[alive]
-            if len(active) == 0:
-                break
-        out_colors = out_colors.index_put((tiles,), acc_colors)
-        out_alpha = out_alpha.index_put((tiles,), acc_alpha)
-        i = j
-
-    if background is not None:
-        out_colors = out_colors + (1.0 - out_alpha) * background
-
-    # [tiles_y, tiles_x, ty, tx, D] -> [H, W, D]
-    def to_image(t: Tensor) -> Tensor:
-        t = t.reshape(tile_height, tile_width, tile_size, tile_size, t.shape[-1]).permute(0, 2, 1, 3, 4)
-        return t.reshape(tile_height * tile_size, tile_width * tile_size, -1)[:height, :width]
-
-    return to_image(out_colors), to_image(out_alpha)
-
-
-@torch.no_grad()
-def footprint(conics: Tensor, opacities: Tensor, radii: Tensor, clip_to_radius: bool = True) -> Tensor:
-    """Half extents [N, 2] of the pixels a Gaussian can contribute to, within gsplat's 3-sigma radius.
-
-    Beyond |dx| = sqrt(2 ln(255 o) Sigma_xx) every pixel has alpha < 1/255, which gsplat skips, so culling tiles
-    there changes no output; it only saves work for faint and elongated Gaussians. `clip_to_radius=False` leaves
-    out the clip to gsplat's radius (see `pixel_extents`).
-    """
-    a, b, c = conics.unbind(-1)
-    det = (a * c - b * b).clamp(min=1e-12)
-    cov_diag = torch.stack([c / det, a / det], -1)
-    level = torch.log((opacities.clamp(max=MAX_ALPHA) / ALPHA_THRESHOLD).clamp(min=1.0))
-    half = torch.sqrt(2.0 * level[:, None] * cov_diag) * 1.001 + 0.01
-    if clip_to_radius:
-        half = torch.minimum(half, radii.to(half.dtype)[:, None])
-    return torch.where((radii > 0)[:, None] & (level > 0)[:, None], half, torch.zeros_like(half))
-
-
-def _composite_block(
-    means2d: Tensor,
-    conics: Tensor,
-    opacities: Tensor,
-    colors: Tensor,
-    g: Tensor,  # [A, B] Gaussian ids of a block, depth-sorted
-    valid: Tensor,  # [A, B]
-    pix: Tensor,  # [A, P, 2] pixel centres
-    log_t: Tensor,  # [A, P] log transmittance in front of the block
-    absgrad_out: Optional[Tensor] = None,
-) -> Tuple[Tensor, Tensor, Tensor]:
-    """Colours [A, P, D] and alpha [A, P, 1] one depth block adds, and the log transmittance behind it."""
-    delta = means2d[g][:, None, :, :] - pix[:, :, None, :]  # [A, P, B, 2], mean - pixel as in gsplat
-    if absgrad_out is not None and delta.requires_grad:
-        delta.register_hook(_absgrad_hook(absgrad_out, g, valid))
-    conic = conics[g][:, None]  # [A, 1, B, 3]
-    sigma = 0.5 * (conic[..., 0] * delta[..., 0] ** 2 + conic[..., 2] * delta[..., 1] ** 2) + (
-        conic[..., 1] * delta[..., 0] * delta[..., 1]
-    )
-    alpha = torch.clamp_max(opacities[g][:, None, :] * torch.exp(-sigma), MAX_ALPHA)
-    keep = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD) & valid[:, None, :]
-    alpha = torch.where(keep, alpha, torch.zeros_like(alpha))
-    log_1ma = torch.log1p(-alpha)
-    log_t_incl = log_t[..., None] + torch.cumsum(log_1ma, dim=-1)
-    # A Gaussian is composited only while the transmittance after it stays above 1e-4 (gsplat's early stop).
-    alive = log_t_incl > _LOG_T_EPS
-    weights = torch.where(alive, alpha * torch.exp(log_t_incl - log_1ma), torch.zeros_like(alpha))
-    block_colors = torch.einsum("apb,abd->apd", weights, colors[g] * valid[..., None])
-    return block_colors, weights.sum(-1, keepdim=True), log_t_incl[..., -1]
-
-
-def _absgrad_hook(absgrad_out: Tensor, g: Tensor, valid: Tensor):
-    def hook(grad: Tensor) -> None:
-        per_gauss = grad.abs().sum(dim=1) * valid[..., None]  # [T, K, 2]: sum over the tile's pixels
-        absgrad_out.index_add_(0, g.reshape(-1), per_gauss.reshape(-1, 2).to(absgrad_out.dtype))
-
-    return hook
