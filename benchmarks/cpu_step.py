@@ -39,6 +39,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.common import run_iteration
+
 REPO = Path(__file__).resolve().parents[1]
 OLD_COMMIT = "b81a42b"
 SIZES = {"621x187": 1, "310x93": 2}
@@ -118,17 +120,6 @@ def make_trainer(scene: Path, init: str, out: Path, seed: int = 0):
     return trainer
 
 
-def run_step(trainer, step: int) -> None:
-    """Callbacks before, `train_iteration`, callbacks after: one step of nerfstudio's Trainer.train."""
-    from nerfstudio.engine.callbacks import TrainingCallbackLocation
-
-    for cb in trainer.callbacks:
-        cb.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
-    trainer.train_iteration(step)
-    for cb in trainer.callbacks:
-        cb.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
-
-
 def rss_mib() -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -145,7 +136,7 @@ def worker_steps(job: dict) -> dict:
     times, cpu = [], []
     for i in range(job["warmup"] + job["steps"]):
         t, c = time.perf_counter(), time.process_time()
-        run_step(trainer, FIRST_STEP + i)
+        run_iteration(trainer, FIRST_STEP + i)
         if i >= job["warmup"]:
             times.append(time.perf_counter() - t)
             cpu.append(time.process_time() - c)
@@ -183,9 +174,9 @@ def worker_profile(job: dict) -> dict:
     pipeline, model = trainer.pipeline, trainer.pipeline.model
     step = FIRST_STEP + job["warmup"]
     for i in range(job["warmup"]):
-        run_step(trainer, FIRST_STEP + i)
+        run_iteration(trainer, FIRST_STEP + i)
     repeats = job["repeats"]
-    whole = _timed(lambda: run_step(trainer, step), repeats)
+    whole = _timed(lambda: run_iteration(trainer, step), repeats)
 
     camera, batch = pipeline.datamanager.next_train(step)
     parts = {}
@@ -368,7 +359,8 @@ def old_tree(commit: str, where: Path) -> Path:
 
 
 def spawn(job: dict, tree: Path) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    # The side's tree first (its reliable_depth), then this checkout (the benchmarks package; the old tree has none).
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
     with tempfile.TemporaryDirectory() as tmp:
         job = dict(job, tmp=tmp)
         proc = subprocess.run(
