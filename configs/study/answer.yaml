@@ -26,7 +26,7 @@ priors:
   pydnet-wild:
     # PyDNet++ "wild", research-only weights, never shipped (outputs packed by benchmarks/scenes.py for the
     # GPU machine, read there as SCENE/priors/pydnet_wild); depth space, robust: MAE 4.39 m, AbsRel 0.306
-    prior: {backend: pydnet, checkpoint: /work/shared/models/pydnet_wild/optimized_pydnet++.tflite, name: pydnet_wild}
+    prior: {backend: pydnet, checkpoint: ../shared/models/pydnet_wild/optimized_pydnet++.tflite, name: pydnet_wild}
     align: {space: depth, fit: robust}
 align_options:
   # the far-range options of the alignment (reliable_depth/alignment.py), tried per prior in val-align
