@@ -100,8 +100,12 @@ class SplatfactoMaskedModel(SplatfactoModel):
 
     def get_gt_img(self, image: torch.Tensor):
         """Splatfacto's get_gt_img, kept per training image and resolution level (it converts uint8 to float and
-        resizes twice per step: metrics and loss). The entry holds its source, so the address stays its own."""
-        if not self.training:
+        resizes twice per step: metrics and loss). The entry holds its source, so the address stays its own.
+
+        CPU images only: there the datamanager hands out its cached tensor itself every step; a device copy made per
+        step (images cached on the CPU, model on a GPU) would be a new tensor each time and the cache would grow
+        without bound, while on a GPU the conversion costs next to nothing."""
+        if not self.training or image.device.type != "cpu":
             return super().get_gt_img(image)
         key = (image.data_ptr(), tuple(image.shape), image.dtype, self._get_downscale_factor())
         cache = self.__dict__.setdefault("_gt_cache", {})
