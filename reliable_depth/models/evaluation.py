@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import math
 import os
 import warnings
@@ -18,7 +17,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 
-from reliable_depth.io import write_image
+from reliable_depth.io import file_hash, write_image
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"
@@ -31,11 +30,7 @@ def real_alexnet_weights() -> Optional[Path]:
     path = Path(torch.hub.get_dir()) / "checkpoints" / ALEXNET_FILE
     if not path.is_file():
         return None
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return path if digest.hexdigest().startswith(ALEXNET_SHA256_PREFIX) else None
+    return path if file_hash(path).startswith(ALEXNET_SHA256_PREFIX) else None
 
 
 class OfflineLPIPS(nn.Module):
