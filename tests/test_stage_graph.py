@@ -220,7 +220,7 @@ def test_a_realignment_is_what_the_supervised_model_trained_on(finished, copy):
 def test_a_resumed_training_stays_evaluable(scene, tmp_path):
     """Issue 21, defect 1 (failed on main: killed after the RGB-only model's first checkpoint and rerun, the resumed
     training's config.yml kept load_step of a checkpoint the rotation deleted: eval_rgb, every rerun, ns-eval and
-    ns-viewer failed with "checkpoint not found")."""
+    ns-viewer failed with "checkpoint not found"). ns-eval and ns-viewer load the resumed run's last checkpoint."""
     out = tmp_path / "run"
     env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:4")
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
@@ -242,6 +242,46 @@ def test_a_resumed_training_stays_evaluable(scene, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "ns_eval.json").read_text())["checkpoint"].endswith("step-000000011.ckpt")
+    # ns-viewer: nerfstudio's RunViewer.main as is (eval_setup, the viewer server, init_scene, update_scene), stopped
+    # where it would serve forever
+    proc = subprocess.run([sys.executable, "-c", VIEWER_PROBE, str(config)], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    assert "viewer step 11, serving" in proc.stdout
+
+
+VIEWER_PROBE = """
+import sys
+from pathlib import Path
+
+import nerfstudio.scripts.viewer.run_viewer as rv
+
+
+class Serving(Exception):
+    pass
+
+
+class NoSleep:
+    @staticmethod
+    def sleep(_):
+        raise Serving
+
+
+start, seen = rv._start_viewer, []
+
+
+def record_step(config, pipeline, step):
+    seen.append(step)
+    return start(config, pipeline, step)
+
+
+rv._start_viewer, rv.time = record_step, NoSleep
+try:
+    rv.RunViewer(load_config=Path(sys.argv[1])).main()
+except Serving:
+    print(f"viewer step {seen[0]}, serving", flush=True)
+    sys.exit(0)
+sys.exit(1)
+"""
 
 
 def test_a_second_process_on_an_output_folder_stops_naming_the_holder(copy):

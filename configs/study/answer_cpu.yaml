@@ -1,0 +1,68 @@
+# The answer study at the size this 2-core CPU allows (docs/study.md): configs/study/answer.yaml's priors, rows and
+# rules, 1000 iterations per training (Splatfacto's schedules scaled to it) at the same 621x187 (resolution: half),
+# random init with 10,000 points, one training at a time on both cores. What differs from the GPU study:
+#   iterations 1000 (GPU: 3000 validation / 10,000 reported);
+#   val-forms is not run here: the loss form and its lambda are the CPU screening's (docs/results/study_cpu, 310x93,
+#     validation views; its 3-seed `screen-seeds` keeps the recipe's form in the leading group), said as such in
+#     every record's selection.how;
+#   val-align runs each prior's own fit only (the far-range options are reported in docs/priors.md, not trained);
+#   the paper's rows and the high/random ablation are their own stage (report-paper), run after the recipe's rows.
+# Run: python -m experiments.study run --study configs/study/answer_cpu.yaml --selection-from docs/results/study_cpu \
+#   --device cpu --jobs-per-gpu 1 --stages report report-more val-align report-paper --work W \
+#   --out docs/results/study_answer_cpu --results docs/results/study_answer_cpu --budget-s 36000 --job-s 120
+name: study_answer_cpu
+iters: 1000
+resolution: half
+priors:
+  # each network with the fit of docs/priors.md with its lowest MAE against LiDAR (kitti_odom_sfnd, 30 frames)
+  pydnet-kitti:
+    # shipped MIT weights; disparity space, robust: MAE 4.48 m, AbsRel 0.359 (depth/robust: 4.49 m, 0.327)
+    prior: {backend: pydnet}
+    align: {space: disparity, fit: robust}
+  pydnet-wild:
+    # PyDNet++ "wild", research-only weights, never shipped (outputs packed by benchmarks/scenes.py for the
+    # GPU machine, read there as SCENE/priors/pydnet_wild); depth space, robust: MAE 4.39 m, AbsRel 0.306
+    prior: {backend: pydnet, checkpoint: ../shared/models/pydnet_wild/optimized_pydnet++.tflite, name: pydnet_wild}
+    align: {space: depth, fit: robust}
+align_options:
+  # the far-range options of the alignment (reliable_depth/alignment.py), tried per prior in val-align
+  bound-shift: {bound_shift: true}   # disparity fits of a disparity prior only (pydnet-kitti)
+  beyond-reach: {beyond_reach: 0.5}
+paper: {name: paper-mse, model: {depth_loss: mse}, lambdas: [0.1]}   # the paper's loss and weight
+stages:
+  val-forms:
+    # declared for the rules (answer_selection); not run on the CPU (see above)
+    views: validation
+    seeds: [0, 1, 2]
+    parts:
+      - {variants: [all], taus: [1.0, 0.18]}
+  val-align:
+    views: validation
+    seeds: [0, 1, 2]
+    options: [none]
+    parts:
+      - {variants: [recipe], taus: [1.0, 0.18, auto]}
+  report:
+    # the recipe's rows (RGB-only, global, tau 0.18, tau auto), seeds 0-4
+    views: test
+    seeds: [0, 1, 2, 3, 4]
+    parts:
+      - {variants: [recipe], taus: [1.0, 0.18, auto]}
+  report-more:
+    # the same rows, seeds 5-9: 10 seeds in all
+    views: test
+    seeds: [5, 6, 7, 8, 9]
+    parts:
+      - {variants: [recipe], taus: [1.0, 0.18, auto]}
+  report-paper:
+    # the paper's rows (MSE, lambda 0.1, tau 1 and 0.18) and the matched-ratio high/random ablation at the recipe,
+    # seeds 0-4 (the recipe's tau 0.18 rows are report's, the same trainings)
+    views: test
+    seeds: [0, 1, 2, 3, 4]
+    parts:
+      - {variants: [paper], taus: [1.0, 0.18]}
+      - {variants: [recipe], taus: [0.18], ablation: {kinds: [high, random], mask_seeds: [0]}}
+inits: [random]
+train: {save_every: 1000, random_points: 10000}
+executor: local-gpus
+jobs_per_gpu: 1
