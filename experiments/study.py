@@ -420,8 +420,17 @@ ANSWER = Path("configs/study/answer.yaml")
 ANSWER_RESULTS = Path("docs/results/study_answer")
 ROWS = ("RGB-only", "paper global", "paper tau 0.18", "global", "tau 0.18", "tau auto", "high", "random")
 """The reported rows per prior (global, tau 0.18, tau auto, high, random: the recipe's; paper: MSE, lambda 0.1)."""
-CONTRASTS = (("tau 0.18", "global"), ("tau auto", "global"), ("tau 0.18", "RGB-only"), ("tau auto", "RGB-only"))
-"""The paired differences reported per prior (masked - global, masked - RGB-only), same seed."""
+CONTRASTS = (
+    ("tau 0.18", "global"),
+    ("tau auto", "global"),
+    ("tau 0.18", "RGB-only"),
+    ("tau auto", "RGB-only"),
+    ("global", "RGB-only"),
+)
+"""The paired differences reported per prior (masked - global, masked - RGB-only, global - RGB-only), same seed."""
+GOAL_DB = 0.3
+"""Issue 23's goal: a masked row beats RGB-only and its own global run by >= this, each 95 % CI above 0, at no worse
+mean AbsRel than the global run's."""
 
 
 def t_interval(diffs, level: float = 0.95) -> Dict:
@@ -855,8 +864,27 @@ def answer_report(study: Dict, results: Path) -> Dict:
                     pa = {s: r["metrics"][m] for s, r in rows[a].items() if r["metrics"].get(m) is not None}
                     pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
                     entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
+        entry["goal"] = {row: goal_verdict(entry, row) for row in ("tau 0.18", "tau auto") if row in entry["rows"]}
         report[prior] = entry
     return report
+
+
+def goal_verdict(entry: Dict, row: str) -> Dict:
+    """Issue 23's goal for one masked row of a prior: met, or which of its three conditions fail."""
+    c = entry["contrasts"]
+    fails = []
+    for other in ("RGB-only", "global"):
+        p = c.get(f"{row} - {other} (psnr)")
+        if p is None or p["lo"] is None:
+            fails.append(f"no paired interval against {other}")
+        elif p["mean"] < GOAL_DB or p["lo"] <= 0:
+            fails.append(f"vs {other} {p['mean']:+.3f} dB (CI {p['lo']:+.3f} .. {p['hi']:+.3f})")
+    rows = entry["rows"]
+    if "global" in rows and rows[row]["depth_abs_rel"]["mean"] > rows["global"]["depth_abs_rel"]["mean"]:
+        fails.append(
+            f"AbsRel {rows[row]['depth_abs_rel']['mean']:.3f} > global's {rows['global']['depth_abs_rel']['mean']:.3f}"
+        )
+    return {"met": not fails, "fails": fails}
 
 
 def show_answer(args, study: Dict) -> None:
@@ -876,6 +904,9 @@ def show_answer(args, study: Dict) -> None:
         for name, p in entry["contrasts"].items():
             ci = f"{p['lo']:+.3f} .. {p['hi']:+.3f}" if p["lo"] is not None else "n/a"
             print(f"| {name} | {p['n']} | {p['mean']:+.3f} | {ci} | {', '.join(f'{d:+.2f}' for d in p['per_seed'])} |")
+        for row, g in entry["goal"].items():
+            verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
+            print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and global, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
     sel = answer_selection(
         study,
@@ -910,7 +941,8 @@ def figure_answer(args, study: Dict) -> None:
         n = max((p["n"] for p in ps if p), default=0)
         ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds)")
     ax.axhline(0, color="k", lw=0.8)
-    ax.set_xticks(np.arange(len(names)), names, fontsize=8)
+    ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
+    ax.set_xticks(np.arange(len(names)), names, fontsize=7)
     ax.set_ylabel("paired PSNR difference (dB), test views")
     ax.legend(fontsize=8)
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)

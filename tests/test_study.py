@@ -170,3 +170,59 @@ def test_prior_record_names_the_network_and_fit_of_a_job(study, tmp_path):
     assert (rec["prior_model"], rec["prior_checkpoint_id"], rec["backend"]) == ("net-a", "c0ffee", "pydnet")
     assert (rec["space"], rec["fit"], rec["beyond_reach"], rec["bound_shift"]) == ("depth", "robust", 0.5, False)
     assert rec["mae"] == pytest.approx(0.0, abs=1e-4) and rec["left_out_fraction"] == 0.0
+
+
+EFFECT = {("paper-mse", 1.0): -0.2, ("paper-mse", 0.18): -0.1, ("high", 0.18): -0.3, ("random", 0.18): 0.1}
+RECIPE = {1.0: 0.4, 0.18: 0.8, "auto": 0.6}
+
+
+def _row_run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
+    """Results with a known effect per row (over the same seed's RGB-only) and a small per-seed wobble."""
+    for job in baselines + supervised:
+        if job.variant is None:
+            effect, abs_rel = 0.0, 0.5
+        elif job.variant == "paper-mse" or job.mask_kind in ("high", "random"):
+            effect, abs_rel = EFFECT[(job.variant if job.variant == "paper-mse" else job.mask_kind, job.tau)], 0.4
+        else:
+            effect, abs_rel = RECIPE[job.tau], {1.0: 0.40, 0.18: 0.39, "auto": 0.42}[job.tau]
+        wobble = 0.001 * (-1) ** job.seed * (1 + len(str(job.tau)))
+        folder = Path(job.run or job.baseline)
+        folder.mkdir(parents=True, exist_ok=True)
+        record = {"variant": job.variant, "seed": job.seed, "mask_kind": job.mask_kind}
+        record.update(tau=0.25 if job.tau == "auto" else job.tau, tau_setting="auto" if job.tau == "auto" else None)
+        record["metrics"] = {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel}
+        write_json(folder / "result.json", record)
+        on_done(job, True)
+    return {"wall_seconds": 0.0}
+
+
+def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_path, monkeypatch, capsys):
+    from reliable_depth import sweep
+
+    monkeypatch.setattr(sweep, "run_local", _row_run_local)
+    monkeypatch.setattr(study, "prior_record", lambda job: {"prior_model": "net", "fit": "robust"})
+    work = tmp_path / "work"
+    shutil.copytree(scene, work / "scene_quarter")
+    cfg, cpu, out = ROOT / "configs" / "study" / "answer.yaml", ROOT / "docs" / "results" / "study_cpu", tmp_path / "o"
+    argv = ["--study", str(cfg), "--selection-from", str(cpu), "--results", str(out)]
+    study.main(["run", *argv, "--smoke", "--stages", "report", "--work", str(work), "--out", str(out)])
+    rep = study.answer_report(study.load_answer(cfg), out)
+    assert set(rep) == {"pydnet-kitti", "pydnet-wild"}
+    for entry in rep.values():
+        assert set(entry["rows"]) == set(study.ROWS) and all(c["seeds"] == [0, 1] for c in entry["rows"].values())
+        c = entry["contrasts"]
+        assert c["tau 0.18 - global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+        assert c["tau auto - RGB-only (psnr)"]["mean"] == pytest.approx(0.6, abs=1e-9)
+        assert c["global - RGB-only (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+        p = c["tau auto - global (psnr)"]
+        ref = stats.t.interval(0.95, 1, loc=np.mean(p["per_seed"]), scale=stats.sem(p["per_seed"]))
+        assert p["n"] == 2 and (p["lo"], p["hi"]) == pytest.approx(ref, rel=1e-9)
+        assert entry["rows"]["tau auto"]["chosen_tau"] == [0.25, 0.25]
+        assert entry["goal"]["tau 0.18"] == {"met": True, "fails": []}
+        assert not entry["goal"]["tau auto"]["met"] and entry["goal"]["tau auto"]["fails"][-1].startswith("AbsRel")
+    study.main(["show", *argv])
+    text = capsys.readouterr().out
+    assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
+    assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel 0.420 > global's 0.400" in text
+    study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
+    assert (tmp_path / "ci.png").stat().st_size > 10_000
