@@ -879,11 +879,9 @@ def goal_verdict(entry: Dict, row: str) -> Dict:
             fails.append(f"no paired interval against {other}")
         elif p["mean"] < GOAL_DB or p["lo"] <= 0:
             fails.append(f"vs {other} {p['mean']:+.3f} dB (CI {p['lo']:+.3f} .. {p['hi']:+.3f})")
-    rows = entry["rows"]
-    if "global" in rows and rows[row]["depth_abs_rel"]["mean"] > rows["global"]["depth_abs_rel"]["mean"]:
-        fails.append(
-            f"AbsRel {rows[row]['depth_abs_rel']['mean']:.3f} > global's {rows['global']['depth_abs_rel']['mean']:.3f}"
-        )
+    d = c.get(f"{row} - global (depth_abs_rel)")  # paired: the same seeds as the PSNR contrast
+    if d is None or d["mean"] > 0:
+        fails.append("no paired AbsRel against global" if d is None else f"AbsRel {d['mean']:+.3f} over global's")
     return {"met": not fails, "fails": fails}
 
 

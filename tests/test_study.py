@@ -223,6 +223,6 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
     study.main(["show", *argv])
     text = capsys.readouterr().out
     assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
-    assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel 0.420 > global's 0.400" in text
+    assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel +0.020 over global's" in text
     study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
     assert (tmp_path / "ci.png").stat().st_size > 10_000
