@@ -1,14 +1,16 @@
 # The answer study at the size this 2-core CPU allows (docs/study.md): configs/study/answer.yaml's priors, rows and
 # rules, 1000 iterations per training (Splatfacto's schedules scaled to it) at the same 621x187 (resolution: half),
-# random init with 10,000 points, one training at a time on both cores. What differs from the GPU study:
+# random init with 10,000 points, two trainings at once with one thread each (1.5x the throughput of one training on
+# both cores: measured 49 s vs 73 s per RGB-only training on the quiet machine). What differs from the GPU study:
 #   iterations 1000 (GPU: 3000 validation / 10,000 reported);
 #   val-forms is not run here: the loss form and its lambda are the CPU screening's (docs/results/study_cpu, 310x93,
 #     validation views; its 3-seed `screen-seeds` keeps the recipe's form in the leading group), said as such in
 #     every record's selection.how;
 #   val-align runs each prior's own fit only (the far-range options are reported in docs/priors.md, not trained);
-#   the paper's rows and the high/random ablation are their own stage (report-paper), run after the recipe's rows.
-# Run: python -m experiments.study run --study configs/study/answer_cpu.yaml --selection-from docs/results/study_cpu \
-#   --device cpu --jobs-per-gpu 1 --stages report report-more val-align report-paper --work W \
+#   the paper's rows and the high/random ablation are their own stages (report-paper, report-paper-more), run after
+#     the recipe's rows.
+# Run: OMP_NUM_THREADS=1 python -m experiments.study run --study configs/study/answer_cpu.yaml --selection-from docs/results/study_cpu \
+#   --device cpu --jobs-per-gpu 2 --stages report report-more report-paper report-paper-more val-align --work W \
 #   --out docs/results/study_answer_cpu --results docs/results/study_answer_cpu --budget-s 36000 --job-s 120
 name: study_answer_cpu
 iters: 1000
@@ -56,13 +58,20 @@ stages:
       - {variants: [recipe], taus: [1.0, 0.18, auto]}
   report-paper:
     # the paper's rows (MSE, lambda 0.1, tau 1 and 0.18) and the matched-ratio high/random ablation at the recipe,
-    # seeds 0-4 (the recipe's tau 0.18 rows are report's, the same trainings)
+    # seeds 0-2 of both priors first, then report-paper-more (seeds 3, 4); the recipe's tau 0.18 rows are report's
+    # (the same trainings)
     views: test
-    seeds: [0, 1, 2, 3, 4]
+    seeds: [0, 1, 2]
+    parts:
+      - {variants: [paper], taus: [1.0, 0.18]}
+      - {variants: [recipe], taus: [0.18], ablation: {kinds: [high, random], mask_seeds: [0]}}
+  report-paper-more:
+    views: test
+    seeds: [3, 4]
     parts:
       - {variants: [paper], taus: [1.0, 0.18]}
       - {variants: [recipe], taus: [0.18], ablation: {kinds: [high, random], mask_seeds: [0]}}
 inits: [random]
 train: {save_every: 1000, random_points: 10000}
 executor: local-gpus
-jobs_per_gpu: 1
+jobs_per_gpu: 2
