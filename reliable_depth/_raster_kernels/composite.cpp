@@ -80,7 +80,7 @@ void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S*
                   int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol) {
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
-    if (D <= rd_avx2::kMaxD)
+    if (rd_avx2::covers(D, tile_size))
       return rd_avx2::forward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
                                     n_threads, oc, oT, ol, pixel_rect<float>, skip_above<float>);
   }
@@ -157,7 +157,7 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
                    const S* va, S* out) {
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
-    if (D <= rd_avx2::kMaxD)
+    if (rd_avx2::covers(D, tile_size))
       return rd_avx2::backward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
                                      n_threads, Tf, ll, vc, va, out, pixel_rect<float>, skip_above<float>);
   }

@@ -1,9 +1,17 @@
-// The float32 compositing forward and backward of composite.cpp, eight pixels of a row at a time (AVX2 + FMA).
+// The float32 compositing forward and backward of composite.cpp, eight pixels of a tile row at a time (AVX2 + FMA).
 //
 // The same rules and order as the scalar kernels (per pixel, front to back: skip sigma < 0 or alpha < 1/255, stop
 // when the transmittance would fall to 1e-4 or below; backward from the last contributor with T recovered by
 // division): each lane is one pixel and the decisions become lane masks, so no lane ever sees another pixel's
-// state. Per-tile state is planar ([channel][pixel]) so a row's eight pixels are one load. Gradient sums over a
+// state. A tile row is split into aligned vectors of eight pixels (two for 16-pixel tiles); lanes past the tile's
+// width never contribute. Only the vectors that a Gaussian's exact footprint reaches are visited (`row_spans`: per
+// row, the pixels whose sigma can pass the cut, from the opacity-aware ellipse, with a pixel of margin; every other
+// pixel the rules skip anyway, so this changes no result). The channel count is a template parameter, so the
+// per-pixel state and the per-Gaussian sums stay in registers.
+//
+// Forward: per vector of pixels, its state (T, colour sums, last contributor, stopped lanes) in registers while the
+// tile's depth-sorted Gaussians that reach it go by. Backward: per Gaussian, back to front, its gradient sums in
+// registers while it visits its vectors; per-tile pixel state is planar ([channel][pixel]). Gradient sums over a
 // Gaussian's pixels are taken lane-wise and then across the lanes in a fixed order: deterministic, though in another
 // order than the scalar kernel (float32 rounding differs at the last bits). Only compiled with AVX2 and FMA.
 #pragma once
@@ -18,7 +26,8 @@
 
 namespace rd_avx2 {
 
-constexpr int64_t kMaxD = 8;  // channels handled here (RGB + depth = 4); more go to the scalar kernel
+constexpr int64_t kMaxD = 8;     // channels handled here (RGB + depth = 4); more go to the scalar kernel
+constexpr int64_t kMaxTile = 16;  // tile sizes handled here (a row is at most two vectors); larger go to the scalar one
 
 // exp(-s) of eight lanes: a Cephes-style expf (range reduction by ln 2, degree-5 polynomial), within 2 ulp.
 inline __m256 exp_neg8(__m256 s) {
@@ -37,124 +46,310 @@ inline __m256 exp_neg8(__m256 s) {
   return _mm256_mul_ps(e, _mm256_castsi256_ps(k));
 }
 
-
 inline float hsum(__m256 v) {
   alignas(32) float t[8];
   _mm256_store_ps(t, v);
   return ((t[0] + t[1]) + (t[2] + t[3])) + ((t[4] + t[5]) + (t[6] + t[7]));
 }
 
-// Lanes t0 + [0, 8) that are inside a row of n pixels.
-inline __m256 lane_mask(int64_t remaining) {
-  const __m256i idx = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
-  return _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32((int32_t)std::min<int64_t>(remaining, 8)), idx));
-}
-
 struct Gauss {
   float mx, my, a, b, c, o, sigma_max;
 };
 
-// The pixels [x0, x1] of a row (offset dy) whose sigma can be <= sigma_max: the solutions of
-// 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= sigma_max (dx = mx - px), widened by a pixel each side so rounding never
-// drops a pixel the rules keep, and clipped to the Gaussian's rectangle. Outside them every pixel is skipped by
-// the sigma > sigma_max rule anyway, so this only saves work (for a rotated, elongated Gaussian most of its
-// rectangle). Returns false where the row has none.
-inline bool row_span(const Gauss& g, float dy, int64_t ox, int64_t& x0, int64_t& x1) {
-  if (!(g.a > 0)) return true;  // not an ellipse: keep the rectangle
-  const double bdy = (double)g.b * dy;
-  const double disc = bdy * bdy - (double)g.a * ((double)g.c * dy * dy - 2.0 * g.sigma_max);
-  if (disc < 0) return false;
-  const double root = std::sqrt(disc);
-  const double dx_lo = (-bdy - root) / g.a, dx_hi = (-bdy + root) / g.a;
-  x0 = std::max<int64_t>(x0, (int64_t)std::ceil(g.mx - dx_hi - 0.5 - ox) - 1);
-  x1 = std::min<int64_t>(x1, (int64_t)std::floor(g.mx - dx_lo - 0.5 - ox) + 1);
-  return x0 <= x1;
+// Per row ly in [0, kMaxTile): the local pixels [x0[ly], x1[ly]] of the Gaussian's rectangle r whose sigma can be
+// <= sigma_max, i.e. the solutions of 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= sigma_max (dx = mx - px, dy = my - py),
+// in float64 and widened by a pixel each side so rounding never drops a pixel the rules keep; x0 > x1 where the row
+// has none. Four rows per vector of doubles. A conic that is not an ellipse (a <= 0) keeps the rectangle.
+template <typename Rect>
+inline void row_spans(const Gauss& g, const Rect& r, int64_t ox, int64_t oy, int32_t* x0, int32_t* x1) {
+  for (int64_t ly = 0; ly < kMaxTile; ++ly) {
+    x0[ly] = 1;
+    x1[ly] = 0;
+  }
+  if (r.x0 > r.x1) return;
+  if (!(g.a > 0)) {
+    for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
+      x0[ly] = (int32_t)r.x0;
+      x1[ly] = (int32_t)r.x1;
+    }
+    return;
+  }
+  const __m256d b = _mm256_set1_pd(g.b), c = _mm256_set1_pd(g.c), a = _mm256_set1_pd(g.a);
+  const __m256d inv_a = _mm256_set1_pd(1.0 / g.a), two_smax = _mm256_set1_pd(2.0 * g.sigma_max);
+  const __m256d base = _mm256_set1_pd((double)g.mx - 0.5 - (double)ox), zero = _mm256_setzero_pd();
+  const __m256d lo_rect = _mm256_set1_pd((double)r.x0), hi_rect = _mm256_set1_pd((double)r.x1);
+  for (int64_t ly = r.y0; ly <= r.y1; ly += 4) {
+    alignas(16) float dyf[4];
+    for (int q = 0; q < 4; ++q) dyf[q] = g.my - (float)(oy + ly + q + 0.5);
+    const __m256d dy = _mm256_cvtps_pd(_mm_load_ps(dyf));
+    const __m256d bdy = _mm256_mul_pd(b, dy);
+    const __m256d disc = _mm256_sub_pd(_mm256_mul_pd(bdy, bdy),
+                                       _mm256_mul_pd(a, _mm256_sub_pd(_mm256_mul_pd(_mm256_mul_pd(c, dy), dy), two_smax)));
+    const __m256d ok = _mm256_cmp_pd(disc, zero, _CMP_GE_OQ);  // NaN: none (sigma is NaN there, the rules skip it)
+    const __m256d root = _mm256_sqrt_pd(_mm256_max_pd(disc, zero));
+    // dx_hi = (-bdy + root) / a, dx_lo = (-bdy - root) / a; px - 0.5 - ox in [mx - dx_hi, mx - dx_lo].
+    const __m256d dx_hi = _mm256_mul_pd(_mm256_sub_pd(root, bdy), inv_a);
+    const __m256d dx_lo = _mm256_mul_pd(_mm256_sub_pd(_mm256_sub_pd(zero, bdy), root), inv_a);
+    __m256d lo = _mm256_sub_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_hi), _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC),
+                               _mm256_set1_pd(1.0));
+    __m256d hi = _mm256_add_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_lo), _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC),
+                               _mm256_set1_pd(1.0));
+    lo = _mm256_min_pd(_mm256_max_pd(lo, lo_rect), _mm256_add_pd(hi_rect, _mm256_set1_pd(1.0)));  // NaN -> rect
+    hi = _mm256_max_pd(_mm256_min_pd(hi, hi_rect), _mm256_sub_pd(lo_rect, _mm256_set1_pd(1.0)));
+    alignas(16) int32_t l4[4], h4[4];
+    _mm_store_si128((__m128i*)l4, _mm256_cvtpd_epi32(lo));
+    _mm_store_si128((__m128i*)h4, _mm256_cvtpd_epi32(hi));
+    const int okb = _mm256_movemask_pd(ok);
+    for (int q = 0; q < 4 && ly + q <= r.y1; ++q) {
+      if (!((okb >> q) & 1)) continue;
+      x0[ly + q] = l4[q];
+      x1[ly + q] = h4[q];
+    }
+  }
 }
 
-// sigma and exp(-sigma) of one Gaussian at eight pixel centres px (row offset dy).
-inline void sigma_vis(const Gauss& g, __m256 px, float dy, __m256& dx, __m256& s, __m256& vis) {
-  dx = _mm256_sub_ps(_mm256_set1_ps(g.mx), px);
-  const __m256 cdy = _mm256_set1_ps(g.c * dy * dy), bdy = _mm256_set1_ps(g.b * dy);
-  s = _mm256_fmadd_ps(bdy, dx,
-                      _mm256_mul_ps(_mm256_set1_ps(0.5f), _mm256_fmadd_ps(_mm256_mul_ps(_mm256_set1_ps(g.a), dx), dx, cdy)));
+// Bits of the vectors (eight pixels each, aligned to the tile) that the span [x0, x1] reaches.
+inline uint32_t span_vectors(int32_t x0, int32_t x1) {
+  if (x0 > x1) return 0;
+  return ((2u << (x1 >> 3)) - 1u) & ~((1u << (x0 >> 3)) - 1u);
+}
+
+inline __m256 pixel_centres(int64_t x) {  // (float)(x + lane + 0.5) of the eight lanes
+  return _mm256_add_ps(_mm256_cvtepi32_ps(_mm256_add_epi32(_mm256_set1_epi32((int32_t)x),
+                                                           _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))),
+                       _mm256_set1_ps(0.5f));
+}
+
+// sigma and exp(-sigma) of one Gaussian at eight pixel centres px, given c dy^2 and b dy of its row.
+inline void sigma_vis(__m256 mx, __m256 a, __m256 px, __m256 cdy, __m256 bdy, __m256& dx, __m256& s, __m256& vis) {
+  dx = _mm256_sub_ps(mx, px);
+  s = _mm256_fmadd_ps(bdy, dx, _mm256_mul_ps(_mm256_set1_ps(0.5f), _mm256_fmadd_ps(_mm256_mul_ps(a, dx), dx, cdy)));
   vis = exp_neg8(s);
 }
 
-// Lanes where the pair passes the rules' skips (sigma in [0, sigma_max], alpha >= 1/255), and alpha.
-inline __m256 contributes(const Gauss& g, __m256 s, __m256 vis, __m256& alpha) {
-  alpha = _mm256_min_ps(_mm256_set1_ps(0.999f), _mm256_mul_ps(_mm256_set1_ps(g.o), vis));
-  __m256 m = _mm256_and_ps(_mm256_cmp_ps(s, _mm256_setzero_ps(), _CMP_GE_OQ),
-                           _mm256_cmp_ps(s, _mm256_set1_ps(g.sigma_max), _CMP_LE_OQ));
-  return _mm256_and_ps(m, _mm256_cmp_ps(alpha, _mm256_set1_ps((float)(1.0 / 255.0)), _CMP_GE_OQ));
+// Lanes where the pair passes the rules' skips (sigma >= 0, alpha >= 1/255), and alpha. Where sigma > sigma_max,
+// alpha < 1/255 however exp rounds (composite.cpp's skip_above), so the sigma cut needs no test of its own.
+inline __m256 contributes(__m256 o, __m256 s, __m256 vis, __m256& alpha) {
+  alpha = _mm256_min_ps(_mm256_set1_ps(0.999f), _mm256_mul_ps(o, vis));
+  return _mm256_and_ps(_mm256_cmp_ps(s, _mm256_setzero_ps(), _CMP_GE_OQ),
+                       _mm256_cmp_ps(alpha, _mm256_set1_ps((float)(1.0 / 255.0)), _CMP_GE_OQ));
 }
+
+template <typename SkipFn>
+inline Gauss gauss_of(const float* xy, const float* con, const float* op, int64_t gid, SkipFn skip_above) {
+  return Gauss{xy[2 * gid], xy[2 * gid + 1], con[3 * gid], con[3 * gid + 1], con[3 * gid + 2], op[gid],
+               skip_above(op[gid])};
+}
+
+template <int D, typename Rect, typename RectFn, typename SkipFn>
+void forward_d(const float* xy, const float* con, const float* col, const float* op, const float* ext,
+               const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t width,
+               int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
+               SkipFn skip_above) {
+  const int64_t tiles_x = (width + tile_size - 1) / tile_size;
+  constexpr int64_t P = 6 + D;  // per Gaussian of a tile: mx, my, a, b, c, o, colour
+  rd::parallel_for(n_order, n_threads, [&](int64_t j) {
+    thread_local std::vector<float> par;
+    thread_local std::vector<uint8_t> cover;  // [row][Gaussian]: bits of the row's vectors it reaches
+    const int64_t tile = order[j];
+    const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
+    const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
+    const int64_t nv = (tw + 7) / 8, start = offs[tile], n = offs[tile + 1] - start;
+    par.resize(P * n);
+    cover.resize(th * n);
+    float* const pr = par.data();
+    uint8_t* const cv = cover.data();
+    int32_t x0[kMaxTile], x1[kMaxTile];
+    for (int64_t i = 0; i < n; ++i) {
+      const int64_t gid = ids[start + i];
+      const Gauss g = gauss_of(xy, con, op, gid, skip_above);
+      float* p = pr + P * i;
+      p[0] = g.mx, p[1] = g.my, p[2] = g.a, p[3] = g.b, p[4] = g.c, p[5] = g.o;
+      for (int k = 0; k < D; ++k) p[6 + k] = col[gid * D + k];
+      row_spans(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, x0, x1);
+      for (int64_t ly = 0; ly < th; ++ly) cv[ly * n + i] = (uint8_t)span_vectors(x0[ly], x1[ly]);
+    }
+    const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+    for (int64_t ly = 0; ly < th; ++ly) {
+      const __m256 py = _mm256_set1_ps((float)(oy + ly + 0.5));
+      const uint8_t* row = cv + ly * n;
+      for (int64_t v = 0; v < nv; ++v) {
+        const __m256 px = pixel_centres(ox + 8 * v);
+        // Lanes past the tile's width start stopped: they never contribute.
+        const __m256 inside = _mm256_castsi256_ps(_mm256_cmpgt_epi32(
+            _mm256_set1_epi32((int32_t)(tw - 8 * v)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7)));
+        __m256 T = one, done = _mm256_xor_ps(inside, _mm256_castsi256_ps(_mm256_set1_epi32(-1)));
+        __m256 acc[D];
+        for (int k = 0; k < D; ++k) acc[k] = zero;
+        __m256i last = _mm256_setzero_si256();
+        const uint8_t bit = (uint8_t)(1u << v);
+        for (int64_t i = 0; i < n; ++i) {
+          if (!(row[i] & bit)) continue;
+          const float* p = pr + P * i;
+          const __m256 dy = _mm256_sub_ps(_mm256_broadcast_ss(p + 1), py);
+          const __m256 cdy = _mm256_mul_ps(_mm256_mul_ps(_mm256_broadcast_ss(p + 4), dy), dy);
+          const __m256 bdy = _mm256_mul_ps(_mm256_broadcast_ss(p + 3), dy);
+          __m256 dx, s, vis, alpha;
+          sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 2), px, cdy, bdy, dx, s, vis);
+          const __m256 valid = _mm256_andnot_ps(done, contributes(_mm256_broadcast_ss(p + 5), s, vis, alpha));
+          if (_mm256_movemask_ps(valid) == 0) continue;
+          const __m256 next_T = _mm256_mul_ps(T, _mm256_sub_ps(one, alpha));
+          const __m256 stop = _mm256_and_ps(valid, _mm256_cmp_ps(next_T, eps, _CMP_LE_OQ));
+          const __m256 use = _mm256_andnot_ps(stop, valid);
+          // w = 0 on the other lanes: acc + 0 * c is acc (colours are finite), as the rule's skip leaves it.
+          const __m256 w = _mm256_and_ps(use, _mm256_mul_ps(alpha, T));
+          for (int k = 0; k < D; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_mul_ps(w, _mm256_broadcast_ss(p + 6 + k)));
+          T = _mm256_blendv_ps(T, next_T, use);
+          last = _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(last),
+                                                      _mm256_castsi256_ps(_mm256_set1_epi32((int32_t)(i + 1))), use));
+          if (_mm256_movemask_ps(stop)) {
+            done = _mm256_or_ps(done, stop);
+            if (_mm256_movemask_ps(done) == 0xFF) break;
+          }
+        }
+        alignas(32) float Ts[8], as[D][8];
+        alignas(32) int32_t ls[8];
+        _mm256_store_ps(Ts, T);
+        _mm256_store_si256((__m256i*)ls, last);
+        for (int k = 0; k < D; ++k) _mm256_store_ps(as[k], acc[k]);
+        for (int64_t t = 0; t < 8 && 8 * v + t < tw; ++t) {
+          const int64_t q = (oy + ly) * width + ox + 8 * v + t;
+          oT[q] = Ts[t];
+          ol[q] = start + ls[t];
+          for (int k = 0; k < D; ++k) oc[q * D + k] = as[k][t];
+        }
+      }
+    }
+  });
+}
+
+template <int D, typename Rect, typename RectFn, typename SkipFn>
+void backward_d(const float* xy, const float* con, const float* col, const float* op, const float* ext,
+                const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t width,
+                int64_t height, int64_t tile_size, int64_t n_threads, const float* Tf, const int64_t* ll,
+                const float* vc, const float* va, float* out, RectFn rect_of, SkipFn skip_above) {
+  constexpr int64_t K = 8 + D, S = kMaxTile * kMaxTile;  // planar state: pixel (ly, lx) at ly * kMaxTile + lx
+  const int64_t tiles_x = (width + tile_size - 1) / tile_size;
+  rd::parallel_for(n_order, n_threads, [&](int64_t j) {
+    const int64_t tile = order[j];
+    const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
+    const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
+    const int64_t start = offs[tile];
+    // T (recovered back to front), Tfin * dL/dalpha, dL/dcolour, the colour behind (gsplat's buffer), last (rel.):
+    // lanes outside the tile keep last = 0, so they never pass the "before the last contributor" test.
+    alignas(32) float T[S], TG[S], gc[D][S], buf[D][S];
+    alignas(32) int32_t last[S];
+    int64_t max_last = start;
+    for (int64_t p = 0; p < S; ++p) {
+      T[p] = 1.0f, TG[p] = 0.0f, last[p] = 0;
+      for (int k = 0; k < D; ++k) gc[k][p] = 0.0f, buf[k][p] = 0.0f;
+    }
+    for (int64_t ly = 0; ly < th; ++ly)
+      for (int64_t lx = 0; lx < tw; ++lx) {
+        const int64_t p = ly * kMaxTile + lx, q = (oy + ly) * width + ox + lx;
+        T[p] = Tf[q];
+        TG[p] = Tf[q] * va[q];
+        last[p] = (int32_t)(ll[q] - start);
+        max_last = std::max(max_last, ll[q]);
+        for (int k = 0; k < D; ++k) gc[k][p] = vc[q * D + k];
+      }
+    const __m256 one = _mm256_set1_ps(1.0f), sign = _mm256_set1_ps(-0.0f), thr = _mm256_set1_ps(0.999f);
+    int32_t x0[kMaxTile], x1[kMaxTile];
+    for (int64_t i = max_last - 1; i >= start; --i) {
+      const int64_t gid = ids[i];
+      const Gauss g = gauss_of(xy, con, op, gid, skip_above);
+      row_spans(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, x0, x1);
+      const __m256i rel = _mm256_set1_epi32((int32_t)(i - start));
+      __m256 cg[D], lcol[D];
+      for (int k = 0; k < D; ++k) {
+        cg[k] = _mm256_set1_ps(col[gid * D + k]);
+        lcol[k] = _mm256_setzero_ps();
+      }
+      // Sums of gx, gy, vs * dx^2, vs * dx * dy, vs * dy^2 (vs = dL/dsigma), vis * dL/dalpha, |gx|, |gy|.
+      __m256 gxs = _mm256_setzero_ps(), gys = gxs, sxx = gxs, sxy = gxs, syy = gxs, sop = gxs, sgx = gxs, sgy = gxs;
+      const __m256 vo = _mm256_set1_ps(g.o), mx = _mm256_set1_ps(g.mx), va_ = _mm256_set1_ps(g.a);
+      const __m256 vb = _mm256_set1_ps(g.b), vcc = _mm256_set1_ps(g.c);
+      for (int64_t ly = 0; ly < th; ++ly) {
+        const uint32_t bits = span_vectors(x0[ly], x1[ly]);
+        if (!bits) continue;
+        const float dyf = g.my - (float)(oy + ly + 0.5);
+        const __m256 dy = _mm256_set1_ps(dyf), cdy = _mm256_set1_ps(g.c * dyf * dyf), bdy = _mm256_set1_ps(g.b * dyf);
+        for (int64_t v = 0; v < 2; ++v) {
+          if (!((bits >> v) & 1)) continue;
+          const int64_t p = ly * kMaxTile + 8 * v;
+          __m256 dx, s, vis, alpha;
+          sigma_vis(mx, va_, pixel_centres(ox + 8 * v), cdy, bdy, dx, s, vis);
+          const __m256 before_last =
+              _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_load_si256((const __m256i*)(last + p)), rel));
+          const __m256 valid = _mm256_and_ps(before_last, contributes(vo, s, vis, alpha));
+          if (_mm256_movemask_ps(valid) == 0) continue;
+          const __m256 ra = _mm256_div_ps(one, _mm256_sub_ps(one, alpha));
+          const __m256 Tn = _mm256_mul_ps(_mm256_load_ps(T + p), _mm256_blendv_ps(one, ra, valid));
+          _mm256_store_ps(T + p, Tn);
+          const __m256 fac = _mm256_and_ps(valid, _mm256_mul_ps(alpha, Tn));
+          __m256 dot_c = _mm256_setzero_ps(), dot_b = dot_c;
+          for (int k = 0; k < D; ++k) {
+            const __m256 gk = _mm256_load_ps(gc[k] + p), bk = _mm256_load_ps(buf[k] + p);
+            lcol[k] = _mm256_fmadd_ps(fac, gk, lcol[k]);
+            dot_c = _mm256_fmadd_ps(cg[k], gk, dot_c);
+            dot_b = _mm256_fmadd_ps(bk, gk, dot_b);
+            _mm256_store_ps(buf[k] + p, _mm256_fmadd_ps(cg[k], fac, bk));  // + 0 on the other lanes
+          }
+          // dL/dalpha = Tfin dL/dA / (1 - alpha) + sum_k (c_k T - buf_k / (1 - alpha)) dL/dC_k
+          const __m256 v_alpha = _mm256_fmadd_ps(Tn, dot_c, _mm256_mul_ps(ra, _mm256_sub_ps(_mm256_load_ps(TG + p), dot_b)));
+          const __m256 raw = _mm256_mul_ps(vo, vis);
+          const __m256 m = _mm256_and_ps(valid, _mm256_cmp_ps(raw, thr, _CMP_LE_OQ));  // alpha not clamped
+          const __m256 vs = _mm256_and_ps(m, _mm256_xor_ps(sign, _mm256_mul_ps(raw, v_alpha)));
+          const __m256 u = _mm256_mul_ps(vs, dx), w = _mm256_mul_ps(vs, dy);
+          sxx = _mm256_fmadd_ps(u, dx, sxx);
+          sxy = _mm256_fmadd_ps(u, dy, sxy);
+          syy = _mm256_fmadd_ps(w, dy, syy);
+          sop = _mm256_add_ps(sop, _mm256_and_ps(m, _mm256_mul_ps(vis, v_alpha)));
+          const __m256 gx = _mm256_fmadd_ps(va_, u, _mm256_mul_ps(vb, w));
+          const __m256 gy = _mm256_fmadd_ps(vb, u, _mm256_mul_ps(vcc, w));
+          sgx = _mm256_add_ps(sgx, _mm256_andnot_ps(sign, gx));
+          sgy = _mm256_add_ps(sgy, _mm256_andnot_ps(sign, gy));
+          gxs = _mm256_add_ps(gxs, gx);
+          gys = _mm256_add_ps(gys, gy);
+        }
+      }
+      float* o = out + i * K;
+      o[0] = hsum(gxs);
+      o[1] = hsum(gys);
+      o[2] = 0.5f * hsum(sxx);
+      o[3] = hsum(sxy);
+      o[4] = 0.5f * hsum(syy);
+      for (int k = 0; k < D; ++k) o[5 + k] = hsum(lcol[k]);
+      o[5 + D] = hsum(sop);
+      o[6 + D] = hsum(sgx);
+      o[7 + D] = hsum(sgy);
+    }
+  });
+}
+
+// FN<D, ...>(args) for the call's channel count D in [1, kMaxD].
+#define RD_AVX2_BY_D(FN, ...)                              \
+  switch (D) {                                             \
+    case 1: return FN<1, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 2: return FN<2, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 3: return FN<3, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 4: return FN<4, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 5: return FN<5, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 6: return FN<6, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    case 7: return FN<7, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+    default: return FN<8, Rect, RectFn, SkipFn>(__VA_ARGS__); \
+  }
+
+// Whether these kernels cover the call (else the caller runs the scalar kernel).
+inline bool covers(int64_t D, int64_t tile_size) { return D >= 1 && D <= kMaxD && tile_size <= kMaxTile; }
 
 template <typename Rect, typename RectFn, typename SkipFn>
 void forward(const float* xy, const float* con, const float* col, const float* op, const float* ext,
              const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width,
              int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
              SkipFn skip_above) {
-  const int64_t tiles_x = (width + tile_size - 1) / tile_size;
-  rd::parallel_for(n_order, n_threads, [&](int64_t j) {
-    const int64_t tile = order[j];
-    const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
-    const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
-    const int64_t npix = tw * th, stride = npix + 8;  // padded: a row's last vector may run 7 lanes past its end
-    std::vector<float> T(stride, 1.0f), acc(D * stride, 0.0f), px(tw + 8);
-    std::vector<int32_t> last(stride, 0), done(stride, 0);
-    for (int64_t lx = 0; lx < tw + 8; ++lx) px[lx] = (float)(ox + lx + 0.5);
-    const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f);
-    int64_t n_done = 0;
-    for (int64_t i = offs[tile]; i < offs[tile + 1] && n_done < npix; ++i) {
-      const int64_t gid = ids[i];
-      const Gauss g{xy[2 * gid], xy[2 * gid + 1], con[3 * gid], con[3 * gid + 1], con[3 * gid + 2], op[gid],
-                    skip_above(op[gid])};
-      const Rect r = rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th);
-      const __m256i rel = _mm256_set1_epi32((int32_t)(i + 1 - offs[tile]));
-      __m256 cg[kMaxD];
-      for (int64_t k = 0; k < D; ++k) cg[k] = _mm256_set1_ps(col[gid * D + k]);
-      for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
-        const float dy = g.my - (float)(oy + ly + 0.5);
-        int64_t x0 = r.x0, x1 = r.x1;
-        if (!row_span(g, dy, ox, x0, x1)) continue;
-        for (int64_t x = x0; x <= x1; x += 8) {
-          const int64_t p = ly * tw + x;
-          __m256 dx, s, vis, alpha;
-          sigma_vis(g, _mm256_loadu_ps(px.data() + x), dy, dx, s, vis);
-          const __m256 not_done = _mm256_castsi256_ps(
-              _mm256_cmpeq_epi32(_mm256_loadu_si256((const __m256i*)(done.data() + p)), _mm256_setzero_si256()));
-          const __m256 valid = _mm256_and_ps(_mm256_and_ps(lane_mask(x1 + 1 - x), not_done), contributes(g, s, vis, alpha));
-          if (_mm256_movemask_ps(valid) == 0) continue;
-          const __m256 Tv = _mm256_loadu_ps(T.data() + p);
-          const __m256 next_T = _mm256_mul_ps(Tv, _mm256_sub_ps(one, alpha));
-          const __m256 stop = _mm256_and_ps(valid, _mm256_cmp_ps(next_T, eps, _CMP_LE_OQ));
-          const __m256 use = _mm256_andnot_ps(stop, valid);
-          const int stop_bits = _mm256_movemask_ps(stop);
-          if (stop_bits) {
-            n_done += __builtin_popcount(stop_bits);
-            const __m256i d = _mm256_loadu_si256((const __m256i*)(done.data() + p));
-            _mm256_storeu_si256((__m256i*)(done.data() + p), _mm256_or_si256(d, _mm256_castps_si256(stop)));
-          }
-          const __m256 w = _mm256_mul_ps(alpha, Tv);
-          for (int64_t k = 0; k < D; ++k) {
-            float* ak = acc.data() + k * stride + p;
-            const __m256 av = _mm256_loadu_ps(ak);
-            _mm256_storeu_ps(ak, _mm256_blendv_ps(av, _mm256_add_ps(av, _mm256_mul_ps(w, cg[k])), use));
-          }
-          _mm256_storeu_ps(T.data() + p, _mm256_blendv_ps(Tv, next_T, use));
-          const __m256i lv = _mm256_loadu_si256((const __m256i*)(last.data() + p));
-          _mm256_storeu_si256((__m256i*)(last.data() + p),
-                              _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(lv), _mm256_castsi256_ps(rel), use)));
-        }
-      }
-    }
-    for (int64_t ly = 0; ly < th; ++ly)
-      for (int64_t lx = 0; lx < tw; ++lx) {
-        const int64_t p = ly * tw + lx, q = (oy + ly) * width + ox + lx;
-        oT[q] = T[p];
-        ol[q] = offs[tile] + last[p];
-        for (int64_t k = 0; k < D; ++k) oc[q * D + k] = acc[k * stride + p];
-      }
-  });
+  RD_AVX2_BY_D(forward_d, xy, con, col, op, ext, offs, ids, order, n_order, width, height, tile_size, n_threads, oc, oT,
+               ol, rect_of, skip_above)
 }
 
 template <typename Rect, typename RectFn, typename SkipFn>
@@ -162,98 +357,8 @@ void backward(const float* xy, const float* con, const float* col, const float* 
               const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D,
               int64_t width, int64_t height, int64_t tile_size, int64_t n_threads, const float* Tf, const int64_t* ll,
               const float* vc, const float* va, float* out, RectFn rect_of, SkipFn skip_above) {
-  const int64_t K = 8 + D;
-  const int64_t tiles_x = (width + tile_size - 1) / tile_size;
-  rd::parallel_for(n_order, n_threads, [&](int64_t j) {
-    const int64_t tile = order[j];
-    const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
-    const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
-    const int64_t npix = tw * th, stride = npix + 8;
-    std::vector<float> T(stride, 1.0f), Tfin(stride, 1.0f), ga(stride, 0.0f), gc(D * stride, 0.0f);
-    std::vector<float> buf(D * stride, 0.0f), px(tw + 8);
-    std::vector<int32_t> last(stride, 0);
-    for (int64_t lx = 0; lx < tw + 8; ++lx) px[lx] = (float)(ox + lx + 0.5);
-    int64_t max_last = offs[tile];
-    for (int64_t ly = 0; ly < th; ++ly)
-      for (int64_t lx = 0; lx < tw; ++lx) {
-        const int64_t p = ly * tw + lx, q = (oy + ly) * width + ox + lx;
-        T[p] = Tfin[p] = Tf[q];
-        last[p] = (int32_t)(ll[q] - offs[tile]);
-        max_last = std::max(max_last, ll[q]);
-        ga[p] = va[q];
-        for (int64_t k = 0; k < D; ++k) gc[k * stride + p] = vc[q * D + k];
-      }
-    const __m256 one = _mm256_set1_ps(1.0f), half = _mm256_set1_ps(0.5f);
-    const __m256 sign = _mm256_set1_ps(-0.0f);
-    for (int64_t i = max_last - 1; i >= offs[tile]; --i) {
-      const int64_t gid = ids[i];
-      const Gauss g{xy[2 * gid], xy[2 * gid + 1], con[3 * gid], con[3 * gid + 1], con[3 * gid + 2], op[gid],
-                    skip_above(op[gid])};
-      const Rect r = rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th);
-      const __m256i rel = _mm256_set1_epi32((int32_t)(i - offs[tile]));
-      __m256 cg[kMaxD], lcol[kMaxD];
-      for (int64_t k = 0; k < D; ++k) {
-        cg[k] = _mm256_set1_ps(col[gid * D + k]);
-        lcol[k] = _mm256_setzero_ps();
-      }
-      __m256 l0 = _mm256_setzero_ps(), l1 = l0, l2 = l0, l3 = l0, l4 = l0, lop = l0, la0 = l0, la1 = l0;
-      const __m256 vo = _mm256_set1_ps(g.o), va_ = _mm256_set1_ps(g.a), vb = _mm256_set1_ps(g.b);
-      const __m256 vcc = _mm256_set1_ps(g.c);
-      for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
-        const float dyf = g.my - (float)(oy + ly + 0.5);
-        const __m256 dy = _mm256_set1_ps(dyf);
-        int64_t x0 = r.x0, x1 = r.x1;
-        if (!row_span(g, dyf, ox, x0, x1)) continue;
-        for (int64_t x = x0; x <= x1; x += 8) {
-          const int64_t p = ly * tw + x;
-          __m256 dx, s, vis, alpha;
-          sigma_vis(g, _mm256_loadu_ps(px.data() + x), dyf, dx, s, vis);
-          const __m256 before_last = _mm256_castsi256_ps(
-              _mm256_cmpgt_epi32(_mm256_loadu_si256((const __m256i*)(last.data() + p)), rel));
-          const __m256 valid =
-              _mm256_and_ps(_mm256_and_ps(lane_mask(x1 + 1 - x), before_last), contributes(g, s, vis, alpha));
-          if (_mm256_movemask_ps(valid) == 0) continue;
-          const __m256 ra = _mm256_div_ps(one, _mm256_sub_ps(one, alpha));
-          const __m256 Told = _mm256_loadu_ps(T.data() + p);
-          const __m256 Tn = _mm256_mul_ps(Told, ra);
-          _mm256_storeu_ps(T.data() + p, _mm256_blendv_ps(Told, Tn, valid));
-          const __m256 fac = _mm256_mul_ps(alpha, Tn);
-          __m256 v_alpha = _mm256_mul_ps(_mm256_mul_ps(_mm256_loadu_ps(Tfin.data() + p), ra), _mm256_loadu_ps(ga.data() + p));
-          for (int64_t k = 0; k < D; ++k) {
-            const __m256 gk = _mm256_loadu_ps(gc.data() + k * stride + p);
-            float* bp = buf.data() + k * stride + p;
-            const __m256 bk = _mm256_loadu_ps(bp);
-            lcol[k] = _mm256_add_ps(lcol[k], _mm256_and_ps(valid, _mm256_mul_ps(fac, gk)));
-            v_alpha = _mm256_add_ps(v_alpha, _mm256_mul_ps(_mm256_sub_ps(_mm256_mul_ps(cg[k], Tn), _mm256_mul_ps(bk, ra)), gk));
-            _mm256_storeu_ps(bp, _mm256_blendv_ps(bk, _mm256_add_ps(bk, _mm256_mul_ps(cg[k], fac)), valid));
-          }
-          const __m256 raw = _mm256_mul_ps(vo, vis);
-          const __m256 m = _mm256_and_ps(valid, _mm256_cmp_ps(raw, _mm256_set1_ps(0.999f), _CMP_LE_OQ));
-          const __m256 v_sigma = _mm256_xor_ps(sign, _mm256_mul_ps(raw, v_alpha));
-          const __m256 gx = _mm256_mul_ps(v_sigma, _mm256_fmadd_ps(va_, dx, _mm256_mul_ps(vb, dy)));
-          const __m256 gy = _mm256_mul_ps(v_sigma, _mm256_fmadd_ps(vb, dx, _mm256_mul_ps(vcc, dy)));
-          l0 = _mm256_add_ps(l0, _mm256_and_ps(m, gx));
-          l1 = _mm256_add_ps(l1, _mm256_and_ps(m, gy));
-          l2 = _mm256_add_ps(l2, _mm256_and_ps(m, _mm256_mul_ps(_mm256_mul_ps(half, v_sigma), _mm256_mul_ps(dx, dx))));
-          l3 = _mm256_add_ps(l3, _mm256_and_ps(m, _mm256_mul_ps(v_sigma, _mm256_mul_ps(dx, dy))));
-          l4 = _mm256_add_ps(l4, _mm256_and_ps(m, _mm256_mul_ps(_mm256_mul_ps(half, v_sigma), _mm256_mul_ps(dy, dy))));
-          lop = _mm256_add_ps(lop, _mm256_and_ps(m, _mm256_mul_ps(vis, v_alpha)));
-          la0 = _mm256_add_ps(la0, _mm256_and_ps(m, _mm256_andnot_ps(sign, gx)));
-          la1 = _mm256_add_ps(la1, _mm256_and_ps(m, _mm256_andnot_ps(sign, gy)));
-        }
-      }
-      float* o = out + i * K;
-      o[0] = hsum(l0);
-      o[1] = hsum(l1);
-      o[2] = hsum(l2);
-      o[3] = hsum(l3);
-      o[4] = hsum(l4);
-      for (int64_t k = 0; k < D; ++k) o[5 + k] = hsum(lcol[k]);
-      o[5 + D] = hsum(lop);
-      o[6 + D] = hsum(la0);
-      o[7 + D] = hsum(la1);
-    }
-  });
+  RD_AVX2_BY_D(backward_d, xy, con, col, op, ext, offs, ids, order, n_order, width, height, tile_size, n_threads, Tf, ll,
+               vc, va, out, rect_of, skip_above)
 }
 
 }  // namespace rd_avx2
