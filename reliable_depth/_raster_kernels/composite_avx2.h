@@ -150,15 +150,16 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
   constexpr int64_t P = 6 + D;  // per Gaussian of a tile: mx, my, a, b, c, o, colour
   rd::parallel_for(n_order, n_threads, [&](int64_t j) {
     thread_local std::vector<float> par;
-    thread_local std::vector<uint8_t> cover;  // [row][Gaussian]: bits of the row's vectors it reaches
+    thread_local std::vector<int32_t> lists;  // per (row, vector): the tile's Gaussians that reach it, in depth order
     const int64_t tile = order[j];
     const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
     const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
     const int64_t nv = (tw + 7) / 8, start = offs[tile], n = offs[tile + 1] - start;
     par.resize(P * n);
-    cover.resize(th * n);
+    lists.resize(th * nv * n);
     float* const pr = par.data();
-    uint8_t* const cv = cover.data();
+    int32_t* const ls = lists.data();
+    int64_t counts[kMaxTile * 2] = {};
     int32_t x0[kMaxTile], x1[kMaxTile];
     for (int64_t i = 0; i < n; ++i) {
       const int64_t gid = ids[start + i];
@@ -167,12 +168,18 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
       p[0] = g.mx, p[1] = g.my, p[2] = g.a, p[3] = g.b, p[4] = g.c, p[5] = g.o;
       for (int k = 0; k < D; ++k) p[6 + k] = col[gid * D + k];
       row_spans(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, x0, x1);
-      for (int64_t ly = 0; ly < th; ++ly) cv[ly * n + i] = (uint8_t)span_vectors(x0[ly], x1[ly]);
+      for (int64_t ly = 0; ly < th; ++ly) {
+        const uint32_t bits = span_vectors(x0[ly], x1[ly]);
+        for (int64_t v = 0; v < nv; ++v) {  // branch-free: written always, counted where it reaches
+          const int64_t l = ly * nv + v;
+          ls[l * n + counts[l]] = (int32_t)i;
+          counts[l] += (bits >> v) & 1;
+        }
+      }
     }
     const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
     for (int64_t ly = 0; ly < th; ++ly) {
       const __m256 py = _mm256_set1_ps((float)(oy + ly + 0.5));
-      const uint8_t* row = cv + ly * n;
       for (int64_t v = 0; v < nv; ++v) {
         const __m256 px = pixel_centres(ox + 8 * v);
         // Lanes past the tile's width start stopped: they never contribute.
@@ -182,9 +189,11 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
         __m256 acc[D];
         for (int k = 0; k < D; ++k) acc[k] = zero;
         __m256i last = _mm256_setzero_si256();
-        const uint8_t bit = (uint8_t)(1u << v);
-        for (int64_t i = 0; i < n; ++i) {
-          if (!(row[i] & bit)) continue;
+        const int32_t* list = ls + (ly * nv + v) * n;
+        const int64_t count = counts[ly * nv + v];
+        // No branch on the lanes' decisions (only on a stop, rare): the next Gaussians' exp overlap this one's.
+        for (int64_t t = 0; t < count; ++t) {
+          const int32_t i = list[t];
           const float* p = pr + P * i;
           const __m256 dy = _mm256_sub_ps(_mm256_broadcast_ss(p + 1), py);
           const __m256 cdy = _mm256_mul_ps(_mm256_mul_ps(_mm256_broadcast_ss(p + 4), dy), dy);
@@ -192,7 +201,6 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
           __m256 dx, s, vis, alpha;
           sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 2), px, cdy, bdy, dx, s, vis);
           const __m256 valid = _mm256_andnot_ps(done, contributes(_mm256_broadcast_ss(p + 5), s, vis, alpha));
-          if (_mm256_movemask_ps(valid) == 0) continue;
           const __m256 next_T = _mm256_mul_ps(T, _mm256_sub_ps(one, alpha));
           const __m256 stop = _mm256_and_ps(valid, _mm256_cmp_ps(next_T, eps, _CMP_LE_OQ));
           const __m256 use = _mm256_andnot_ps(stop, valid);
@@ -201,21 +209,21 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
           for (int k = 0; k < D; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_mul_ps(w, _mm256_broadcast_ss(p + 6 + k)));
           T = _mm256_blendv_ps(T, next_T, use);
           last = _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(last),
-                                                      _mm256_castsi256_ps(_mm256_set1_epi32((int32_t)(i + 1))), use));
+                                                      _mm256_castsi256_ps(_mm256_set1_epi32(i + 1)), use));
           if (_mm256_movemask_ps(stop)) {
             done = _mm256_or_ps(done, stop);
             if (_mm256_movemask_ps(done) == 0xFF) break;
           }
         }
         alignas(32) float Ts[8], as[D][8];
-        alignas(32) int32_t ls[8];
+        alignas(32) int32_t Ls[8];
         _mm256_store_ps(Ts, T);
-        _mm256_store_si256((__m256i*)ls, last);
+        _mm256_store_si256((__m256i*)Ls, last);
         for (int k = 0; k < D; ++k) _mm256_store_ps(as[k], acc[k]);
         for (int64_t t = 0; t < 8 && 8 * v + t < tw; ++t) {
           const int64_t q = (oy + ly) * width + ox + 8 * v + t;
           oT[q] = Ts[t];
-          ol[q] = start + ls[t];
+          ol[q] = start + Ls[t];
           for (int k = 0; k < D; ++k) oc[q * D + k] = as[k][t];
         }
       }
@@ -269,20 +277,25 @@ void backward_d(const float* xy, const float* con, const float* col, const float
       __m256 gxs = _mm256_setzero_ps(), gys = gxs, sxx = gxs, sxy = gxs, syy = gxs, sop = gxs, sgx = gxs, sgy = gxs;
       const __m256 vo = _mm256_set1_ps(g.o), mx = _mm256_set1_ps(g.mx), va_ = _mm256_set1_ps(g.a);
       const __m256 vb = _mm256_set1_ps(g.b), vcc = _mm256_set1_ps(g.c);
+      int32_t vec_p[kMaxTile * 2];  // the vectors it reaches (their first pixel), listed without a branch
+      int64_t n_vec = 0;
       for (int64_t ly = 0; ly < th; ++ly) {
         const uint32_t bits = span_vectors(x0[ly], x1[ly]);
-        if (!bits) continue;
-        const float dyf = g.my - (float)(oy + ly + 0.5);
-        const __m256 dy = _mm256_set1_ps(dyf), cdy = _mm256_set1_ps(g.c * dyf * dyf), bdy = _mm256_set1_ps(g.b * dyf);
-        for (int64_t v = 0; v < 2; ++v) {
-          if (!((bits >> v) & 1)) continue;
-          const int64_t p = ly * kMaxTile + 8 * v;
+        vec_p[n_vec] = (int32_t)(ly * kMaxTile);
+        n_vec += bits & 1;
+        vec_p[n_vec] = (int32_t)(ly * kMaxTile + 8);
+        n_vec += (bits >> 1) & 1;
+      }
+      {
+        for (int64_t e = 0; e < n_vec; ++e) {
+          const int64_t p = vec_p[e], ly = p / kMaxTile;
+          const float dyf = g.my - (float)(oy + ly + 0.5);
+          const __m256 dy = _mm256_set1_ps(dyf), cdy = _mm256_set1_ps(g.c * dyf * dyf), bdy = _mm256_set1_ps(g.b * dyf);
           __m256 dx, s, vis, alpha;
-          sigma_vis(mx, va_, pixel_centres(ox + 8 * v), cdy, bdy, dx, s, vis);
+          sigma_vis(mx, va_, pixel_centres(ox + p % kMaxTile), cdy, bdy, dx, s, vis);
           const __m256 before_last =
               _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_load_si256((const __m256i*)(last + p)), rel));
           const __m256 valid = _mm256_and_ps(before_last, contributes(vo, s, vis, alpha));
-          if (_mm256_movemask_ps(valid) == 0) continue;
           const __m256 ra = _mm256_div_ps(one, _mm256_sub_ps(one, alpha));
           const __m256 Tn = _mm256_mul_ps(_mm256_load_ps(T + p), _mm256_blendv_ps(one, ra, valid));
           _mm256_store_ps(T + p, Tn);
