@@ -56,28 +56,27 @@ struct Gauss {
   float mx, my, a, b, c, o, sigma_max;
 };
 
-// Per row ly in [0, kMaxTile): the local pixels [x0[ly], x1[ly]] of the Gaussian's rectangle r whose sigma can be
-// <= sigma_max, i.e. the solutions of 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= sigma_max (dx = mx - px, dy = my - py),
-// in float64 and widened by a pixel each side so rounding never drops a pixel the rules keep; x0 > x1 where the row
-// has none. Four rows per vector of doubles. A conic that is not an ellipse (a <= 0) keeps the rectangle.
+// Which vectors of eight pixels (aligned to the tile) the Gaussian reaches, as row masks: bit ly of m[v] is set
+// when row ly has pixels in vector v whose sigma can be <= sigma_max. Per row, the pixels of the Gaussian's
+// rectangle r solving 0.5 a dx^2 + b dy dx + 0.5 c dy^2 <= sigma_max (dx = mx - px, dy = my - py), in float64 and
+// widened by a pixel each side so rounding never drops a pixel the rules keep; four rows per vector of doubles. Every
+// pixel outside these vectors the rules skip anyway, so the masks only save work. A conic that is not an ellipse
+// (a <= 0) keeps the rectangle.
 template <typename Rect>
-inline void row_spans(const Gauss& g, const Rect& r, int64_t ox, int64_t oy, int32_t* x0, int32_t* x1) {
-  for (int64_t ly = 0; ly < kMaxTile; ++ly) {
-    x0[ly] = 1;
-    x1[ly] = 0;
-  }
-  if (r.x0 > r.x1) return;
+inline void reach_masks(const Gauss& g, const Rect& r, int64_t ox, int64_t oy, uint32_t m[2]) {
+  m[0] = m[1] = 0;
+  if (r.x0 > r.x1 || r.y0 > r.y1) return;
+  const uint32_t rows = ((2u << r.y1) - 1u) & ~((1u << r.y0) - 1u);
   if (!(g.a > 0)) {
-    for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
-      x0[ly] = (int32_t)r.x0;
-      x1[ly] = (int32_t)r.x1;
-    }
+    for (int v = 0; v < 2; ++v) m[v] = (r.x0 <= 8 * v + 7 && r.x1 >= 8 * v) ? rows : 0u;
     return;
   }
   const __m256d b = _mm256_set1_pd(g.b), c = _mm256_set1_pd(g.c), a = _mm256_set1_pd(g.a);
   const __m256d inv_a = _mm256_set1_pd(1.0 / g.a), two_smax = _mm256_set1_pd(2.0 * g.sigma_max);
   const __m256d base = _mm256_set1_pd((double)g.mx - 0.5 - (double)ox), zero = _mm256_setzero_pd();
   const __m256d lo_rect = _mm256_set1_pd((double)r.x0), hi_rect = _mm256_set1_pd((double)r.x1);
+  const __m256d one = _mm256_set1_pd(1.0), seven = _mm256_set1_pd(7.0), eight = _mm256_set1_pd(8.0);
+  const __m256d fifteen = _mm256_set1_pd(15.0);
   for (int64_t ly = r.y0; ly <= r.y1; ly += 4) {
     alignas(16) float dyf[4];
     for (int q = 0; q < 4; ++q) dyf[q] = g.my - (float)(oy + ly + q + 0.5);
@@ -85,33 +84,26 @@ inline void row_spans(const Gauss& g, const Rect& r, int64_t ox, int64_t oy, int
     const __m256d bdy = _mm256_mul_pd(b, dy);
     const __m256d disc = _mm256_sub_pd(_mm256_mul_pd(bdy, bdy),
                                        _mm256_mul_pd(a, _mm256_sub_pd(_mm256_mul_pd(_mm256_mul_pd(c, dy), dy), two_smax)));
-    const __m256d ok = _mm256_cmp_pd(disc, zero, _CMP_GE_OQ);  // NaN: none (sigma is NaN there, the rules skip it)
     const __m256d root = _mm256_sqrt_pd(_mm256_max_pd(disc, zero));
     // dx_hi = (-bdy + root) / a, dx_lo = (-bdy - root) / a; px - 0.5 - ox in [mx - dx_hi, mx - dx_lo].
     const __m256d dx_hi = _mm256_mul_pd(_mm256_sub_pd(root, bdy), inv_a);
     const __m256d dx_lo = _mm256_mul_pd(_mm256_sub_pd(_mm256_sub_pd(zero, bdy), root), inv_a);
-    __m256d lo = _mm256_sub_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_hi), _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC),
-                               _mm256_set1_pd(1.0));
-    __m256d hi = _mm256_add_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_lo), _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC),
-                               _mm256_set1_pd(1.0));
-    lo = _mm256_min_pd(_mm256_max_pd(lo, lo_rect), _mm256_add_pd(hi_rect, _mm256_set1_pd(1.0)));  // NaN -> rect
-    hi = _mm256_max_pd(_mm256_min_pd(hi, hi_rect), _mm256_sub_pd(lo_rect, _mm256_set1_pd(1.0)));
-    alignas(16) int32_t l4[4], h4[4];
-    _mm_store_si128((__m128i*)l4, _mm256_cvtpd_epi32(lo));
-    _mm_store_si128((__m128i*)h4, _mm256_cvtpd_epi32(hi));
-    const int okb = _mm256_movemask_pd(ok);
-    for (int q = 0; q < 4 && ly + q <= r.y1; ++q) {
-      if (!((okb >> q) & 1)) continue;
-      x0[ly + q] = l4[q];
-      x1[ly + q] = h4[q];
-    }
+    const __m256d lo = _mm256_max_pd(
+        _mm256_sub_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_hi), _MM_FROUND_TO_POS_INF | _MM_FROUND_NO_EXC), one),
+        lo_rect);
+    const __m256d hi = _mm256_min_pd(
+        _mm256_add_pd(_mm256_round_pd(_mm256_sub_pd(base, dx_lo), _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC), one),
+        hi_rect);
+    // disc < 0 or NaN: no pixel (sigma is NaN where the conic is, and the rules skip it).
+    const __m256d row = _mm256_and_pd(_mm256_cmp_pd(disc, zero, _CMP_GE_OQ), _mm256_cmp_pd(lo, hi, _CMP_LE_OQ));
+    const __m256d v0 = _mm256_and_pd(row, _mm256_cmp_pd(lo, seven, _CMP_LE_OQ));
+    const __m256d v1 = _mm256_and_pd(row, _mm256_and_pd(_mm256_cmp_pd(lo, fifteen, _CMP_LE_OQ),
+                                                        _mm256_cmp_pd(hi, eight, _CMP_GE_OQ)));
+    m[0] |= (uint32_t)_mm256_movemask_pd(_mm256_and_pd(v0, _mm256_cmp_pd(hi, zero, _CMP_GE_OQ))) << ly;
+    m[1] |= (uint32_t)_mm256_movemask_pd(v1) << ly;
   }
-}
-
-// Bits of the vectors (eight pixels each, aligned to the tile) that the span [x0, x1] reaches.
-inline uint32_t span_vectors(int32_t x0, int32_t x1) {
-  if (x0 > x1) return 0;
-  return ((2u << (x1 >> 3)) - 1u) & ~((1u << (x0 >> 3)) - 1u);
+  m[0] &= rows;
+  m[1] &= rows;
 }
 
 inline __m256 pixel_centres(int64_t x) {  // (float)(x + lane + 0.5) of the eight lanes
@@ -147,39 +139,47 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
                int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
                SkipFn skip_above) {
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
-  constexpr int64_t P = 6 + D;  // per Gaussian of a tile: mx, my, a, b, c, o, colour
+  constexpr int64_t P = 4 + D + 2 * kMaxTile;  // per Gaussian of a tile: mx, a, o, -, colour, c dy^2 and b dy per row
   rd::parallel_for(n_order, n_threads, [&](int64_t j) {
     thread_local std::vector<float> par;
-    thread_local std::vector<int32_t> lists;  // per (row, vector): the tile's Gaussians that reach it, in depth order
+    // Per vector column v: the tile's Gaussians that reach it (depth order) and the rows they reach there, which are
+    // one interval (the ellipse cut by a vertical strip is convex; an interval covering the masks' bits in any case).
+    thread_local std::vector<int32_t> lists;
     const int64_t tile = order[j];
     const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
     const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
     const int64_t nv = (tw + 7) / 8, start = offs[tile], n = offs[tile + 1] - start;
     par.resize(P * n);
-    lists.resize(th * nv * n);
+    lists.resize(2 * 2 * n);
     float* const pr = par.data();
     int32_t* const ls = lists.data();
-    int64_t counts[kMaxTile * 2] = {};
-    int32_t x0[kMaxTile], x1[kMaxTile];
+    int64_t counts[2] = {0, 0};
+    alignas(32) float py[kMaxTile];
+    for (int64_t ly = 0; ly < kMaxTile; ++ly) py[ly] = (float)(oy + ly + 0.5);
     for (int64_t i = 0; i < n; ++i) {
       const int64_t gid = ids[start + i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
+      uint32_t m[2];
+      reach_masks(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, m);
+      if (!(m[0] | m[1])) continue;
       float* p = pr + P * i;
-      p[0] = g.mx, p[1] = g.my, p[2] = g.a, p[3] = g.b, p[4] = g.c, p[5] = g.o;
-      for (int k = 0; k < D; ++k) p[6 + k] = col[gid * D + k];
-      row_spans(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, x0, x1);
-      for (int64_t ly = 0; ly < th; ++ly) {
-        const uint32_t bits = span_vectors(x0[ly], x1[ly]);
-        for (int64_t v = 0; v < nv; ++v) {  // branch-free: written always, counted where it reaches
-          const int64_t l = ly * nv + v;
-          ls[l * n + counts[l]] = (int32_t)i;
-          counts[l] += (bits >> v) & 1;
-        }
+      p[0] = g.mx, p[1] = g.a, p[2] = g.o;
+      for (int k = 0; k < D; ++k) p[4 + k] = col[gid * D + k];
+      const __m256 c = _mm256_set1_ps(g.c), b = _mm256_set1_ps(g.b), my = _mm256_set1_ps(g.my);
+      for (int64_t ly = 0; ly < kMaxTile; ly += 8) {  // the scalar c * dy * dy and b * dy, eight rows at a time
+        const __m256 dy = _mm256_sub_ps(my, _mm256_load_ps(py + ly));
+        _mm256_storeu_ps(p + 4 + D + ly, _mm256_mul_ps(_mm256_mul_ps(c, dy), dy));
+        _mm256_storeu_ps(p + 4 + D + kMaxTile + ly, _mm256_mul_ps(b, dy));
+      }
+      for (int v = 0; v < 2; ++v) {
+        if (!m[v]) continue;
+        int32_t* e = ls + 2 * (v * n + counts[v]++);
+        e[0] = (int32_t)i;
+        e[1] = (__builtin_ctz(m[v]) << 8) | (31 - __builtin_clz(m[v]));
       }
     }
     const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
     for (int64_t ly = 0; ly < th; ++ly) {
-      const __m256 py = _mm256_set1_ps((float)(oy + ly + 0.5));
       for (int64_t v = 0; v < nv; ++v) {
         const __m256 px = pixel_centres(ox + 8 * v);
         // Lanes past the tile's width start stopped: they never contribute.
@@ -189,24 +189,23 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
         __m256 acc[D];
         for (int k = 0; k < D; ++k) acc[k] = zero;
         __m256i last = _mm256_setzero_si256();
-        const int32_t* list = ls + (ly * nv + v) * n;
-        const int64_t count = counts[ly * nv + v];
+        const int32_t* list = ls + 2 * v * n;
+        const int64_t count = counts[v];
         // No branch on the lanes' decisions (only on a stop, rare): the next Gaussians' exp overlap this one's.
         for (int64_t t = 0; t < count; ++t) {
-          const int32_t i = list[t];
+          const int32_t i = list[2 * t], rows = list[2 * t + 1];
+          if (ly < (rows >> 8) || ly > (rows & 0xFF)) continue;
           const float* p = pr + P * i;
-          const __m256 dy = _mm256_sub_ps(_mm256_broadcast_ss(p + 1), py);
-          const __m256 cdy = _mm256_mul_ps(_mm256_mul_ps(_mm256_broadcast_ss(p + 4), dy), dy);
-          const __m256 bdy = _mm256_mul_ps(_mm256_broadcast_ss(p + 3), dy);
           __m256 dx, s, vis, alpha;
-          sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 2), px, cdy, bdy, dx, s, vis);
-          const __m256 valid = _mm256_andnot_ps(done, contributes(_mm256_broadcast_ss(p + 5), s, vis, alpha));
+          sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 1), px, _mm256_broadcast_ss(p + 4 + D + ly),
+                    _mm256_broadcast_ss(p + 4 + D + kMaxTile + ly), dx, s, vis);
+          const __m256 valid = _mm256_andnot_ps(done, contributes(_mm256_broadcast_ss(p + 2), s, vis, alpha));
           const __m256 next_T = _mm256_mul_ps(T, _mm256_sub_ps(one, alpha));
           const __m256 stop = _mm256_and_ps(valid, _mm256_cmp_ps(next_T, eps, _CMP_LE_OQ));
           const __m256 use = _mm256_andnot_ps(stop, valid);
           // w = 0 on the other lanes: acc + 0 * c is acc (colours are finite), as the rule's skip leaves it.
           const __m256 w = _mm256_and_ps(use, _mm256_mul_ps(alpha, T));
-          for (int k = 0; k < D; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_mul_ps(w, _mm256_broadcast_ss(p + 6 + k)));
+          for (int k = 0; k < D; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_mul_ps(w, _mm256_broadcast_ss(p + 4 + k)));
           T = _mm256_blendv_ps(T, next_T, use);
           last = _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(last),
                                                       _mm256_castsi256_ps(_mm256_set1_epi32(i + 1)), use));
@@ -243,14 +242,15 @@ void backward_d(const float* xy, const float* con, const float* col, const float
     const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
     const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
     const int64_t start = offs[tile];
-    // T (recovered back to front), Tfin * dL/dalpha, dL/dcolour, the colour behind (gsplat's buffer), last (rel.):
-    // lanes outside the tile keep last = 0, so they never pass the "before the last contributor" test.
-    alignas(32) float T[S], TG[S], gc[D][S], buf[D][S];
+    // T (recovered back to front), Tfin * dL/dalpha, dL/dcolour, last (relative) and, of the colour behind the
+    // Gaussian (gsplat's buffer), only its dot product with dL/dcolour: the one way the buffer enters dL/dalpha.
+    // Lanes outside the tile keep last = 0, so they never pass the "before the last contributor" test.
+    alignas(32) float T[S], TG[S], gc[D][S], bdot[S];
     alignas(32) int32_t last[S];
     int64_t max_last = start;
     for (int64_t p = 0; p < S; ++p) {
-      T[p] = 1.0f, TG[p] = 0.0f, last[p] = 0;
-      for (int k = 0; k < D; ++k) gc[k][p] = 0.0f, buf[k][p] = 0.0f;
+      T[p] = 1.0f, TG[p] = 0.0f, bdot[p] = 0.0f, last[p] = 0;
+      for (int k = 0; k < D; ++k) gc[k][p] = 0.0f;
     }
     for (int64_t ly = 0; ly < th; ++ly)
       for (int64_t lx = 0; lx < tw; ++lx) {
@@ -262,11 +262,13 @@ void backward_d(const float* xy, const float* con, const float* col, const float
         for (int k = 0; k < D; ++k) gc[k][p] = vc[q * D + k];
       }
     const __m256 one = _mm256_set1_ps(1.0f), sign = _mm256_set1_ps(-0.0f), thr = _mm256_set1_ps(0.999f);
-    int32_t x0[kMaxTile], x1[kMaxTile];
+    float py[kMaxTile];
+    for (int64_t ly = 0; ly < kMaxTile; ++ly) py[ly] = (float)(oy + ly + 0.5);
     for (int64_t i = max_last - 1; i >= start; --i) {
       const int64_t gid = ids[i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
-      row_spans(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, x0, x1);
+      uint32_t m[2];
+      reach_masks(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, m);
       const __m256i rel = _mm256_set1_epi32((int32_t)(i - start));
       __m256 cg[D], lcol[D];
       for (int k = 0; k < D; ++k) {
@@ -277,19 +279,14 @@ void backward_d(const float* xy, const float* con, const float* col, const float
       __m256 gxs = _mm256_setzero_ps(), gys = gxs, sxx = gxs, sxy = gxs, syy = gxs, sop = gxs, sgx = gxs, sgy = gxs;
       const __m256 vo = _mm256_set1_ps(g.o), mx = _mm256_set1_ps(g.mx), va_ = _mm256_set1_ps(g.a);
       const __m256 vb = _mm256_set1_ps(g.b), vcc = _mm256_set1_ps(g.c);
-      int32_t vec_p[kMaxTile * 2];  // the vectors it reaches (their first pixel), listed without a branch
+      int32_t vec_p[kMaxTile * 2];  // the vectors it reaches (their first pixel)
       int64_t n_vec = 0;
-      for (int64_t ly = 0; ly < th; ++ly) {
-        const uint32_t bits = span_vectors(x0[ly], x1[ly]);
-        vec_p[n_vec] = (int32_t)(ly * kMaxTile);
-        n_vec += bits & 1;
-        vec_p[n_vec] = (int32_t)(ly * kMaxTile + 8);
-        n_vec += (bits >> 1) & 1;
-      }
+      for (int v = 0; v < 2; ++v)
+        for (uint32_t bits = m[v]; bits; bits &= bits - 1) vec_p[n_vec++] = __builtin_ctz(bits) * kMaxTile + 8 * v;
       {
         for (int64_t e = 0; e < n_vec; ++e) {
           const int64_t p = vec_p[e], ly = p / kMaxTile;
-          const float dyf = g.my - (float)(oy + ly + 0.5);
+          const float dyf = g.my - py[ly];
           const __m256 dy = _mm256_set1_ps(dyf), cdy = _mm256_set1_ps(g.c * dyf * dyf), bdy = _mm256_set1_ps(g.b * dyf);
           __m256 dx, s, vis, alpha;
           sigma_vis(mx, va_, pixel_centres(ox + p % kMaxTile), cdy, bdy, dx, s, vis);
@@ -300,16 +297,16 @@ void backward_d(const float* xy, const float* con, const float* col, const float
           const __m256 Tn = _mm256_mul_ps(_mm256_load_ps(T + p), _mm256_blendv_ps(one, ra, valid));
           _mm256_store_ps(T + p, Tn);
           const __m256 fac = _mm256_and_ps(valid, _mm256_mul_ps(alpha, Tn));
-          __m256 dot_c = _mm256_setzero_ps(), dot_b = dot_c;
+          __m256 dot_c = _mm256_setzero_ps();
           for (int k = 0; k < D; ++k) {
-            const __m256 gk = _mm256_load_ps(gc[k] + p), bk = _mm256_load_ps(buf[k] + p);
+            const __m256 gk = _mm256_load_ps(gc[k] + p);
             lcol[k] = _mm256_fmadd_ps(fac, gk, lcol[k]);
             dot_c = _mm256_fmadd_ps(cg[k], gk, dot_c);
-            dot_b = _mm256_fmadd_ps(bk, gk, dot_b);
-            _mm256_store_ps(buf[k] + p, _mm256_fmadd_ps(cg[k], fac, bk));  // + 0 on the other lanes
           }
           // dL/dalpha = Tfin dL/dA / (1 - alpha) + sum_k (c_k T - buf_k / (1 - alpha)) dL/dC_k
-          const __m256 v_alpha = _mm256_fmadd_ps(Tn, dot_c, _mm256_mul_ps(ra, _mm256_sub_ps(_mm256_load_ps(TG + p), dot_b)));
+          const __m256 bd = _mm256_load_ps(bdot + p);
+          const __m256 v_alpha = _mm256_fmadd_ps(Tn, dot_c, _mm256_mul_ps(ra, _mm256_sub_ps(_mm256_load_ps(TG + p), bd)));
+          _mm256_store_ps(bdot + p, _mm256_fmadd_ps(fac, dot_c, bd));  // buf_k += c_k fac (+ 0 on the other lanes)
           const __m256 raw = _mm256_mul_ps(vo, vis);
           const __m256 m = _mm256_and_ps(valid, _mm256_cmp_ps(raw, thr, _CMP_LE_OQ));  // alpha not clamped
           const __m256 vs = _mm256_and_ps(m, _mm256_xor_ps(sign, _mm256_mul_ps(raw, v_alpha)));
