@@ -120,7 +120,9 @@ def compare(old: Path, new: Path) -> dict:
 
     a, b = torch.load(old), torch.load(new)
     pairs = [("colors", a["colors"], b["colors"]), ("alphas", a["alphas"], b["alphas"])]
-    pairs += [(f"grad_{n}", x, y) for n, x, y in zip(("means2d", "conics", "colors", "opacities"), a["grads"], b["grads"])]
+    pairs += [
+        (f"grad_{n}", x, y) for n, x, y in zip(("means2d", "conics", "colors", "opacities"), a["grads"], b["grads"])
+    ]
     return {n: float((x - y).abs().max() / x.abs().max().clamp(min=1e-30)) for n, x, y in pairs}
 
 
@@ -145,7 +147,12 @@ def main(argv=None) -> int:
     records = []
     for r in range(args.rounds):
         for side in ("old", "new") if r % 2 == 0 else ("new", "old"):
-            job = {"side": side, "inputs": str(inputs), "repeats": args.repeats, "dump": str(args.work / f"dump_{side}.pt")}
+            job = {
+                "side": side,
+                "inputs": str(inputs),
+                "repeats": args.repeats,
+                "dump": str(args.work / f"dump_{side}.pt"),
+            }
             rec = dict(spawn(job, trees[side]), side=side, round=r, load=os.getloadavg()[0])
             records.append(rec)
             print(json.dumps(rec), flush=True)

@@ -199,3 +199,49 @@ def test_float32_vectorised_compositing_matches_float64_reference():
     for i, (x, r) in enumerate(zip(got, ref)):
         assert r.abs().max() > 0, i
         assert torch.allclose(x.double(), r, atol=2e-4 * r.abs().max().item(), rtol=1e-3), i
+
+
+def culling_scene(n, W, H, seed, dtype):
+    """2D Gaussians of every kind the cut meets: round and elongated (rotated, up to 60:1), faint (opacity down to
+    1/255, where the cut's ellipse shrinks to a point) and opaque, some centred off the image."""
+    g = torch.Generator().manual_seed(seed)
+    means2d = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([W + 40.0, H + 40.0]) - 20.0
+    theta = torch.rand(n, generator=g, dtype=torch.float64) * math.pi
+    s1 = torch.rand(n, generator=g, dtype=torch.float64) * 20 + 0.5
+    s2 = s1 / (1 + 59 * torch.rand(n, generator=g, dtype=torch.float64) ** 2)
+    c, s = torch.cos(theta), torch.sin(theta)
+    cov = torch.stack([c * c * s1**2 + s * s * s2**2, c * s * (s1**2 - s2**2), s * s * s1**2 + c * c * s2**2], -1)
+    det = cov[:, 0] * cov[:, 2] - cov[:, 1] ** 2
+    conics = torch.stack([cov[:, 2] / det, -cov[:, 1] / det, cov[:, 0] / det], -1)
+    kind = torch.arange(n) % 4
+    opac = torch.rand(n, generator=g, dtype=torch.float64) * 0.99
+    opac = torch.where(kind == 1, 1 / 255 + torch.rand(n, generator=g, dtype=torch.float64) * 0.02, opac)
+    opac = torch.where(kind == 2, torch.full_like(opac, 1 / 255) * (1 + 1e-6 * torch.arange(n)), opac)  # at the cut
+    radii = torch.ceil(3 * torch.sqrt(torch.maximum(cov[:, 0], cov[:, 2]))).int()
+    colors = torch.rand(n, 4, generator=g, dtype=torch.float64)
+    depths = torch.rand(n, generator=g, dtype=torch.float64) + 1
+    return [t.to(dtype) if t.is_floating_point() else t for t in (means2d, conics, colors, opac, radii, depths)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_compositing_cut_changes_no_output_or_gradient(module, dtype):
+    """The kernel visits only the pixels of each Gaussian's opacity-aware ellipse (alpha can reach 1/255 only where
+    sigma <= ln(255 o)): colours, transmittance, last contributors and every per-intersection gradient equal, bit
+    for bit, those of the uncut kernel that sends every pixel of every tile to the rules."""
+    from reliable_depth.rasterizer import _busiest_first, pixel_extents
+
+    W, H, ts = 77, 45, 16
+    means2d, conics, colors, opac, radii, depths = culling_scene(400, W, H, seed=3, dtype=dtype)
+    counts, ids = module.intersect_tiles(means2d, footprint(conics, opac, radii), depths, ts, 5, 3)
+    offsets = torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)])
+    order = _busiest_first(counts)
+    g = torch.Generator().manual_seed(4)
+    v_c, v_a = torch.rand(H, W, 4, generator=g, dtype=dtype), torch.rand(H, W, generator=g, dtype=dtype)
+    runs = []
+    for cull, ext in ((True, pixel_extents(conics, opac, radii)), (False, torch.full_like(means2d, 1e9))):
+        args = (means2d, conics, colors, opac, ext.contiguous(), offsets, ids, order, W, H, ts)
+        out_c, out_T, last = module.forward(*args, cull=cull)
+        runs.append((out_c, out_T, last, module.backward(*args, out_T, last, v_c, v_a, cull=cull)))
+    assert (runs[0][1] < 1).float().mean() > 0.9 and runs[0][3].abs().sum() > 0  # the scene is covered
+    for cut, full in zip(*runs):
+        assert torch.equal(cut, full)

@@ -87,8 +87,8 @@ class CompositeKernel:
         self.lib = ctypes.CDLL(str(path))
         p, i, d = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
         signatures = {
-            "rd_composite_forward": [p] * 8 + [i] * 6 + [p] * 3,
-            "rd_composite_backward": [p] * 8 + [i] * 6 + [p] * 5,
+            "rd_composite_forward": [p] * 8 + [i] * 6 + [p] * 3 + [i],
+            "rd_composite_backward": [p] * 8 + [i] * 6 + [p] * 5 + [i],
             "rd_project_forward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 5,
             "rd_project_backward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 7,
             "rd_sh_forward": [i] * 4 + [p, i, p, p, i, p],
@@ -119,8 +119,12 @@ class CompositeKernel:
             raise TypeError(f"composite kernel: float32 or float64 tensors, not {dtype}")
         return "f32" if dtype == torch.float32 else "f64"
 
-    def forward(self, means2d, conics, colors, opacities, extents, offsets, ids, order, width, height, tile_size):
-        """Colours [H, W, D], final transmittance [H, W] and one past the last contributing intersection [H, W]."""
+    def forward(
+        self, means2d, conics, colors, opacities, extents, offsets, ids, order, width, height, tile_size, cull=True
+    ):
+        """Colours [H, W, D], final transmittance [H, W] and one past the last contributing intersection [H, W].
+        `cull=False` (tests) leaves out the opacity-aware ellipse cut: every pixel within the extents goes to the
+        rules."""
         D = colors.shape[1]
         out_colors = colors.new_zeros(height, width, D)
         out_T = colors.new_ones(height, width)
@@ -136,12 +140,13 @@ class CompositeKernel:
             tile_size,
             torch.get_num_threads(),
             *self._ptrs(out_colors, out_T, last),
+            int(cull),
         )
         return out_colors, out_T, last
 
     def backward(
         self, means2d, conics, colors, opacities, extents, offsets, ids, order, width, height, tile_size,
-        T_final, last, v_colors, v_alphas,
+        T_final, last, v_colors, v_alphas, cull=True,
     ) -> Tensor:  # fmt: skip
         """Per-intersection gradients [M, 8 + D]: xy (2), conic (3), colour (D), opacity (1), |xy| (2)."""
         D = colors.shape[1]
@@ -149,7 +154,7 @@ class CompositeKernel:
         fn = getattr(self.lib, f"rd_composite_backward_{self._suffix(colors.dtype)}")
         ptrs = self._ptrs(means2d, conics, colors, opacities, extents, offsets, ids, order)
         tail = self._ptrs(T_final, last, v_colors, v_alphas, v_isect)
-        fn(*ptrs, len(order), D, width, height, tile_size, torch.get_num_threads(), *tail)
+        fn(*ptrs, len(order), D, width, height, tile_size, torch.get_num_threads(), *tail, int(cull))
         return v_isect
 
     def project_forward(self, means, quats, scales, viewmats, Ks, width, height, eps2d, near, far, compensations):

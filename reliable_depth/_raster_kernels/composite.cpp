@@ -16,6 +16,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -59,6 +60,12 @@ inline S skip_above(S o) {
   return (S)(std::log(std::max((double)o, 1e-30) * 255.0) + 1e-3);
 }
 
+// No cut (cull = 0, for tests): every pixel of the extents goes to the rules.
+template <typename S>
+inline S no_skip(S) {
+  return std::numeric_limits<S>::infinity();
+}
+
 // sigma and exp(-sigma) of one Gaussian over the pixel centres px[0, n) of a row at offset dy (the buffers hold
 // kLanes more). float32 with AVX2 runs composite_avx2.h instead; this scalar path keeps std::exp (float64: the
 // precision the parity tests check the rules in).
@@ -77,12 +84,13 @@ inline void row_sigma(S mx, S dy, S a, S b, S c, const S* px, int64_t n, S* sig,
 template <typename S>
 void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                   const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height,
-                  int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol) {
+                  int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol, int64_t cull) {
+  S (*const skip)(S) = cull ? skip_above<S> : no_skip<S>;
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
     if (rd_avx2::covers(D, tile_size))
       return rd_avx2::forward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
-                                    n_threads, oc, oT, ol, pixel_rect<float>, skip_above<float>);
+                                    n_threads, oc, oT, ol, pixel_rect<float>, skip);
   }
 #endif
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
@@ -113,7 +121,7 @@ void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S*
         const int64_t g = ids[i];
         const S mx = xy[2 * g], my = xy[2 * g + 1];
         const S a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = op[g];
-        const S sigma_max = skip_above<S>(o);
+        const S sigma_max = skip(o);
         const Rect r = pixel_rect<S>(mx, my, ext[2 * g], ext[2 * g + 1], ox, oy, tw, th);
         const int64_t n = r.x1 - r.x0 + 1;
         for (int64_t ly = r.y0; ly <= r.y1; ++ly) {
@@ -154,12 +162,13 @@ template <typename S>
 void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                    const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width,
                    int64_t height, int64_t tile_size, int64_t n_threads, const S* Tf, const int64_t* ll, const S* vc,
-                   const S* va, S* out) {
+                   const S* va, S* out, int64_t cull) {
+  S (*const skip)(S) = cull ? skip_above<S> : no_skip<S>;
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
     if (rd_avx2::covers(D, tile_size))
       return rd_avx2::backward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
-                                     n_threads, Tf, ll, vc, va, out, pixel_rect<float>, skip_above<float>);
+                                     n_threads, Tf, ll, vc, va, out, pixel_rect<float>, skip);
   }
 #endif
   const int64_t K = 8 + D;  // per intersection: 2 xy + 3 conic + D colour + 1 opacity + 2 |xy|
@@ -202,7 +211,7 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
         const S mx = xy[2 * g], my = xy[2 * g + 1];
         const S a = con[3 * g], b = con[3 * g + 1], c = con[3 * g + 2], o = op[g];
         const S* cg = col + g * D;
-        const S sigma_max = skip_above<S>(o);
+        const S sigma_max = skip(o);
         const Rect r = pixel_rect<S>(mx, my, ext[2 * g], ext[2 * g + 1], ox, oy, tw, th);
         const int64_t n = r.x1 - r.x0 + 1;
         std::fill(loc_, loc_ + K, S(0));
@@ -253,17 +262,17 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
   extern "C" void rd_composite_forward_##SUFFIX(                                                                \
       const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs, const int64_t* ids, \
       const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height, int64_t tile_size,        \
-      int64_t n_threads, S* out_colors, S* out_T, int64_t* last_ids) {                                          \
+      int64_t n_threads, S* out_colors, S* out_T, int64_t* last_ids, int64_t cull) {                            \
     forward_impl<S>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size, n_threads,   \
-                    out_colors, out_T, last_ids);                                                               \
+                    out_colors, out_T, last_ids, cull);                                                         \
   }                                                                                                             \
   extern "C" void rd_composite_backward_##SUFFIX(                                                               \
       const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs, const int64_t* ids, \
       const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height, int64_t tile_size,        \
       int64_t n_threads, const S* T_final, const int64_t* last_ids, const S* v_colors, const S* v_alphas,        \
-      S* v_isect) {                                                                                             \
+      S* v_isect, int64_t cull) {                                                                               \
     backward_impl<S>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size, n_threads,  \
-                     T_final, last_ids, v_colors, v_alphas, v_isect);                                           \
+                     T_final, last_ids, v_colors, v_alphas, v_isect, cull);                                     \
   }
 
 RD_EXPORT(float, f32)

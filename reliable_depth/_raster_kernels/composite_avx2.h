@@ -20,6 +20,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #include "common.h"
@@ -112,10 +113,11 @@ inline __m256 pixel_centres(int64_t x) {  // (float)(x + lane + 0.5) of the eigh
                        _mm256_set1_ps(0.5f));
 }
 
-// sigma and exp(-sigma) of one Gaussian at eight pixel centres px, given c dy^2 and b dy of its row.
-inline void sigma_vis(__m256 mx, __m256 a, __m256 px, __m256 cdy, __m256 bdy, __m256& dx, __m256& s, __m256& vis) {
+// sigma = 0.5 (a dx^2 + c dy^2) + b dx dy and exp(-sigma) of one Gaussian at eight pixel centres px, given 0.5 a,
+// 0.5 c dy^2 and b dy of its row (halving is exact: the same bits as halving the sum).
+inline void sigma_vis(__m256 mx, __m256 ha, __m256 px, __m256 hcdy, __m256 bdy, __m256& dx, __m256& s, __m256& vis) {
   dx = _mm256_sub_ps(mx, px);
-  s = _mm256_fmadd_ps(bdy, dx, _mm256_mul_ps(_mm256_set1_ps(0.5f), _mm256_fmadd_ps(_mm256_mul_ps(a, dx), dx, cdy)));
+  s = _mm256_fmadd_ps(bdy, dx, _mm256_fmadd_ps(_mm256_mul_ps(ha, dx), dx, hcdy));
   vis = exp_neg8(s);
 }
 
@@ -133,13 +135,26 @@ inline Gauss gauss_of(const float* xy, const float* con, const float* op, int64_
                skip_above(op[gid])};
 }
 
+// Per row ly of a tile (pixel centres py): c dy^2 / 2 and b dy (dy = my - py[ly]) and dy itself where asked,
+// eight rows at a time; as the scalar float products (c * dy) * dy and b * dy.
+inline void row_terms(const Gauss& g, const float* py, float* hcdy, float* bdy, float* dys) {
+  const __m256 c = _mm256_set1_ps(g.c), b = _mm256_set1_ps(g.b), my = _mm256_set1_ps(g.my);
+  for (int64_t ly = 0; ly < kMaxTile; ly += 8) {
+    const __m256 dy = _mm256_sub_ps(my, _mm256_load_ps(py + ly));
+    _mm256_storeu_ps(hcdy + ly, _mm256_mul_ps(_mm256_set1_ps(0.5f), _mm256_mul_ps(_mm256_mul_ps(c, dy), dy)));
+    _mm256_storeu_ps(bdy + ly, _mm256_mul_ps(b, dy));
+    if (dys) _mm256_storeu_ps(dys + ly, dy);
+  }
+}
+
 template <int D, typename Rect, typename RectFn, typename SkipFn>
 void forward_d(const float* xy, const float* con, const float* col, const float* op, const float* ext,
                const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t width,
                int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
                SkipFn skip_above) {
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
-  constexpr int64_t P = 4 + D + 2 * kMaxTile;  // per Gaussian of a tile: mx, a, o, -, colour, c dy^2 and b dy per row
+  // Per Gaussian of a tile: mx, a / 2, o, its index + 1 (int32 bits), colour, c dy^2 / 2 and b dy per row.
+  constexpr int64_t P = 4 + D + 2 * kMaxTile;
   rd::parallel_for(n_order, n_threads, [&](int64_t j) {
     thread_local std::vector<float> par;
     // Per vector column v: the tile's Gaussians that reach it (depth order) and the rows they reach there, which are
@@ -150,7 +165,7 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
     const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
     const int64_t nv = (tw + 7) / 8, start = offs[tile], n = offs[tile + 1] - start;
     par.resize(P * n);
-    lists.resize(2 * 2 * n);
+    lists.resize(2 * 4 * n);
     float* const pr = par.data();
     int32_t* const ls = lists.data();
     int64_t counts[2] = {0, 0};
@@ -163,19 +178,17 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
       reach_masks(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, m);
       if (!(m[0] | m[1])) continue;
       float* p = pr + P * i;
-      p[0] = g.mx, p[1] = g.a, p[2] = g.o;
+      const int32_t next = (int32_t)(i + 1);
+      p[0] = g.mx, p[1] = 0.5f * g.a, p[2] = g.o;
+      std::memcpy(p + 3, &next, sizeof(next));
       for (int k = 0; k < D; ++k) p[4 + k] = col[gid * D + k];
-      const __m256 c = _mm256_set1_ps(g.c), b = _mm256_set1_ps(g.b), my = _mm256_set1_ps(g.my);
-      for (int64_t ly = 0; ly < kMaxTile; ly += 8) {  // the scalar c * dy * dy and b * dy, eight rows at a time
-        const __m256 dy = _mm256_sub_ps(my, _mm256_load_ps(py + ly));
-        _mm256_storeu_ps(p + 4 + D + ly, _mm256_mul_ps(_mm256_mul_ps(c, dy), dy));
-        _mm256_storeu_ps(p + 4 + D + kMaxTile + ly, _mm256_mul_ps(b, dy));
-      }
+      row_terms(g, py, p + 4 + D, p + 4 + D + kMaxTile, nullptr);
       for (int v = 0; v < 2; ++v) {
         if (!m[v]) continue;
-        int32_t* e = ls + 2 * (v * n + counts[v]++);
+        int32_t* e = ls + 4 * (v * n + counts[v]++);
         e[0] = (int32_t)i;
-        e[1] = (__builtin_ctz(m[v]) << 8) | (31 - __builtin_clz(m[v]));
+        e[1] = __builtin_ctz(m[v]);
+        e[2] = 31 - __builtin_clz(m[v]);
       }
     }
     const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
@@ -188,13 +201,14 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
         __m256 T = one, done = _mm256_xor_ps(inside, _mm256_castsi256_ps(_mm256_set1_epi32(-1)));
         __m256 acc[D];
         for (int k = 0; k < D; ++k) acc[k] = zero;
-        __m256i last = _mm256_setzero_si256();
-        const int32_t* list = ls + 2 * v * n;
+        __m256 last = zero;  // int32 bits
+        const int32_t* list = ls + 4 * v * n;
         const int64_t count = counts[v];
         // No branch on the lanes' decisions (only on a stop, rare): the next Gaussians' exp overlap this one's.
         for (int64_t t = 0; t < count; ++t) {
-          const int32_t i = list[2 * t], rows = list[2 * t + 1];
-          if (ly < (rows >> 8) || ly > (rows & 0xFF)) continue;
+          const int32_t* e = list + 4 * t;
+          if (ly < e[1] || ly > e[2]) continue;
+          const int32_t i = e[0];
           const float* p = pr + P * i;
           __m256 dx, s, vis, alpha;
           sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 1), px, _mm256_broadcast_ss(p + 4 + D + ly),
@@ -207,8 +221,7 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
           const __m256 w = _mm256_and_ps(use, _mm256_mul_ps(alpha, T));
           for (int k = 0; k < D; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_mul_ps(w, _mm256_broadcast_ss(p + 4 + k)));
           T = _mm256_blendv_ps(T, next_T, use);
-          last = _mm256_castps_si256(_mm256_blendv_ps(_mm256_castsi256_ps(last),
-                                                      _mm256_castsi256_ps(_mm256_set1_epi32(i + 1)), use));
+          last = _mm256_blendv_ps(last, _mm256_broadcast_ss(p + 3), use);
           if (_mm256_movemask_ps(stop)) {
             done = _mm256_or_ps(done, stop);
             if (_mm256_movemask_ps(done) == 0xFF) break;
@@ -217,7 +230,7 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
         alignas(32) float Ts[8], as[D][8];
         alignas(32) int32_t Ls[8];
         _mm256_store_ps(Ts, T);
-        _mm256_store_si256((__m256i*)Ls, last);
+        _mm256_store_si256((__m256i*)Ls, _mm256_castps_si256(last));
         for (int k = 0; k < D; ++k) _mm256_store_ps(as[k], acc[k]);
         for (int64_t t = 0; t < 8 && 8 * v + t < tw; ++t) {
           const int64_t q = (oy + ly) * width + ox + 8 * v + t;
@@ -262,8 +275,9 @@ void backward_d(const float* xy, const float* con, const float* col, const float
         for (int k = 0; k < D; ++k) gc[k][p] = vc[q * D + k];
       }
     const __m256 one = _mm256_set1_ps(1.0f), sign = _mm256_set1_ps(-0.0f), thr = _mm256_set1_ps(0.999f);
-    float py[kMaxTile];
+    alignas(32) float py[kMaxTile], hcdy[kMaxTile], bdy[kMaxTile], dys[kMaxTile];
     for (int64_t ly = 0; ly < kMaxTile; ++ly) py[ly] = (float)(oy + ly + 0.5);
+    const __m256 px[2] = {pixel_centres(ox), pixel_centres(ox + 8)};
     for (int64_t i = max_last - 1; i >= start; --i) {
       const int64_t gid = ids[i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
@@ -278,6 +292,8 @@ void backward_d(const float* xy, const float* con, const float* col, const float
       // Sums of gx, gy, vs * dx^2, vs * dx * dy, vs * dy^2 (vs = dL/dsigma), vis * dL/dalpha, |gx|, |gy|.
       __m256 gxs = _mm256_setzero_ps(), gys = gxs, sxx = gxs, sxy = gxs, syy = gxs, sop = gxs, sgx = gxs, sgy = gxs;
       const __m256 vo = _mm256_set1_ps(g.o), mx = _mm256_set1_ps(g.mx), va_ = _mm256_set1_ps(g.a);
+      const __m256 ha = _mm256_set1_ps(0.5f * g.a);
+      row_terms(g, py, hcdy, bdy, dys);
       const __m256 vb = _mm256_set1_ps(g.b), vcc = _mm256_set1_ps(g.c);
       int32_t vec_p[kMaxTile * 2];  // the vectors it reaches (their first pixel)
       int64_t n_vec = 0;
@@ -286,10 +302,9 @@ void backward_d(const float* xy, const float* con, const float* col, const float
       {
         for (int64_t e = 0; e < n_vec; ++e) {
           const int64_t p = vec_p[e], ly = p / kMaxTile;
-          const float dyf = g.my - py[ly];
-          const __m256 dy = _mm256_set1_ps(dyf), cdy = _mm256_set1_ps(g.c * dyf * dyf), bdy = _mm256_set1_ps(g.b * dyf);
+          const __m256 dy = _mm256_broadcast_ss(dys + ly);
           __m256 dx, s, vis, alpha;
-          sigma_vis(mx, va_, pixel_centres(ox + p % kMaxTile), cdy, bdy, dx, s, vis);
+          sigma_vis(mx, ha, px[(p / 8) & 1], _mm256_broadcast_ss(hcdy + ly), _mm256_broadcast_ss(bdy + ly), dx, s, vis);
           const __m256 before_last =
               _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_load_si256((const __m256i*)(last + p)), rel));
           const __m256 valid = _mm256_and_ps(before_last, contributes(vo, s, vis, alpha));
