@@ -6,7 +6,8 @@
 // saves the final transmittance and one past the last contributing intersection per pixel, and the backward walks
 // back from there, recovering each T by division as gsplat does. Threads take tiles one at a time from a shared
 // counter (the caller orders them busiest first), and for each Gaussian visit only the pixels inside its footprint
-// rectangle: outside it alpha < 1/255, which the rules skip anyway. Backgrounds are applied by the caller.
+// rectangle (float32 with AVX2: its opacity-aware ellipse): outside it alpha < 1/255, which the rules skip anyway;
+// cull = 0 (tests) sends every pixel within the extents to the rules. Backgrounds are applied by the caller.
 // Gradients are written per intersection (no races); the caller sums them per Gaussian.
 //
 // A plain C ABI over raw pointers (no torch headers): it compiles in seconds and is loaded with ctypes, which

@@ -4,14 +4,17 @@
 // when the transmittance would fall to 1e-4 or below; backward from the last contributor with T recovered by
 // division): each lane is one pixel and the decisions become lane masks, so no lane ever sees another pixel's
 // state. A tile row is split into aligned vectors of eight pixels (two for 16-pixel tiles); lanes past the tile's
-// width never contribute. Only the vectors that a Gaussian's exact footprint reaches are visited (`row_spans`: per
-// row, the pixels whose sigma can pass the cut, from the opacity-aware ellipse, with a pixel of margin; every other
-// pixel the rules skip anyway, so this changes no result). The channel count is a template parameter, so the
-// per-pixel state and the per-Gaussian sums stay in registers.
+// width never contribute. Only the vectors that a Gaussian's exact footprint reaches are visited (`reach_masks`:
+// per row, the pixels whose sigma can pass the cut sigma <= ln(255 o), the opacity-aware ellipse, with a pixel of
+// margin; every other pixel the rules skip anyway, so this changes no result, which
+// tests/test_raster_kernels.py checks bit for bit against the uncut kernel, cull = 0). The channel count is a
+// template parameter, so the per-pixel state and the per-Gaussian sums stay in registers; no branch depends on the
+// lanes' decisions (only a stop, rare, is a branch), so the exps of consecutive Gaussians overlap.
 //
 // Forward: per vector of pixels, its state (T, colour sums, last contributor, stopped lanes) in registers while the
 // tile's depth-sorted Gaussians that reach it go by. Backward: per Gaussian, back to front, its gradient sums in
-// registers while it visits its vectors; per-tile pixel state is planar ([channel][pixel]). Gradient sums over a
+// registers while it visits its vectors; per-tile pixel state is planar ([channel][pixel]), and of gsplat's buffer
+// (the colour behind) only its dot product with dL/dcolour is kept, the one way it enters dL/dalpha. Sums over a
 // Gaussian's pixels are taken lane-wise and then across the lanes in a fixed order: deterministic, though in another
 // order than the scalar kernel (float32 rounding differs at the last bits). Only compiled with AVX2 and FMA.
 #pragma once
