@@ -25,6 +25,7 @@ TOPICS = {
     "gpu": "benchmarks.gpu",
     "cpu": "benchmarks.cpu",
     "cpu_step": "benchmarks.cpu_step",
+    "cpu_composite": "benchmarks.cpu_composite",
     "throughput": "benchmarks.throughput",
     "depth_losses": "benchmarks.depth_losses",
     "priors": "benchmarks.priors",
