@@ -1,0 +1,372 @@
+"""Follow the protocol's config through the calls (issue 21): which modules of the package receive its values, how
+often a call carries them back into a module that had them earlier, and under which parameter names.
+
+Run it on a tree (the `reliable_depth` that Python imports: PYTHONPATH picks the checkout):
+
+    PYTHONPATH=/path/to/checkout python tools/config_flow.py --label main --out docs/results/config_flow.json
+
+It prepares a tiny scene from the bundled frames in a temp folder, runs one real `run_pipeline` (6 iterations,
+a checkpoint every 4, on the CPU) under `sys.setprofile`, and adds the tree's counts to the JSON file under
+`--label` (the other trees' entries are kept, so several trees share one file).
+
+What is followed (the same rule for every tree):
+- Tracked values: the PipelineConfig and everything reachable from it (sub-configs, lists, tuples, dicts, keys and
+  values, Paths, strings, floats, ints), by identity. Before the run every leaf is replaced by a fresh equal copy
+  (strings rebuilt, floats and ints re-parsed, tuples rebuilt), so a tracked object is never also a constant of
+  the code (the string "test" of the config is otherwise the same object as every literal "test").
+- Skipped (they cannot be told apart from the code's own values): None, bools, ints in [-5, 256] (CPython's cached
+  ints: the config's iters, save_every and seeds here), the empty string and one-character strings, the empty
+  tuple. The JSON lists the skipped leaves.
+- Built from them (one generation, no chains): an instance of a dataclass of the package whose __init__ receives a
+  tracked value (TrainSettings filled from the config, a MaskConfig made by dataclasses.replace, a RunResult) is
+  tracked too. Objects made by conversions (Path(p), str(p), dict(d)) are new objects and are not followed.
+- A flow call: a call into a function of the package with a tracked value among its arguments (positional or
+  keyword, including self and *args/**kwargs, or one level inside a list/tuple/set/dict argument). Its caller is
+  the nearest frame of the package above it (library frames between, e.g. dataclasses.replace or nerfstudio's
+  trainer calling the package's model, are looked through). A generator's resumptions are not new calls.
+
+Counts:
+- modules: the package's modules that receive tracked values, in the order they first do.
+- returns ("returns to lower modules"): distinct call sites (caller module, function and line -> callee function)
+  of flow calls between two modules whose callee module received tracked values before the caller module did
+  (earlier in the call flow). Two other definitions are reported beside it: `on_path` (the callee module has a frame
+  on the current call path above the caller) and `revisits` (any crossing call site into a module that had already
+  received tracked values when that site first carried them).
+- names: the distinct parameter names under which tracked values are received (also given as module.function:param
+  pairs and without `self`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+from collections import Counter, defaultdict
+from pathlib import Path, PurePath
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+CO_VARARGS, CO_VARKEYWORDS = 0x04, 0x08
+CO_GENERATOR_LIKE = 0x20 | 0x80 | 0x200  # generator, coroutine, async generator
+CONTAINERS = (list, tuple, set, frozenset, dict)
+
+
+def skipped(value: Any) -> bool:
+    """Values that identity cannot follow: singletons and the objects CPython shares between unrelated code."""
+    if value is None or isinstance(value, bool) or value is Ellipsis or value is NotImplemented:
+        return True
+    if isinstance(value, int) and -5 <= value <= 256:
+        return True
+    if isinstance(value, str) and len(value) < 2:
+        return True
+    return isinstance(value, tuple) and not value
+
+
+def fresh(value: Any) -> Any:
+    """An equal copy of `value` whose leaves are new objects (no constant of any code shares them)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        kw = {f.name: fresh(getattr(value, f.name)) for f in dataclasses.fields(value) if f.init}
+        return type(value)(**kw)
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, str):
+        return "".join(list(value)) if len(value) > 1 else value
+    if isinstance(value, float):
+        return float(repr(value))
+    if isinstance(value, int):
+        return int(str(value))
+    if isinstance(value, PurePath):
+        return type(value)(str(value))
+    if isinstance(value, dict):
+        return type(value)((fresh(k), fresh(v)) for k, v in value.items())
+    if isinstance(value, (list, tuple, set, frozenset)):
+        return type(value)(fresh(v) for v in value)
+    return value
+
+
+class FlowTracer:
+    """Records the flow calls of one run into the modules whose names start with `package`."""
+
+    def __init__(self, package: str) -> None:
+        self.package = package
+        self.tracked: Dict[int, Tuple[Any, str]] = {}  # id -> (object, where in the config); objects kept alive
+        self.derived: Dict[int, Tuple[Any, str]] = {}
+        self.skipped: List[str] = []
+        self.calls: List[Dict] = []  # one per dynamic flow call
+        self.first: Dict[str, int] = {}  # module -> order of its first flow call
+        self._starts: Dict[Any, int] = {}  # generator code -> offset of its first RESUME (where it starts)
+
+    # -- what is tracked
+    def track(self, cfg: Any, label: str = "cfg") -> None:
+        self._walk(cfg, label)
+
+    def _walk(self, value: Any, label: str) -> None:
+        if skipped(value):
+            self.skipped.append(label)
+            return
+        if id(value) in self.tracked:
+            return
+        self.tracked[id(value)] = (value, label)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            for f in dataclasses.fields(value):
+                self._walk(getattr(value, f.name), f"{label}.{f.name}")
+        elif isinstance(value, dict):
+            for k, v in value.items():
+                self._walk(k, f"{label}[key {k!r}]")
+                self._walk(v, f"{label}[{k!r}]")
+        elif isinstance(value, (list, tuple, set, frozenset)):
+            for i, v in enumerate(value):
+                self._walk(v, f"{label}[{i}]")
+
+    def _label(self, value: Any) -> Optional[str]:
+        hit = self.tracked.get(id(value)) or self.derived.get(id(value))
+        return hit[1] if hit is not None and hit[0] is value else None
+
+    def _hits(self, value: Any, depth: int) -> List[str]:
+        """Labels of the tracked values in `value` (itself, or `depth` levels inside containers)."""
+        label = self._label(value)
+        if label is not None:
+            return [label]
+        if depth == 0 or not isinstance(value, CONTAINERS):
+            return []
+        items = [*value.keys(), *value.values()] if isinstance(value, dict) else list(value)
+        return [h for v in items for h in self._hits(v, depth - 1)]
+
+    # -- the profiler
+    def _mine(self, frame) -> bool:
+        return frame.f_globals.get("__name__", "").startswith(self.package)
+
+    def _start(self, code) -> int:
+        if code not in self._starts:
+            import dis
+
+            self._starts[code] = next(i.offset for i in dis.get_instructions(code) if i.opname == "RESUME")
+        return self._starts[code]
+
+    def _profile(self, frame, event: str, arg: Any) -> None:
+        if event != "call" or not self._mine(frame):
+            return
+        code = frame.f_code
+        if code.co_flags & CO_GENERATOR_LIKE and frame.f_lasti != self._start(code):
+            return  # a generator's resumption, not a call
+        names = list(code.co_varnames[: code.co_argcount + code.co_kwonlyargcount])
+        n_fixed = len(names)
+        if code.co_flags & CO_VARARGS:
+            names.append(code.co_varnames[len(names)])
+        if code.co_flags & CO_VARKEYWORDS:
+            names.append(code.co_varnames[len(names)])
+        local = frame.f_locals
+        received = {}
+        for i, name in enumerate(names):
+            if name in local:
+                hits = self._hits(local[name], 2 if i >= n_fixed else 1)
+                if hits:
+                    received[name] = hits
+        if not received:
+            return
+        module = frame.f_globals["__name__"]
+        caller, path = frame.f_back, []
+        while caller is not None and not self._mine(caller):
+            caller = caller.f_back
+        site = None
+        if caller is not None:
+            site = (caller.f_globals["__name__"], caller.f_code.co_qualname, caller.f_lineno)
+            up = caller
+            while up is not None:
+                if self._mine(up):
+                    path.append(up.f_globals["__name__"])
+                up = up.f_back
+        seen = module in self.first
+        self.first.setdefault(module, len(self.first))
+        self.calls.append(
+            {"callee": (module, code.co_qualname), "site": site, "path": path, "received": received, "seen": seen}
+        )
+        if code.co_name == "__init__" and names and names[0] == "self":
+            obj = local["self"]
+            # built directly from the config: a generation-0 value among its other arguments (no chains)
+            gen0 = any(not h.startswith("<") for n, hits in received.items() if n != "self" for h in hits)
+            if gen0 and dataclasses.is_dataclass(obj) and id(obj) not in self.tracked:
+                where = f"{type(obj).__name__}@{site[0]}:{site[2]}" if site else type(obj).__name__
+                self.derived.setdefault(id(obj), (obj, f"<{where}>"))
+
+    def run(self, fn: Callable[[], Any]) -> Any:
+        sys.setprofile(self._profile)
+        threading.setprofile(self._profile)
+        try:
+            return fn()
+        finally:
+            sys.setprofile(None)
+            threading.setprofile(None)
+
+    # -- the counts
+    def summary(self) -> Dict:
+        order = self.first
+        modules: Dict[str, Dict] = {m: {"calls": 0, "functions": set(), "names": set()} for m in order}
+        qualified, bare = set(), set()
+        sites: Dict[Tuple, Dict] = {}
+        for c in self.calls:
+            module, func = c["callee"]
+            m = modules[module]
+            m["calls"] += 1
+            m["functions"].add(func)
+            for name in c["received"]:
+                m["names"].add(name)
+                bare.add(name)
+                qualified.add(f"{module}.{func}:{name}")
+            if c["site"] is None or c["site"][0] == module:
+                continue
+            key = (*c["site"], module, func)
+            s = sites.setdefault(key, {"events": 0, "on_path": False, "visited_before": None, "names": set()})
+            s["events"] += 1
+            s["on_path"] |= module in c["path"]
+            if s["visited_before"] is None:  # the callee module had tracked values before this site first carried them
+                s["visited_before"] = c["seen"]
+            s["names"].update(c["received"])
+
+        def row(key, s):
+            caller, func, line, callee, cfunc = key
+            return {
+                "from": f"{caller}.{func}:{line}",
+                "to": f"{callee}.{cfunc}",
+                "names": sorted(s["names"]),
+                "events": s["events"],
+            }
+
+        earlier = [row(k, s) for k, s in sites.items() if order[k[3]] < order[k[0]]]
+        on_path = [row(k, s) for k, s in sites.items() if s["on_path"]]
+        revisits = [row(k, s) for k, s in sites.items() if s["visited_before"]]
+        return {
+            "counts": {
+                "modules": len(order),
+                "returns": len(earlier),
+                "names": len(bare),
+                "names_without_self": len(bare - {"self"}),
+                "qualified_names": len(qualified),
+                "returns_on_path": len(on_path),
+                "returns_revisits": len(revisits),
+                "crossing_call_sites": len(sites),
+                "flow_calls": len(self.calls),
+                "return_events": sum(r["events"] for r in earlier),
+            },
+            "modules": {
+                m: {
+                    "order": order[m],
+                    "calls": v["calls"],
+                    "functions": sorted(v["functions"]),
+                    "names": sorted(v["names"]),
+                }
+                for m, v in modules.items()
+            },
+            "names": sorted(bare),
+            "qualified_names": sorted(qualified),
+            "returns": earlier,
+            "returns_on_path": on_path,
+            "returns_revisits": revisits,
+            "tracked_values": len(self.tracked),
+            "skipped_leaves": self.skipped,
+            "built_from_config": sorted({lab for _, lab in self.derived.values()}),
+        }
+
+
+# -- one tiny real pipeline
+
+
+def _protocol():
+    try:
+        from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
+        from reliable_depth.protocol.run import run_pipeline
+    except ImportError:  # before the protocol package (b81a42b): one module
+        from reliable_depth.pipeline import PipelineConfig, SupervisionConfig, TrainConfig, run_pipeline
+    return PipelineConfig, SupervisionConfig, TrainConfig, run_pipeline
+
+
+def _preimport() -> None:
+    """Import the package and the nerfstudio parts a run uses before tracing (imports are not the flow)."""
+    import importlib
+    import pkgutil
+
+    import reliable_depth
+
+    for info in pkgutil.walk_packages(reliable_depth.__path__, "reliable_depth."):
+        if "_raster_kernels" not in info.name:
+            importlib.import_module(info.name)
+    import nerfstudio.scripts.train  # noqa: F401
+    import nerfstudio.utils.eval_utils  # noqa: F401
+
+
+def tree_commit(package_dir: Path) -> Dict:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=package_dir, capture_output=True, text=True).stdout.strip()
+
+    return {
+        "commit": git("rev-parse", "HEAD"),
+        "dirty": bool(git("status", "--porcelain", "--", ".")),
+        "package": str(package_dir),
+    }
+
+
+def trace_pipeline(work: Path, iters: int = 6, save_every: int = 4) -> Dict:
+    """Prepare the bundled scene in `work`, run the pipeline on it under the tracer; the tree's counts."""
+    os.environ.setdefault("TORCHDYNAMO_DISABLE", "1")
+    import reliable_depth
+    from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+
+    PipelineConfig, SupervisionConfig, TrainConfig, run_pipeline = _protocol()
+    scene = work / "scene"
+    prepare_kitti(
+        BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), downscale=2, max_points=3000
+    )
+    cfg = PipelineConfig(
+        data=scene,
+        output=work / "run",
+        train=TrainConfig(iters=iters, save_every=save_every, device="cpu"),
+        supervision=SupervisionConfig(lam=0.05),
+    )
+    cfg = fresh(cfg)
+    _preimport()
+    tracer = FlowTracer("reliable_depth")
+    tracer.track(cfg)
+    log: List[str] = []
+    tracer.run(lambda: run_pipeline(cfg, log=log.append))
+    out = tracer.summary()
+    out["tree"] = tree_commit(Path(reliable_depth.__file__).parent)
+    out["run"] = {
+        "iters": iters,
+        "save_every": save_every,
+        "device": "cpu",
+        "scene": "bundled frames, downscale 2",
+        "log_tail": log[-3:],
+    }
+    return out
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--label", required=True, help="key of this tree in the output file (e.g. b81a42b, main)")
+    ap.add_argument("--out", type=Path, default=Path("docs/results/config_flow.json"))
+    ap.add_argument("--iters", type=int, default=6)
+    ap.add_argument("--save-every", type=int, default=4)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="config_flow-") as tmp:
+        result = trace_pipeline(Path(tmp), args.iters, args.save_every)
+    data = json.loads(args.out.read_text()) if args.out.exists() else {}
+    data[args.label] = result
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = args.out.with_suffix(".json.tmp")
+    tmp_out.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp_out, args.out)
+    c = result["counts"]
+    print(
+        f"{args.label} ({result['tree']['commit'][:7]}): {c['modules']} modules, {c['returns']} returns, "
+        f"{c['names']} names -> {args.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
