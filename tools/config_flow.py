@@ -46,7 +46,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-from collections import Counter, defaultdict
 from pathlib import Path, PurePath
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -169,21 +168,27 @@ class FlowTracer:
         if not received:
             return
         module = frame.f_globals["__name__"]
-        caller, path = frame.f_back, []
-        while caller is not None and not self._mine(caller):
-            caller = caller.f_back
-        site = None
-        if caller is not None:
-            site = (caller.f_globals["__name__"], caller.f_code.co_qualname, caller.f_lineno)
-            up = caller
-            while up is not None:
-                if self._mine(up):
-                    path.append(up.f_globals["__name__"])
-                up = up.f_back
-        seen = module in self.first
-        self.first.setdefault(module, len(self.first))
+        site, path, library, pending = None, [], False, False
+        up = frame.f_back
+        while up is not None:  # the package's frames above; a third-party frame between two of them is `library`
+            if self._mine(up):
+                if site is None:
+                    site = (up.f_globals["__name__"], up.f_code.co_qualname, up.f_lineno)
+                path.append(up.f_globals["__name__"])
+                library |= pending
+            elif not _stdlib(up.f_code.co_filename):
+                pending = True
+            up = up.f_back
+        if site is not None and not path:
+            site = None
         self.calls.append(
-            {"callee": (module, code.co_qualname), "site": site, "path": path, "received": received, "seen": seen}
+            {
+                "callee": (module, code.co_qualname),
+                "site": site,
+                "path": path,
+                "received": received,
+                "library": library or (pending and not path and bool(self.calls)),
+            }
         )
         if code.co_name == "__init__" and names and names[0] == "self":
             obj = local["self"]
@@ -203,55 +208,71 @@ class FlowTracer:
             threading.setprofile(None)
 
     # -- the counts
-    def summary(self) -> Dict:
-        order = self.first
-        modules: Dict[str, Dict] = {m: {"calls": 0, "functions": set(), "names": set()} for m in order}
-        qualified, bare = set(), set()
+    def summary(self, protocol_only: bool = True, units: bool = False) -> Dict:
+        """The counts over the flow calls (`protocol_only`: those with no third-party frame between them and the
+        entry, i.e. not made from inside nerfstudio's trainer or loader). `units`: a subpackage of the package
+        (protocol/, data/, models/) counts as one module."""
+
+        def unit(m: str) -> str:
+            return ".".join(m.split(".")[:2]) if units else m
+
+        calls = [c for c in self.calls if not (protocol_only and c["library"])]
+        order: Dict[str, int] = {}
+        modules: Dict[str, Dict] = {}
+        qualified, per_module, bare = set(), set(), set()
         sites: Dict[Tuple, Dict] = {}
-        for c in self.calls:
-            module, func = c["callee"]
-            m = modules[module]
+        lower: Dict[str, set] = {}
+        for m, deps in import_lower(self.package).items():
+            lower.setdefault(unit(m), set()).update(unit(d) for d in deps)
+        for c in calls:
+            module, func = unit(c["callee"][0]), c["callee"][1]
+            seen = module in order
+            order.setdefault(module, len(order))
+            m = modules.setdefault(module, {"calls": 0, "functions": set(), "names": set()})
             m["calls"] += 1
             m["functions"].add(func)
             for name in c["received"]:
                 m["names"].add(name)
                 bare.add(name)
+                per_module.add(f"{module}:{name}")
                 qualified.add(f"{module}.{func}:{name}")
-            if c["site"] is None or c["site"][0] == module:
+            if c["site"] is None or unit(c["site"][0]) == module:
                 continue
             key = (*c["site"], module, func)
-            s = sites.setdefault(key, {"events": 0, "on_path": False, "visited_before": None, "names": set()})
+            s = sites.setdefault(key, {"events": 0, "on_path": False, "revisit": seen, "names": set()})
             s["events"] += 1
-            s["on_path"] |= module in c["path"]
-            if s["visited_before"] is None:  # the callee module had tracked values before this site first carried them
-                s["visited_before"] = c["seen"]
+            s["on_path"] |= module in map(unit, c["path"])
             s["names"].update(c["received"])
 
-        def row(key, s):
-            caller, func, line, callee, cfunc = key
-            return {
-                "from": f"{caller}.{func}:{line}",
-                "to": f"{callee}.{cfunc}",
-                "names": sorted(s["names"]),
-                "events": s["events"],
-            }
+        def rows(keep) -> List[Dict]:
+            return [
+                {
+                    "from": f"{k[0]}.{k[1]}:{k[2]}",
+                    "to": f"{k[3]}.{k[4]}",
+                    "names": sorted(s["names"]),
+                    "events": s["events"],
+                }
+                for k, s in sites.items()
+                if keep(k, s)
+            ]
 
-        earlier = [row(k, s) for k, s in sites.items() if order[k[3]] < order[k[0]]]
-        on_path = [row(k, s) for k, s in sites.items() if s["on_path"]]
-        revisits = [row(k, s) for k, s in sites.items() if s["visited_before"]]
+        defs = {
+            "returns": rows(lambda k, s: k[3] in lower.get(unit(k[0]), ())),  # into a module the caller imports
+            "crossings": rows(lambda k, s: True),
+            "returns_earlier": rows(lambda k, s: order[k[3]] < order.get(unit(k[0]), len(order))),
+            "returns_on_path": rows(lambda k, s: s["on_path"]),
+            "returns_revisits": rows(lambda k, s: s["revisit"]),
+        }
+        counts = {"modules": len(order), "returns": len(defs["returns"]), "names": len(bare)}
+        counts.update({k: len(v) for k, v in defs.items() if k != "returns"})
+        counts.update(
+            names_without_self=len(bare - {"self"}),
+            module_names=len(per_module),
+            function_names=len(qualified),
+            flow_calls=len(calls),
+        )
         return {
-            "counts": {
-                "modules": len(order),
-                "returns": len(earlier),
-                "names": len(bare),
-                "names_without_self": len(bare - {"self"}),
-                "qualified_names": len(qualified),
-                "returns_on_path": len(on_path),
-                "returns_revisits": len(revisits),
-                "crossing_call_sites": len(sites),
-                "flow_calls": len(self.calls),
-                "return_events": sum(r["events"] for r in earlier),
-            },
+            "counts": counts,
             "modules": {
                 m: {
                     "order": order[m],
@@ -262,14 +283,72 @@ class FlowTracer:
                 for m, v in modules.items()
             },
             "names": sorted(bare),
-            "qualified_names": sorted(qualified),
-            "returns": earlier,
-            "returns_on_path": on_path,
-            "returns_revisits": revisits,
+            "function_names": sorted(qualified),
+            **defs,
+        }
+
+    def report(self) -> Dict:
+        return {
+            "protocol": self.summary(True),
+            "all_calls": self.summary(False),
+            "protocol_units": self.summary(True, units=True),
+            "all_calls_units": self.summary(False, units=True),
             "tracked_values": len(self.tracked),
             "skipped_leaves": self.skipped,
             "built_from_config": sorted({lab for _, lab in self.derived.values()}),
         }
+
+
+_STDLIB = None
+
+
+def _stdlib(filename: str) -> bool:
+    """Python's own library (dataclasses, contextlib, generated code): looked through like the package's frames."""
+    global _STDLIB
+    if _STDLIB is None:
+        import sysconfig
+
+        _STDLIB = (sysconfig.get_paths()["stdlib"], sysconfig.get_paths()["platstdlib"])
+    if filename.startswith("<"):
+        return True
+    return filename.startswith(_STDLIB) and "site-packages" not in filename
+
+
+def import_lower(package: str) -> Dict[str, set]:
+    """{module: the package's modules it imports, directly or through others} (imports inside functions too)."""
+    import ast
+
+    direct: Dict[str, set] = {}
+    for name, mod in list(sys.modules.items()):
+        if not (name == package or name.startswith(package + ".")) or not getattr(mod, "__file__", None):
+            continue
+        try:
+            tree = ast.parse(Path(mod.__file__).read_text())
+        except (OSError, SyntaxError, ValueError):
+            continue
+        base = name if mod.__file__.endswith("__init__.py") else name.rpartition(".")[0]
+        deps = set()
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                origin = node.module or ""
+                if node.level:
+                    parts = base.split(".")
+                    origin = ".".join(parts[: len(parts) - node.level + 1] + ([origin] if origin else []))
+                deps.add(origin)
+                deps.update(f"{origin}.{a.name}" for a in node.names)
+        direct[name] = {d for d in deps if d in sys.modules and d.startswith(package) and d != name}
+    closure: Dict[str, set] = {}
+    for name, deps in direct.items():
+        seen, todo = set(), list(deps)
+        while todo:
+            d = todo.pop()
+            if d not in seen:
+                seen.add(d)
+                todo.extend(direct.get(d, ()))
+        closure[name] = seen - {name}
+    return closure
 
 
 # -- one tiny real pipeline
@@ -333,7 +412,7 @@ def trace_pipeline(work: Path, iters: int = 6, save_every: int = 4) -> Dict:
     tracer.track(cfg)
     log: List[str] = []
     tracer.run(lambda: run_pipeline(cfg, log=log.append))
-    out = tracer.summary()
+    out = tracer.report()
     out["tree"] = tree_commit(Path(reliable_depth.__file__).parent)
     out["run"] = {
         "iters": iters,
@@ -360,7 +439,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     tmp_out = args.out.with_suffix(".json.tmp")
     tmp_out.write_text(json.dumps(data, indent=1) + "\n")
     os.replace(tmp_out, args.out)
-    c = result["counts"]
+    c = result["protocol"]["counts"]
     print(
         f"{args.label} ({result['tree']['commit'][:7]}): {c['modules']} modules, {c['returns']} returns, "
         f"{c['names']} names -> {args.out}"
