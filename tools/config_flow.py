@@ -168,9 +168,12 @@ class FlowTracer:
         if not received:
             return
         module = frame.f_globals["__name__"]
-        site, path, library, pending = None, [], False, False
+        site, path, library, pending, entry = None, [], False, False, False
         up = frame.f_back
         while up is not None:  # the package's frames above; a third-party frame between two of them is `library`
+            if up.f_code is FlowTracer.run.__code__:
+                entry = True  # the frames above are the driver's
+                break
             if self._mine(up):
                 if site is None:
                     site = (up.f_globals["__name__"], up.f_code.co_qualname, up.f_lineno)
@@ -179,15 +182,13 @@ class FlowTracer:
             elif not _stdlib(up.f_code.co_filename):
                 pending = True
             up = up.f_back
-        if site is not None and not path:
-            site = None
         self.calls.append(
             {
                 "callee": (module, code.co_qualname),
                 "site": site,
                 "path": path,
                 "received": received,
-                "library": library or (pending and not path and bool(self.calls)),
+                "library": library or not entry,  # not entry: another thread, started by a library
             }
         )
         if code.co_name == "__init__" and names and names[0] == "self":
