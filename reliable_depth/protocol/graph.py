@@ -145,6 +145,7 @@ def run_stage(
     (default: the stage's name) is what the key names: stages of one kind with the same settings and inputs (a
     sweep baseline's masks and its jobs' mask stage) have one key, so they find each other's outputs.
     """
+    settings = to_plain(settings)  # once: the key and the record take the same plain copy
     inputs = {label: file_hash(p) for label, p in sorted((reads or {}).items())}
     up = {u["stage"]: u["digest"] for u in upstream}
     key = digest({"stage": kind or stage, "settings": settings, "reads": inputs, "upstream": up})
@@ -175,7 +176,7 @@ def run_stage(
     files = {roots.label(f): file_hash(f) for f in files_below(paths)}
     new = {
         "key": key,
-        "settings": to_plain(settings),
+        "settings": settings,
         "reads": inputs,
         "upstream": up,
         "outputs": values,

@@ -150,7 +150,8 @@ def run_protocol(
                 **record,
                 **_speed(output(rgb, "config"), t.iters),
             )
-            result_stage(base, "result_rgb", rgb_result, result.rgb_eval, base_dir / "result.json")
+            rgb_json = base_dir / "result.json"
+            result_stage(base, "result_rgb", rgb_result.record(rgb_json), result.rgb_eval, rgb_json)
             for tau, kind, seed in masks_for_group:
                 stage = f"mask_{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
                 mask_stage(base, stage, MaskConfig(tau=tau, kind=kind, seed=seed), t.method, rgb, depth_dir)
@@ -186,7 +187,8 @@ def run_protocol(
             **record,
             **_speed(output(result.supervised, "config"), t.iters),
         )
-        result_stage(at, "result_masked", sup_result, result.supervised_eval, sup_dir / "result.json")
+        sup_json = sup_dir / "result.json"
+        result_stage(at, "result_masked", sup_result.record(sup_json), result.supervised_eval, sup_json)
     return result
 
 

@@ -4,13 +4,12 @@ upstream stages), what it writes, and how it builds. docs/pipeline.md lists them
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
 
 from reliable_depth import checkpoints
 from reliable_depth.data.scene import CLIPPED_DIR, Scene
-from reliable_depth.decode import to_plain
 from reliable_depth.io import DataError, file_hash, json_number, read_json, write_json
 from reliable_depth.protocol.config import (
     AlignConfig,
@@ -133,7 +132,7 @@ def train_stage(
     if cfg.method == "splatfacto-masked" and cfg.init == "lidar":
         files += scene.seed_points()
     reads = {**labelled(scene.root, files, "scene:"), **at.images("train")}
-    settings = {k: v for k, v in to_plain(cfg).items() if k != "save_every"}  # saving does not change the model
+    settings = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name != "save_every"}  # saving: same model
     if supervision is not None:
         settings.update(lam=supervision.lam, model=model_options(cfg.method, supervision.model))
         reads.update(at.depth(depth_dir, "train"))
@@ -173,9 +172,9 @@ def eval_stage(at: At, stage: str, trained: Dict, out_dir: Path) -> Dict:
     return at.run(stage, build, reads=reads, upstream=[trained])
 
 
-def result_stage(at: At, stage: str, result, evaluation: Dict, path: Path) -> Dict:
-    """What `report` reads (RUN/<model>/result.json): an output like any other, rebuilt when edited."""
-    record = result.record(path)
+def result_stage(at: At, stage: str, record: Dict, evaluation: Dict, path: Path) -> Dict:
+    """What `report` reads (RUN/<model>/result.json, `record`: RunResult.record(path)): an output like any other,
+    rebuilt when edited."""
 
     def build(job: Job):
         write_json(path, record)
