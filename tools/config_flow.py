@@ -22,18 +22,22 @@ What is followed (the same rule for every tree):
   tracked too. Objects made by conversions (Path(p), str(p), dict(d)) are new objects and are not followed.
 - A flow call: a call into a function of the package with a tracked value among its arguments (positional or
   keyword, including self and *args/**kwargs, or one level inside a list/tuple/set/dict argument). Its caller is
-  the nearest frame of the package above it (library frames between, e.g. dataclasses.replace or nerfstudio's
-  trainer calling the package's model, are looked through). A generator's resumptions are not new calls.
+  the nearest frame of the package above it (standard-library frames between, e.g. dataclasses.replace or
+  contextlib, are looked through). A generator's resumptions are not new calls.
+- The protocol's flow (the headline, `protocol`): the flow calls with no third-party frame between them and the
+  traced call. The calls nerfstudio makes into the package while it trains or loads a model (the model reading
+  depth_lambda from its config, the datamanager) are counted only in the `all_calls` variant.
 
-Counts:
+Counts (each also at `units` granularity, where a subpackage - protocol/, data/, models/ - is one module):
 - modules: the package's modules that receive tracked values, in the order they first do.
-- returns ("returns to lower modules"): distinct call sites (caller module, function and line -> callee function)
-  of flow calls between two modules whose callee module received tracked values before the caller module did
-  (earlier in the call flow). Two other definitions are reported beside it: `on_path` (the callee module has a frame
-  on the current call path above the caller) and `revisits` (any crossing call site into a module that had already
-  received tracked values when that site first carried them).
-- names: the distinct parameter names under which tracked values are received (also given as module.function:param
-  pairs and without `self`).
+- returns ("returns to lower modules"): distinct call sites (caller module, function, line -> callee function) of
+  flow calls from one module into another that the caller imports (directly or through others, imports inside
+  functions included): the config handed down to a lower module. Reported beside it: `crossings` (every call site
+  between two modules), `returns_earlier` (into a module that received tracked values before the caller did),
+  `returns_on_path` (into a module with a frame on the call path above), `returns_revisits` (into a module that
+  already had tracked values when the site first carried them).
+- names: the distinct parameter names under which tracked values are received; `function_names`: the distinct
+  module.function:param triples; `module_names`: module:param pairs.
 """
 
 from __future__ import annotations
@@ -384,6 +388,7 @@ def tree_commit(package_dir: Path) -> Dict:
 
     return {
         "commit": git("rev-parse", "HEAD"),
+        "package_commit": git("log", "-1", "--format=%H", "--", "."),  # the last commit that changed the package
         "dirty": bool(git("status", "--porcelain", "--", ".")),
         "package": str(package_dir),
     }
@@ -435,7 +440,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     with tempfile.TemporaryDirectory(prefix="config_flow-") as tmp:
         result = trace_pipeline(Path(tmp), args.iters, args.save_every)
     data = json.loads(args.out.read_text()) if args.out.exists() else {}
-    data[args.label] = result
+    data["about"] = {
+        "tool": "tools/config_flow.py (its docstring states the rule)",
+        "issue_21_on_b81a42b": {"modules": 8, "returns": 26, "names": 105},
+        "headline": "trees.<label>.protocol.counts: modules, returns (call sites into a module the caller imports), "
+        "names (distinct parameter names); function_names: distinct module.function:param",
+        "variants": "all_calls: also the calls made from inside nerfstudio (the trainings, the loader); *_units: a "
+        "subpackage (protocol/, data/, models/) counts as one module",
+    }
+    data.setdefault("trees", {})[args.label] = result
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp_out = args.out.with_suffix(".json.tmp")
     tmp_out.write_text(json.dumps(data, indent=1) + "\n")
@@ -443,7 +456,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     c = result["protocol"]["counts"]
     print(
         f"{args.label} ({result['tree']['commit'][:7]}): {c['modules']} modules, {c['returns']} returns, "
-        f"{c['names']} names -> {args.out}"
+        f"{c['names']} names ({c['function_names']} function:param) -> {args.out}"
     )
     return 0
 
