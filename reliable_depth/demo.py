@@ -1,8 +1,8 @@
 """`reliable-depth demo` (`make demo`): the whole protocol on the bundled real KITTI frames, then the report.
 
-It runs the recommended recipe of the depth-supervision study (configs/recommended.yaml, docs/study.md): on a CPU at
-310x93 with its iterations; on a GPU the bundled 621x187 frames, 3000 iterations and three random-mask seeds
-(gsplat's CUDA kernels).
+It runs the recommended recipe of the depth-supervision study (configs/recommended.yaml, docs/study.md) on the bundled
+621x187 frames: on a CPU with its 1000 iterations (the CPU study's size); on a GPU with 3000 iterations and three
+random-mask seeds (gsplat's CUDA kernels).
 """
 
 from __future__ import annotations
