@@ -94,7 +94,7 @@ def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0
     """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or the
     old tree's `reliable_depth.pipeline`)."""
     try:
-        from reliable_depth.protocol.config import SupervisionConfig, TrainConfig
+        from reliable_depth.protocol.config import TrainConfig, model_options
         from reliable_depth.protocol.training import trainer_config
     except ImportError:
         from reliable_depth.pipeline import trainer_config
@@ -105,8 +105,8 @@ def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0
         iters=iters, seed=seed, init=kind, random_points=n, overrides=_overrides(full_res), device="cpu",
         save_every=10**9,
     )  # fmt: skip
-    supervision = SupervisionConfig(lam=0.1, model={"depth_loss": "inverse-l1"})
-    return trainer_config(train, scene, out, supervision, None, "depth_prior")
+    model = model_options(train.method, {"depth_loss": "inverse-l1"})
+    return trainer_config(train, scene, out, "cpu", 0.1, model, None, "depth_prior")
 
 
 def make_trainer(scene: Path, init: str, out: Path, seed: int = 0):

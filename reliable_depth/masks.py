@@ -162,12 +162,14 @@ def build_mask(
     seed: int = 0,
     target_fraction: Optional[float] = None,
     prior_dir: str = DEFAULT_ALIGNED_DIR,
+    key: Optional[str] = None,
 ) -> Dict:
     """Build one mask set from an RGB-only run and write it into the run's scene; returns mask.json's content.
 
     Arguments, the run's config and checkpoint and the output folders are checked before the model is loaded.
     mask.json stores its config, checkpoint and renders paths relative to its own folder (`mask_record` resolves
-    them)."""
+    them), the content hash of each mask PNG (files) and, when given, the protocol's stage `key` (jobs that share
+    the mask folder take it as built when both still match)."""
     check_taus((tau,), "--tau")
     if kind not in ("low", "high", "random", "dim"):
         raise DataError(f"--kind must be low, high, random or dim, got {kind!r}")
@@ -217,6 +219,8 @@ def build_mask(
         "step": record["step"],
         "renders": _relative(folder, out),
         "paths_relative_to": "this file's folder",
+        "files": {f"{s}.png": file_hash(out / f"{s}.png") for s in stems},
+        **({"key": key} if key is not None else {}),
     }
     write_json(out / "mask.json", meta)
     return meta

@@ -210,7 +210,8 @@ def check_inputs(cfg: SweepConfig) -> None:
             raise DataError(f"scenes[{i}].kitti: no sequence {s.kitti.sequence!r} under {s.kitti.root}")
     cfg.prior.check_files("prior")
     for m, over in cfg.overrides.items():
-        trainer_config(dataclasses.replace(cfg.train, method=m, overrides=over), Path("."), Path("/tmp/_check"))
+        # Only the overrides' names are checked here: any device does.
+        trainer_config(dataclasses.replace(cfg.train, method=m, overrides=over), Path("."), Path("/tmp/_check"), "cpu")
 
 
 @dataclass

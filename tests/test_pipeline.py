@@ -53,8 +53,7 @@ def quiet(*_):
 def training(scene, out, iters=16, lam=0.0, save_every=8):
     """A TrainerConfig of one training of the bundled scene (supervised by its LiDAR when lam > 0)."""
     cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu")
-    sup = SupervisionConfig(lam=lam) if lam > 0 else None
-    return trainer_config(cfg, scene, out, sup, depth_dir="lidar_depth")
+    return trainer_config(cfg, scene, out, "cpu", lam if lam > 0 else None, depth_dir="lidar_depth")
 
 
 def train_in_subprocess(kill_at, *args):

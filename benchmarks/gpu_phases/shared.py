@@ -107,7 +107,8 @@ def bench_config(ctx: Context, s: BenchTraining, folder: Path):
     """The nerfstudio TrainerConfig of `s`, writing under `folder`."""
     from reliable_depth.protocol.training import trainer_config
 
-    return trainer_config(s.train, aligned_scene(ctx), folder, s.supervision, s.mask, s.depth_dir)
+    lam = s.supervision.lam if s.supervision is not None else None
+    return trainer_config(s.train, aligned_scene(ctx), folder, ctx.device, lam, None, s.mask, s.depth_dir)
 
 
 def bench_train(ctx: Context, s: BenchTraining, folder: Path) -> Path:

@@ -271,14 +271,27 @@ class PipelineConfig:
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
 
-    def check(self, where: str = "pipeline") -> None:
+    def resolve(self) -> Resolved:
+        """Check every setting (before any stage runs); the values the stages need derived from them, once."""
         for name in ("prior", "align", "train", "mask", "validation", "supervision"):
             getattr(self, name).check(name)
         self.prior.check_files("prior")
-        model_options(self.train.method, self.supervision.model)
+        model = model_options(self.train.method, self.supervision.model)
         if not (Path(self.data) / "transforms.json").exists():
             raise DataError(f"data: {self.data} is not a scene (no transforms.json); run prepare-kitti first")
         if self.train.init == "random" and self.train.method != "splatfacto-masked":
             raise DataError(
                 "train.init: random applies to splatfacto-masked only (mipnerf360-masked has no seed points)"
             )
+        return Resolved(device=self.train.resolved_device(), model=model)
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """What the protocol derives from its `PipelineConfig` when it starts (`PipelineConfig.resolve`) and hands to
+    the stages that need it."""
+
+    device: str
+    """train.device, or cuda when available, else cpu: the trainings' and the prior network's device."""
+    model: Dict[str, Any]
+    """supervision.model checked against the method's model config, values of the fields' types."""

@@ -13,7 +13,7 @@ from reliable_depth.checkpoints import loads_shared
 from reliable_depth.data.scene import Scene
 from reliable_depth.decode import to_plain
 from reliable_depth.io import ensure_writable_dir, read_json, write_json
-from reliable_depth.protocol.config import MaskConfig, PipelineConfig, model_options
+from reliable_depth.protocol.config import MaskConfig, PipelineConfig
 from reliable_depth.protocol.graph import Log, Records, locked, output
 from reliable_depth.protocol.stages import (
     At,
@@ -119,7 +119,7 @@ def run_protocol(
     (tau, kind, seed): masks the baseline builds up front for the jobs that share it, so parallel jobs never write
     the same mask.
     """
-    cfg.check()
+    resolved = cfg.resolve()
     scene = Scene.at(cfg.data)
     base_dir = ensure_writable_dir(Path(layout.baseline), "output")
     shared = layout.run is not None and not _below(base_dir, layout.run)
@@ -130,10 +130,10 @@ def run_protocol(
         stack.enter_context(locked(base_dir, shared=shared))
         base = At(scene, Records(base_dir, writable=not shared), log)
         with locked(scene.root, shared=shared, wait=True):  # one process at a time writes the scene's prior
-            prior = prior_stage(base, cfg.prior, t.resolved_device())
+            prior = prior_stage(base, cfg.prior, resolved.device)
             align = align_stage(base, cfg.align, prior)
         depth_dir = align["depth_dir"]
-        rgb = train_stage(base, "train_rgb", t, base_dir / "model")
+        rgb = train_stage(base, "train_rgb", t, resolved.device, base_dir / "model")
         label = read_json(scene.transforms).get("reliable_depth", {}).get("sequence", scene.root.name)
         record = dict(scene=label, scene_path=str(scene.root), method=t.method, seed=t.seed, init=t.init, iters=t.iters)
         result = ProtocolResult(rgb=rgb, rgb_eval={}, align=align)
@@ -168,13 +168,14 @@ def run_protocol(
             result.mask = mask_stage(at, "mask", mask_cfg, t.method, rgb, depth_dir)
             result.validation = validate_stage(at, cfg.validation, result.mask, rgb, depth_dir, out)
         sup_dir = layout.supervised_dir()
+        lam = cfg.supervision.lam
         result.supervised = train_stage(
-            at, "train_masked", t, sup_dir / "model", cfg.supervision, result.mask, depth_dir
+            at, "train_masked", t, resolved.device, sup_dir / "model", lam, resolved.model, result.mask, depth_dir
         )
         result.supervised_eval = eval_stage(at, "eval_masked", result.supervised, sup_dir)
         sup_result = RunResult(
             tau=result.tau,
-            lam=cfg.supervision.lam,
+            lam=lam,
             mask_kind=cfg.mask.kind,
             mask_seed=cfg.mask.seed if cfg.mask.kind == "random" else None,
             metrics=result.supervised_eval["results"],
@@ -182,7 +183,7 @@ def run_protocol(
             mask_name=result.mask["name"],
             tau_setting="auto" if cfg.mask.tau == "auto" else None,
             variant=variant,
-            model=model_options(t.method, cfg.supervision.model),
+            model=resolved.model,
             key=result.supervised["key"],
             **record,
             **_speed(output(result.supervised, "config"), t.iters),

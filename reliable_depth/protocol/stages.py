@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 from reliable_depth import checkpoints
 from reliable_depth.data.scene import CLIPPED_DIR, Scene
@@ -15,10 +15,8 @@ from reliable_depth.protocol.config import (
     AlignConfig,
     MaskConfig,
     PriorConfig,
-    SupervisionConfig,
     TrainConfig,
     ValidationConfig,
-    model_options,
 )
 from reliable_depth.protocol.graph import Job, Log, Records, Roots, labelled, output, run_stage
 from reliable_depth.protocol.training import evaluate, train, trainer_config
@@ -120,25 +118,28 @@ def train_stage(
     at: At,
     stage: str,
     cfg: TrainConfig,
+    device: str,
     out_dir: Path,
-    supervision: Optional[SupervisionConfig] = None,
+    lam: Optional[float] = None,
+    model: Optional[Dict[str, Any]] = None,
     mask: Optional[Dict] = None,
     depth_dir: Optional[str] = None,
 ) -> Dict:
     """Stages 3 and 7: a training keyed on its settings and on the content of every scene file it trains on (poses,
-    training images, seed points; the supervised model also its depth targets and mask)."""
+    training images, seed points; the supervised model - `lam`, `model`: `trainer_config`'s - also its depth targets
+    and mask)."""
     scene = at.scene
     files = [scene.transforms]
     if cfg.method == "splatfacto-masked" and cfg.init == "lidar":
         files += scene.seed_points()
     reads = {**labelled(scene.root, files, "scene:"), **at.images("train")}
     settings = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name != "save_every"}  # saving: same model
-    if supervision is not None:
-        settings.update(lam=supervision.lam, model=model_options(cfg.method, supervision.model))
+    if lam is not None:
+        settings.update(lam=lam, model=model or {})
         reads.update(at.depth(depth_dir, "train"))
         if mask is not None:
             reads.update(at.views(scene.mask_dir(mask["name"]), "train", "mask", ".png"))
-    config = trainer_config(cfg, scene.root, out_dir, supervision, mask["name"] if mask else None, depth_dir)
+    config = trainer_config(cfg, scene.root, out_dir, device, lam, model, mask["name"] if mask else None, depth_dir)
     config_depth_dir = config.pipeline.datamanager.dataparser.depth_dir  # what its evaluation loads
 
     def build(job: Job):
@@ -208,8 +209,8 @@ def mask_stage(at: At, stage: str, cfg: MaskConfig, method: str, rgb: Dict, dept
         files = scene.per_view(folder, "train", ".png")
         meta = read_json(folder / "mask.json") if (folder / "mask.json").is_file() else {}
         if job.stale or meta.get("key") != job.key or meta.get("files") != _hashes(files):
-            meta = build_mask(output(rgb, "config"), float(cfg.tau), name, cfg.kind, cfg.seed, prior_dir=depth_dir)
-            write_json(folder / "mask.json", {**meta, "key": job.key, "files": _hashes(files)})
+            rgb_config = output(rgb, "config")
+            meta = build_mask(rgb_config, float(cfg.tau), name, cfg.kind, cfg.seed, prior_dir=depth_dir, key=job.key)
         checkpoints.pin(ckpt, f"mask {name}")
         at.log(f"       mask {name}: {meta['overall_fraction']:.1%} of training pixels")
         values = {"name": name, "fraction": meta["overall_fraction"], "tau": float(cfg.tau), "kind": cfg.kind}

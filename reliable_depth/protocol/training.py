@@ -7,11 +7,11 @@ import contextlib
 import os
 import time
 from pathlib import Path
-from typing import Dict, Iterator, List, Optional
+from typing import Any, Dict, Iterator, List, Optional
 
 from reliable_depth import checkpoints
 from reliable_depth.io import DataError, read_json, write_json
-from reliable_depth.protocol.config import SupervisionConfig, TrainConfig, model_options
+from reliable_depth.protocol.config import TrainConfig
 from reliable_depth.protocol.graph import Log
 
 TRAIN_KEY_FILE = "train_key.json"
@@ -21,21 +21,24 @@ def trainer_config(
     train: TrainConfig,
     scene: Path,
     out_dir: Path,
-    supervision: Optional[SupervisionConfig] = None,
+    device: str,
+    lam: Optional[float] = None,
+    model: Optional[Dict[str, Any]] = None,
     mask: Optional[str] = None,
     depth_dir: Optional[str] = None,
 ):
-    """The (reliable) TrainerConfig of a training, writing into out_dir/METHOD/run/{config.yml,nerfstudio_models/}.
+    """The (reliable) TrainerConfig of a training on `device` (resolved: cpu, cuda or cuda:N), writing into
+    out_dir/METHOD/run/{config.yml,nerfstudio_models/}.
 
-    Without `supervision` it is the RGB-only model (depth-lambda 0, no depth target read: it depends on neither the
-    prior nor the alignment)."""
+    `lam` (supervision.lam) makes it the depth-supervised model, with `model` (supervision.model as `model_options`
+    returns it: checked once, when the protocol starts), the mask and the aligned prior in `depth_dir`. Without it,
+    the RGB-only model (depth-lambda 0, no depth target read: it depends on neither the prior nor the alignment)."""
     from reliable_depth.method_configs import mipnerf360_masked_config, splatfacto_masked_config
     from reliable_depth.trainer import as_reliable
 
     make = splatfacto_masked_config if train.method == "splatfacto-masked" else mipnerf360_masked_config
     config = as_reliable(make(train.iters))
-    device = train.resolved_device()
-    config.machine.device_type = device.split(":")[0]
+    config.machine.device_type = device.split(":", maxsplit=1)[0]
     config.machine.seed = train.seed
     if device == "cpu":
         config.mixed_precision = False
@@ -52,19 +55,18 @@ def trainer_config(
     config.save_only_latest_checkpoint = False  # ReliableTrainer keeps the newest two (and the pinned ones)
     dataparser = config.pipeline.datamanager.dataparser
     config.pipeline.datamanager.data = Path(scene)
-    dataparser.depth_dir = depth_dir if supervision is not None else None
+    dataparser.depth_dir = depth_dir if lam is not None else None
     dataparser.mask_name = mask
-    model = config.pipeline.model
+    model_config = config.pipeline.model
     if train.method == "splatfacto-masked":
         random = train.init == "random"
-        model.random_init = random
+        model_config.random_init = random
         dataparser.load_3D_points = not random
         if random:
-            model.num_random, model.random_scale = train.random_points, train.random_scale
-    if supervision is not None:
-        for name, value in model_options(train.method, supervision.model).items():
-            setattr(model, name, value)
-    model.depth_lambda = supervision.lam if supervision is not None else 0.0
+            model_config.num_random, model_config.random_scale = train.random_points, train.random_scale
+    for name, value in (model or {}).items():
+        setattr(model_config, name, value)
+    model_config.depth_lambda = 0.0 if lam is None else lam
     for dotted, value in train.overrides.items():
         target = config
         *parents, leaf = dotted.split(".")
