@@ -98,6 +98,10 @@ class SlurmSpec:
 
 @dataclass
 class SweepConfig:
+    """A sweep (configs/*.yaml). Defaults are the paper's grid: taus 0.14-0.22 and 1 (global), lambdas 0.05-0.15,
+    the MSE depth loss, random init. The study's recommended recipe is configs/recommended.yaml (`reliable-depth
+    sweep --config configs/recommended.yaml`)."""
+
     name: str
     """Sweep name."""
     output: str
@@ -106,8 +110,10 @@ class SweepConfig:
     """Scenes of the grid."""
     methods: List[Method] = field(default_factory=lambda: ["splatfacto-masked"])
     """Backbones."""
-    inits: List[Literal["lidar", "random"]] = field(default_factory=lambda: ["lidar"])
-    """Initialisations of splatfacto-masked (train.init); each has its own RGB-only baseline."""
+    inits: List[Literal["lidar", "random"]] = field(default_factory=lambda: ["random"])
+    """Initialisations (train.init; default random: the paper's "no ground-truth depth" setting); each has its own
+    RGB-only baseline. lidar applies to splatfacto-masked only: mipnerf360-masked, which has no seed points, runs
+    random alone."""
     taus: List[Union[float, Literal["auto"]]] = field(default_factory=lambda: list(VALIDATION_TAUS))
     """Mask thresholds (1.0 = global supervision; auto = chosen per baseline on its training views)."""
     lambdas: List[float] = field(default_factory=lambda: [0.05, 0.10, 0.15])
@@ -167,8 +173,10 @@ class SweepConfig:
             for j, lam in enumerate(v.lambdas or []):
                 if lam <= 0:
                     raise DataError(f"{where}.variants[{i}].lambdas[{j}]: {lam!r} is not a positive depth weight")
-        if "random" in self.inits and "mipnerf360-masked" in self.methods:
-            raise DataError(f"{where}.inits: random applies to splatfacto-masked only")
+        if "mipnerf360-masked" in self.methods and "random" not in self.inits:
+            raise DataError(
+                f"{where}.inits: lidar applies to splatfacto-masked only (mipnerf360-masked has no seed points)"
+            )
         if self.jobs_per_gpu != "auto" and self.jobs_per_gpu < 1:
             raise DataError(f"{where}.jobs_per_gpu: {self.jobs_per_gpu!r} is not a positive integer or auto")
         if self.ablation is not None:
@@ -252,7 +260,7 @@ def plan(cfg: SweepConfig) -> Tuple[List[Job], List[Job]]:
     for s in cfg.scenes:
         scene_path = str(Path(s.data) if s.data else out / "scenes" / s.name)
         for method in cfg.methods:
-            for init in cfg.inits:
+            for init in cfg.inits if method == "splatfacto-masked" else ["random"]:
                 for seed in cfg.seeds:
                     group = out / "runs" / s.name / method / init / f"seed{seed}"
                     base = Job("baseline", s.name, scene_path, method, init, seed, str(group / "rgb"))

@@ -6,8 +6,9 @@ Run it on a tree (the `reliable_depth` that Python imports: PYTHONPATH picks the
     PYTHONPATH=/path/to/checkout python tools/config_flow.py --label main --out docs/results/config_flow.json
 
 It prepares a tiny scene from the bundled frames in a temp folder, runs one real `run_pipeline` (6 iterations,
-a checkpoint every 4, on the CPU) under `sys.setprofile`, and adds the tree's counts to the JSON file under
-`--label` (the other trees' entries are kept, so several trees share one file).
+a checkpoint every 4, on the CPU, init lidar, lambda 0.05, the other settings at their defaults) under
+`sys.setprofile`, and adds the tree's counts to the JSON file under `--label` (the other trees' entries are kept, so
+several trees share one file).
 
 What is followed (the same rule for every tree):
 - Tracked values: the PipelineConfig and everything reachable from it (sub-configs, lists, tuples, dicts, keys and
@@ -409,7 +410,8 @@ def trace_pipeline(work: Path, iters: int = 6, save_every: int = 4) -> Dict:
     cfg = PipelineConfig(
         data=scene,
         output=work / "run",
-        train=TrainConfig(iters=iters, save_every=save_every, device="cpu"),
+        # init pinned to lidar: every tree traced so far ran it as its default (the default is random since flow2)
+        train=TrainConfig(iters=iters, save_every=save_every, device="cpu", init="lidar"),
         supervision=SupervisionConfig(lam=0.05),
     )
     cfg = fresh(cfg)

@@ -2,6 +2,10 @@
 
 The `pipeline` command takes it as nested flags (`--prior.backend`, `--mask.tau`, `--supervision.lam`), sweeps decode
 the same classes from YAML, and each stage function takes its own config whole.
+
+Defaults are the paper's setting: the MSE depth loss, lambda 0.1, tau 0.18, Splatfacto's random initialisation (no
+ground-truth depth anywhere); the iterations are stock Splatfacto's 30000 (the paper: 50000). The study's recommended
+recipe is configs/recommended.yaml (`reliable-depth sweep --config configs/recommended.yaml`, docs/study.md).
 """
 
 from __future__ import annotations
@@ -111,11 +115,12 @@ class AlignConfig:
 
 @dataclass
 class MaskConfig:
-    """Stage 4: the fixed reliability mask from the RGB-only model's training-view renders."""
+    """Stage 4: the fixed reliability mask from the RGB-only model's training-view renders (default: the paper's
+    low-error mask at tau 0.18)."""
 
     tau: Union[float, Literal["auto"]] = 0.18
     """Threshold on e = mean_c |I_hat - I| in (0, 1] (1 = global supervision), or auto (chosen on the training
-    views, see docs/pipeline.md)."""
+    views, see docs/pipeline.md). Default 0.18: the paper's."""
     kind: Literal["low", "high", "random", "dim"] = "low"
     """low: e < tau; high / random: the same pixel count from the highest errors / at random; dim: the static
     depth-inconsistency proxy (docs/masks.md)."""
@@ -153,7 +158,8 @@ class ValidationConfig:
 
 @dataclass
 class TrainConfig:
-    """What both trainings (RGB-only and supervised) share."""
+    """What both trainings (RGB-only and supervised) share. Default init random: the paper's "no ground-truth depth"
+    setting, and the recipe's (configs/recommended.yaml)."""
 
     method: Method = "splatfacto-masked"
     """Backbone."""
@@ -161,13 +167,13 @@ class TrainConfig:
     """Iterations of each training; Splatfacto's schedules follow (the paper: 50000)."""
     seed: int = 0
     """Training seed."""
-    init: Literal["lidar", "random"] = "lidar"
-    """splatfacto-masked's initialisation: lidar = the scene's seed points (prepare-kitti's LiDAR PLY: ground-truth
-    geometry at the start); random = Splatfacto's random_init (random_points Gaussians uniform in a cube of side
-    random_scale in scene units), which uses no ground-truth depth, as the paper claims. Ignored by
-    mipnerf360-masked."""
+    init: Literal["lidar", "random"] = "random"
+    """random (default; the paper's setting and the recipe's) = Splatfacto's random_init: random_points Gaussians
+    uniform in a cube of side random_scale in scene units, no ground-truth depth used; lidar = the scene's seed
+    points (prepare-kitti's LiDAR PLY: ground-truth geometry at the start), splatfacto-masked only.
+    mipnerf360-masked has no seed points: random is what it always does."""
     random_points: int = 50000
-    """Gaussians of init random (Splatfacto's num_random)."""
+    """Gaussians of init random (Splatfacto's num_random; the recipe: 10000)."""
     random_scale: float = 10.0
     """Side of init random's cube in scene units (Splatfacto's random_scale)."""
     device: Optional[str] = None
@@ -197,6 +203,8 @@ class TrainConfig:
             raise DataError(f"{where}.device: {self.device!r} is not cpu or cuda")
         if not (math.isfinite(self.random_scale) and self.random_scale > 0):
             raise DataError(f"{where}.random_scale: must be > 0, got {self.random_scale!r}")
+        if self.init == "lidar" and self.method != "splatfacto-masked":
+            raise DataError(f"{where}.init: lidar applies to splatfacto-masked only ({self.method} has no seed points)")
 
 
 @dataclass
@@ -204,10 +212,11 @@ class SupervisionConfig:
     """The depth-supervised model: its weight and any other model setting it alone gets (the depth loss form...)."""
 
     lam: float = 0.1
-    """Depth loss weight (the paper's lambda)."""
+    """Depth loss weight (the paper's lambda; default 0.1: the paper's)."""
     model: Dict[str, str] = field(default_factory=dict)
     """Model-config fields of the supervised model only, by name, e.g. depth_loss pearson depth_trim 0.05 (every
-    field of `ns-train METHOD --help`'s pipeline.model group; checked against the method's config)."""
+    field of `ns-train METHOD --help`'s pipeline.model group; checked against the method's config). Default: none,
+    so the model's own, the paper's MSE depth loss (the recipe: depth_loss inverse-l1)."""
 
     def check(self, where: str = "supervision") -> None:
         if isinstance(self.lam, bool) or not (isinstance(self.lam, (int, float)) and math.isfinite(self.lam)):
@@ -279,10 +288,6 @@ class PipelineConfig:
         model = model_options(self.train.method, self.supervision.model)
         if not (Path(self.data) / "transforms.json").exists():
             raise DataError(f"data: {self.data} is not a scene (no transforms.json); run prepare-kitti first")
-        if self.train.init == "random" and self.train.method != "splatfacto-masked":
-            raise DataError(
-                "train.init: random applies to splatfacto-masked only (mipnerf360-masked has no seed points)"
-            )
         return Resolved(device=self.train.resolved_device(), model=model)
 
 
