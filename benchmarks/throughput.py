@@ -91,6 +91,7 @@ def sweep_config(scene: Path, output: Path, seeds: List[int], iters: int, n: int
         name=output.name,
         output=str(output),
         scenes=[SceneSpec(name="bench", data=str(scene))],
+        inits=["lidar"],  # what the recorded timings ran (the default is random since flow2)
         seeds=list(seeds),
         taus=[1.0],  # the supervised cells are planned but never run (only the baselines are queued)
         lambdas=[0.1],

@@ -507,7 +507,9 @@ def test_a_full_disk_is_one_line(scene, tmp_path, monkeypatch):
         )
 
     monkeypatch.setattr(torch, "save", full)
-    config = trainer_config(TrainConfig(iters=2, save_every=1, device="cpu"), scene, tmp_path / "m", "cpu")
+    config = trainer_config(
+        TrainConfig(iters=2, save_every=1, device="cpu", random_points=3000), scene, tmp_path / "m", "cpu"
+    )
     with pytest.raises(DataError, match=r"step-\d+.ckpt: could not write the checkpoint \(\d+ bytes free\)"):
         train(config, "k", log=lambda *_: None)
 

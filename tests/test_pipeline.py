@@ -22,6 +22,8 @@ BIN = Path(sys.executable).parent
 
 
 def settings(scene, out, iters=16, lam=0.05, save_every=8, **train_kw):
+    """Init random (the default) with as many Gaussians as the scene has seed points: the CPU stays fast."""
+    train_kw.setdefault("random_points", 3000)
     return PipelineConfig(
         data=scene,
         output=out,
@@ -36,7 +38,16 @@ def cli(scene, out, *extra, kill_at=None, iters=16, lam=0.05):
     if kill_at:
         env["RELIABLE_DEPTH_KILL_AT"] = kill_at
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
-    cmd += ["--train.iters", str(iters), "--train.save-every", "8", "--train.device", "cpu"]
+    cmd += [
+        "--train.iters",
+        str(iters),
+        "--train.save-every",
+        "8",
+        "--train.device",
+        "cpu",
+        "--train.random-points",
+        "3000",
+    ]
     cmd += ["--supervision.lam", str(lam), *extra]
     return subprocess.run(cmd, env=env, capture_output=True, text=True)
 
@@ -52,7 +63,7 @@ def quiet(*_):
 
 def training(scene, out, iters=16, lam=0.0, save_every=8):
     """A TrainerConfig of one training of the bundled scene (supervised by its LiDAR when lam > 0)."""
-    cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu")
+    cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu", random_points=3000)
     return trainer_config(cfg, scene, out, "cpu", lam if lam > 0 else None, depth_dir="lidar_depth")
 
 
@@ -277,7 +288,7 @@ def test_a_colmap_scene_end_to_end(scene, tmp_path):
     meta.pop("ply_file_path")
     (work / "transforms.json").write_text(json.dumps(meta))
     colmap_anchor_maps(work)
-    cfg = settings(work, tmp_path / "run", iters=6)
+    cfg = settings(work, tmp_path / "run", iters=6, init="lidar")  # the seed points: the COLMAP model's
     cfg.align.anchors = "colmap_depth"
     logs = []
     summary = run_pipeline(cfg, log=logs.append)

@@ -38,7 +38,7 @@ def settings(scene, out, iters=6, save_every=4):
     return PipelineConfig(
         data=scene,
         output=out,
-        train=TrainConfig(iters=iters, save_every=save_every, device="cpu"),
+        train=TrainConfig(iters=iters, save_every=save_every, device="cpu", random_points=3000),
         supervision=SupervisionConfig(lam=0.1),
     )
 
@@ -225,6 +225,7 @@ def test_a_resumed_training_stays_evaluable(scene, tmp_path):
     env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:4")
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
     cmd += ["--train.iters", "12", "--train.save-every", "4", "--train.device", "cpu", "--supervision.lam", "0.1"]
+    cmd += ["--train.random-points", "3000"]
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == -9
     for _ in range(2):  # a rerun, and a rerun of that
         env.pop("RELIABLE_DEPTH_KILL_AT", None)
@@ -292,6 +293,7 @@ def test_a_second_process_on_an_output_folder_stops_naming_the_holder(copy):
     scene, run = copy
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(run)]
     cmd += ["--train.iters", "6", "--train.save-every", "4", "--train.device", "cpu", "--supervision.lam", "0.1"]
+    cmd += ["--train.random-points", "3000"]
     with locked(run):  # this process is the first pipeline
         proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, TORCHDYNAMO_DISABLE="1"))
     assert proc.returncode == 2

@@ -22,7 +22,7 @@ methods: [splatfacto-masked]
 taus: [0.5, 1.0]
 lambdas: [0.05]
 seeds: [0]
-train: {{iters: 12, device: cpu}}
+train: {{iters: 12, device: cpu, random_points: 2000}}  # init random (the default), small for the CPU
 executor: {executor}
 jobs_per_gpu: {jobs}
 overrides:
@@ -126,7 +126,7 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
         (("jobs_per_gpu: 1", "jobs_per_gpu: many"), "jobs_per_gpu: 'many' fits none"),
         (("executor: sequential", "executor: tpu"), "executor: 'tpu' is not one of"),
         (
-            ("train: {iters: 12, device: cpu}", "train: {iters: 12, device: tpu}"),
+            ("device: cpu", "device: tpu"),
             r"train.device: 'tpu' is not cpu or cuda",
         ),
         (("seeds: [0]", "seeds: [0]\nprior: {backend: foo}"), r"prior.backend: 'foo' is not one of pydnet"),
@@ -134,6 +134,10 @@ def test_the_study_config_gives_a_valid_sweep_per_stage(tmp_path):
         (("seeds: [0]", "seeds: [0]\nablation: {mask_seeds: [-3]}"), r"ablation.mask_seeds\[0\]: -3 is not a non"),
         (("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_loss_typo: l1}}]"), "has no model setting"),
         (("num_downscales: 0", "num_downscalez: 0"), "override 'pipeline.model.num_downscalez'"),
+        (
+            ("methods: [splatfacto-masked]", "methods: [mipnerf360-masked]\ninits: [lidar]"),
+            r"inits: lidar applies to splatfacto-masked only \(mipnerf360-masked has no seed points\)",
+        ),
     ],
 )
 def test_bad_configs_stop_before_any_training(tmp_path, scene, edit, message):

@@ -34,7 +34,7 @@ def run(ctx: Context) -> None:
     config = PipelineConfig(
         data=scene,
         output=run_dir,
-        train=TrainConfig(iters=iters, device=ctx.device, save_every=10**9),
+        train=TrainConfig(iters=iters, device=ctx.device, save_every=10**9, init="lidar"),  # what the timings ran
         mask=MaskConfig(tau=0.18),
         supervision=SupervisionConfig(lam=0.1),
     )

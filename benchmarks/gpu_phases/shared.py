@@ -99,7 +99,10 @@ def settings(
     """Seed 0, no intermediate checkpoints; lam 0 is the RGB-only model (no depth target read)."""
     from reliable_depth.protocol.config import SupervisionConfig, TrainConfig
 
-    train = TrainConfig(iters=iters, seed=0, device=ctx.device, save_every=10**9, overrides=dict(overrides or {}))
+    # init lidar: the recorded timings' setting (the protocol's default is random since flow2)
+    train = TrainConfig(
+        iters=iters, seed=0, device=ctx.device, save_every=10**9, init="lidar", overrides=dict(overrides or {})
+    )
     return BenchTraining(train, SupervisionConfig(lam=lam) if lam > 0 else None, mask, depth_dir)
 
 
