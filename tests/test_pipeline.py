@@ -210,6 +210,17 @@ def test_impossible_settings_stop_before_training(scene, tmp_path, edit, message
     assert not (tmp_path / "run").exists()
 
 
+def test_mipnerf360_takes_the_random_default_and_refuses_lidar(scene, tmp_path):
+    """mipnerf360-masked has no seed points: init random (the default) is what it always does and is accepted (it
+    was refused before); an explicit lidar stops in one line naming the setting, before anything is written."""
+    cfg = settings(scene, tmp_path / "run", method="mipnerf360-masked")
+    assert cfg.train.init == "random" and cfg.resolve().device == "cpu"
+    cfg.train.init = "lidar"
+    with pytest.raises(DataError, match=r"^train.init: lidar applies to splatfacto-masked only \(mipnerf360-masked"):
+        run_pipeline(cfg)
+    assert not (tmp_path / "run").exists()
+
+
 def test_output_that_is_a_file_is_refused(scene, tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(DataError, match="file"):

@@ -149,6 +149,24 @@ def test_bad_configs_stop_before_any_training(tmp_path, scene, edit, message):
     assert not (tmp_path / "out").exists()
 
 
+def test_mipnerf360_runs_from_random_init_only(tmp_path, scene):
+    """init random is the default (the paper's setting); in a grid of both methods lidar applies to splatfacto-masked
+    only: mipnerf360-masked, which has no seed points, gets its random baselines alone."""
+    text = GOOD.format(out=tmp_path / "out", scene=scene, executor="sequential", jobs=1)
+    path = tmp_path / "default.yaml"
+    path.write_text(text)
+    assert load_sweep_config(path).inits == ["random"]
+    path.write_text(
+        text.replace(
+            "methods: [splatfacto-masked]", "methods: [splatfacto-masked, mipnerf360-masked]\ninits: [lidar, random]"
+        )
+    )
+    baselines, supervised = plan(load_sweep_config(path))
+    expected = [("splatfacto-masked", "lidar"), ("splatfacto-masked", "random"), ("mipnerf360-masked", "random")]
+    assert [(b.method, b.init) for b in baselines] == expected
+    assert {(j.method, j.init) for j in supervised} == set(expected)
+
+
 def result(tmp, scene, tau, lam, kind, psnr, ssim, lpips, absrel, rmse, seed=0, mask_seed=None):
     folder = tmp / f"{scene}-{kind}-{tau}-{lam}-{seed}-{mask_seed}"
     write_json(
