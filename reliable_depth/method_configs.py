@@ -7,6 +7,12 @@ proportionally. Both set the model's `depth_schedule_steps` (the span of the exp
 `iterations`: a caller that changes `max_num_iterations` for a different run length must set
 `pipeline.model.depth_schedule_steps` too (a resumed run keeps the total: nerfstudio counts max_num_iterations from the
 checkpoint, the schedule counts absolute steps).
+
+Defaults: the models' depth_lambda 0.1 and depth_loss mse are the paper's. `ns-train splatfacto-masked` starts, like
+stock Splatfacto, from the scene's seed points when the data has them (prepare-kitti's LiDAR PLY: ground-truth
+geometry); `--pipeline.model.random-init True` is the paper's "no ground-truth depth" setting, and what the `pipeline`
+and `sweep` commands default to (`--train.init random`). The study's recommended recipe is configs/recommended.yaml
+(`reliable-depth sweep --config configs/recommended.yaml`).
 """
 
 from __future__ import annotations
