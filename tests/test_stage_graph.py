@@ -89,6 +89,18 @@ def final_checkpoint(run: Path, model: str) -> Path:
     return sorted((run / model / "model" / "splatfacto-masked" / "run" / "nerfstudio_models").glob("step-*"))[-1]
 
 
+def test_mask_json_records_its_stage_key_and_the_hash_of_each_png(finished):
+    """mask.json, written once by build_mask, carries what jobs sharing the mask folder compare: the mask stage's key
+    and the content hash of every mask PNG."""
+    scene, run = finished
+    stage = manifest(run)["mask"]
+    folder = scene / "masks" / stage["outputs"]["name"]
+    meta = json.loads((folder / "mask.json").read_text())
+    pngs = sorted(folder.glob("*.png"))
+    assert meta["key"] == stage["key"] and len(pngs) == len(stage["files"]) > 0
+    assert meta["files"] == {p.name: sha(p) for p in pngs}
+
+
 def test_a_moved_run_folder_resumes_without_rerunning(copy, tmp_path):
     """Issue 21, defect 9 (failed on main: every stage reran "outputs changed", then looked under the old path)."""
     scene, run = copy  # the copy is the finished scene and run, moved together: nothing reruns
