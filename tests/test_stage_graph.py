@@ -38,7 +38,7 @@ def settings(scene, out, iters=6, save_every=4):
     return PipelineConfig(
         data=scene,
         output=out,
-        train=TrainConfig(iters=iters, save_every=save_every, device="cpu"),
+        train=TrainConfig(iters=iters, save_every=save_every, device="cpu", random_points=3000),
         supervision=SupervisionConfig(lam=0.1),
     )
 
@@ -87,6 +87,18 @@ def train_stem(scene: Path) -> str:
 
 def final_checkpoint(run: Path, model: str) -> Path:
     return sorted((run / model / "model" / "splatfacto-masked" / "run" / "nerfstudio_models").glob("step-*"))[-1]
+
+
+def test_mask_json_records_its_stage_key_and_the_hash_of_each_png(finished):
+    """mask.json, written once by build_mask, carries what jobs sharing the mask folder compare: the mask stage's key
+    and the content hash of every mask PNG."""
+    scene, run = finished
+    stage = manifest(run)["mask"]
+    folder = scene / "masks" / stage["outputs"]["name"]
+    meta = json.loads((folder / "mask.json").read_text())
+    pngs = sorted(folder.glob("*.png"))
+    assert meta["key"] == stage["key"] and len(pngs) == len(stage["files"]) > 0
+    assert meta["files"] == {p.name: sha(p) for p in pngs}
 
 
 def test_a_moved_run_folder_resumes_without_rerunning(copy, tmp_path):
@@ -225,6 +237,7 @@ def test_a_resumed_training_stays_evaluable(scene, tmp_path):
     env = dict(os.environ, TORCHDYNAMO_DISABLE="1", RELIABLE_DEPTH_KILL_AT="after:4")
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
     cmd += ["--train.iters", "12", "--train.save-every", "4", "--train.device", "cpu", "--supervision.lam", "0.1"]
+    cmd += ["--train.random-points", "3000"]
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == -9
     for _ in range(2):  # a rerun, and a rerun of that
         env.pop("RELIABLE_DEPTH_KILL_AT", None)
@@ -292,6 +305,7 @@ def test_a_second_process_on_an_output_folder_stops_naming_the_holder(copy):
     scene, run = copy
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(run)]
     cmd += ["--train.iters", "6", "--train.save-every", "4", "--train.device", "cpu", "--supervision.lam", "0.1"]
+    cmd += ["--train.random-points", "3000"]
     with locked(run):  # this process is the first pipeline
         proc = subprocess.run(cmd, capture_output=True, text=True, env=dict(os.environ, TORCHDYNAMO_DISABLE="1"))
     assert proc.returncode == 2
