@@ -22,6 +22,8 @@ BIN = Path(sys.executable).parent
 
 
 def settings(scene, out, iters=16, lam=0.05, save_every=8, **train_kw):
+    """Init random (the default) with as many Gaussians as the scene has seed points: the CPU stays fast."""
+    train_kw.setdefault("random_points", 3000)
     return PipelineConfig(
         data=scene,
         output=out,
@@ -36,7 +38,16 @@ def cli(scene, out, *extra, kill_at=None, iters=16, lam=0.05):
     if kill_at:
         env["RELIABLE_DEPTH_KILL_AT"] = kill_at
     cmd = [str(BIN / "reliable-depth"), "pipeline", "--data", str(scene), "--output", str(out)]
-    cmd += ["--train.iters", str(iters), "--train.save-every", "8", "--train.device", "cpu"]
+    cmd += [
+        "--train.iters",
+        str(iters),
+        "--train.save-every",
+        "8",
+        "--train.device",
+        "cpu",
+        "--train.random-points",
+        "3000",
+    ]
     cmd += ["--supervision.lam", str(lam), *extra]
     return subprocess.run(cmd, env=env, capture_output=True, text=True)
 
@@ -52,9 +63,8 @@ def quiet(*_):
 
 def training(scene, out, iters=16, lam=0.0, save_every=8):
     """A TrainerConfig of one training of the bundled scene (supervised by its LiDAR when lam > 0)."""
-    cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu")
-    sup = SupervisionConfig(lam=lam) if lam > 0 else None
-    return trainer_config(cfg, scene, out, sup, depth_dir="lidar_depth")
+    cfg = TrainConfig(iters=iters, save_every=save_every, device="cpu", random_points=3000)
+    return trainer_config(cfg, scene, out, "cpu", lam if lam > 0 else None, depth_dir="lidar_depth")
 
 
 def train_in_subprocess(kill_at, *args):
@@ -200,6 +210,17 @@ def test_impossible_settings_stop_before_training(scene, tmp_path, edit, message
     assert not (tmp_path / "run").exists()
 
 
+def test_mipnerf360_takes_the_random_default_and_refuses_lidar(scene, tmp_path):
+    """mipnerf360-masked has no seed points: init random (the default) is what it always does and is accepted (it
+    was refused before); an explicit lidar stops in one line naming the setting, before anything is written."""
+    cfg = settings(scene, tmp_path / "run", method="mipnerf360-masked")
+    assert cfg.train.init == "random" and cfg.resolve().device == "cpu"
+    cfg.train.init = "lidar"
+    with pytest.raises(DataError, match=r"^train.init: lidar applies to splatfacto-masked only \(mipnerf360-masked"):
+        run_pipeline(cfg)
+    assert not (tmp_path / "run").exists()
+
+
 def test_output_that_is_a_file_is_refused(scene, tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(DataError, match="file"):
@@ -278,7 +299,7 @@ def test_a_colmap_scene_end_to_end(scene, tmp_path):
     meta.pop("ply_file_path")
     (work / "transforms.json").write_text(json.dumps(meta))
     colmap_anchor_maps(work)
-    cfg = settings(work, tmp_path / "run", iters=6)
+    cfg = settings(work, tmp_path / "run", iters=6, init="lidar")  # the seed points: the COLMAP model's
     cfg.align.anchors = "colmap_depth"
     logs = []
     summary = run_pipeline(cfg, log=logs.append)
