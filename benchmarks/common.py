@@ -7,6 +7,9 @@ import json
 import multiprocessing
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional, Sequence
@@ -111,3 +114,19 @@ def check_packed(parser, scene: Path) -> None:
     """A one-line error (exit 2) unless `scene` is a packed scene."""
     if not (Path(scene) / "transforms.json").exists():
         parser.error(f"--scene {scene}: not a packed scene (no transforms.json); run python -m benchmarks pack")
+
+
+def spawn_worker(script: Path, job: Dict, tree: Path, label: str) -> Dict:
+    """Run `script --worker JOB` for one side of an old-vs-new benchmark and return its last stdout line as JSON.
+    The side's tree comes first on the path (its reliable_depth), then this checkout (the benchmarks package; an old
+    tree has none); the worker runs in a temp dir (job["tmp"]) so neither checkout is the working directory."""
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(repo)]))
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = subprocess.run(
+            [sys.executable, str(Path(script).resolve()), "--worker", json.dumps(dict(job, tmp=tmp))],
+            env=env, cwd=tmp, capture_output=True, text=True,
+        )  # fmt: skip
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {label} failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -16,11 +16,12 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from benchmarks.common import spawn_worker
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,17 +102,7 @@ def worker(job: dict) -> dict:
 
 
 def spawn(job: dict, tree: Path) -> dict:
-    # The side's tree first (its reliable_depth), then this checkout (the benchmarks package); run from a temp dir so
-    # neither checkout is the working directory on the path.
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
-    with tempfile.TemporaryDirectory() as tmp:
-        proc = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(job)],
-            env=env, cwd=tmp, capture_output=True, text=True,
-        )  # fmt: skip
-    if proc.returncode != 0:
-        raise RuntimeError(f"worker {job['side']} failed:\n{proc.stderr[-4000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return spawn_worker(Path(__file__), job, tree, job["side"])
 
 
 def compare(old: Path, new: Path) -> dict:

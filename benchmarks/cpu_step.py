@@ -39,7 +39,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.common import run_iteration
+from benchmarks.common import run_iteration, spawn_worker
 
 REPO = Path(__file__).resolve().parents[1]
 OLD_COMMIT = "b81a42b"
@@ -359,17 +359,7 @@ def old_tree(commit: str, where: Path) -> Path:
 
 
 def spawn(job: dict, tree: Path) -> dict:
-    # The side's tree first (its reliable_depth), then this checkout (the benchmarks package; the old tree has none).
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
-    with tempfile.TemporaryDirectory() as tmp:
-        job = dict(job, tmp=tmp)
-        proc = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(job)],
-            env=env, cwd=tmp, capture_output=True, text=True,
-        )  # fmt: skip
-    if proc.returncode != 0:
-        raise RuntimeError(f"worker {job['phase']} {job['side']} failed:\n{proc.stderr[-4000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return spawn_worker(Path(__file__), job, tree, f"{job['phase']} {job['side']}")
 
 
 def machine() -> dict:
