@@ -440,12 +440,20 @@ def tables(out: Path) -> str:
     recs = _records(out, "train")
     if recs:
         lines += _head(
-            ["side", "seconds (train + save)", "test PSNR", "test SSIM", "peak RSS (MiB)", "load avg"], "lrrrrl"
+            ["seed", "side", "seconds (train + save)", "test PSNR", "test SSIM", "peak RSS (MiB)", "load avg"],
+            "rlrrrrl",
         )
         for r in recs:
             lines.append(
-                f"| {r['side']} | {r['seconds_train_and_save']:.1f} | {r['psnr']:.3f} | {r['ssim']:.4f} | "
-                f"{r['peak_rss_mib']:.0f} | {r['load_average_before'][0]:.1f} |"
+                f"| {r.get('seed', 0)} | {r['side']} | {r['seconds_train_and_save']:.1f} | {r['psnr']:.3f} | "
+                f"{r['ssim']:.4f} | {r['peak_rss_mib']:.0f} | {r['load_average_before'][0]:.1f} |"
+            )
+        psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
+        diffs = [psnr[(s, "new")] - psnr[(s, "old")] for s, side in psnr if side == "new" and (s, "old") in psnr]
+        if diffs:
+            lines.append(
+                f"\nnew - old test PSNR per seed: {', '.join(f'{d:+.3f}' for d in diffs)} "
+                f"(mean {sum(diffs) / len(diffs):+.3f} dB over {len(diffs)} seed(s))"
             )
     return "\n".join(lines)
 
@@ -462,6 +470,7 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--iters", type=int, default=1000)
+    ap.add_argument("--seeds", default="0", help="train phase: one old/new pair of trainings per seed, e.g. 0,1,2")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
     ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -481,19 +490,26 @@ def main(argv=None) -> int:
     scenes = {size: build_scene(args.work / f"scene_ds{ds}", ds) for size, ds in SIZES.items()}
     for phase in args.phases.split(","):
         records = []
-        cells = [(size, init) for size in args.sizes.split(",") for init in args.inits.split(",")]
+        cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]
         if phase == "train":
-            cells = [("621x187", "random10k")]
+            cells = [("621x187", "random10k", int(seed)) for seed in args.seeds.split(",")]
         rounds = args.repeats if phase == "steps" else 1
         for r in range(rounds):
-            for size, init in cells:
-                for side in sides if r % 2 == 0 else sides[::-1]:  # alternate who goes first
+            for k, (size, init, seed) in enumerate(cells):
+                for side in sides if (r + k) % 2 == 0 else sides[::-1]:  # alternate who goes first
                     job = {
                         "phase": phase, "side": side, "size": size, "init": init, "scene": str(scenes[size]),
                         "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
+                        "seed": seed,
                     }  # fmt: skip
-                    rec = spawn(job, trees[side])
-                    rec["round"] = r
+                    rec = {
+                        "side": side,
+                        "size": size,
+                        "init": init,
+                        "seed": seed,
+                        **spawn(job, trees[side]),
+                        "round": r,
+                    }
                     records.append(rec)
                     print(json.dumps({k: v for k, v in rec.items() if k != "seconds_all"}), flush=True)
                     save(
