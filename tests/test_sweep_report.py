@@ -341,7 +341,8 @@ def test_the_demo_runs_the_recommended_recipe():
     for gpu in (False, True):
         cfg = demo_config(Path("/tmp/demo_out"), gpu)
         assert cfg.variants == recipe.variants and cfg.taus == recipe.taus and cfg.inits == recipe.inits
-        assert (cfg.train.device == "cuda") == gpu and cfg.scenes[0].kitti.downscale == (1 if gpu else 2)
+        assert (cfg.train.device == "cuda") == gpu and cfg.train.iters == (3000 if gpu else recipe.train.iters)
+        assert cfg.scenes[0].kitti.downscale == (1 if gpu else recipe.scenes[0].kitti.downscale)
         baselines, supervised = plan(cfg)
         labels = [label for label, _ in demo_rows(cfg)]
         assert labels[0] == "RGB-only" and len(labels) == len(set(labels)) >= 1 + len(cfg.taus) + len(
