@@ -110,6 +110,38 @@ def _block_alphas(means2d, conics, opacities, g, valid, pix, log_t):
     return dx, dy, conic, vis, raw, alpha, keep, alive, log_1ma, log_t_incl, T, weights
 
 
+def _tile_chunks(tile_counts, tile_size, width, dtype, max_chunk_elements, depth_block):
+    """Busy tiles in chunks of similar Gaussian counts (little padding), each grown while pixels x (one depth block
+    of) Gaussians stays under the budget: (tiles, pixel centres [T, P, 2], counts, starts, largest count)."""
+    device, P = tile_counts.device, tile_size * tile_size
+    tile_width = math.ceil(width / tile_size)
+    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
+    iy, ix = torch.meshgrid(
+        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
+    )
+    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # pixel centres from the corner
+    busy = torch.nonzero(tile_counts).squeeze(-1)
+    busy = busy[torch.argsort(tile_counts[busy])]
+    busy_counts = tile_counts[busy].tolist()
+    i = 0
+    while i < len(busy_counts):
+        j = i + 1
+        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
+            j += 1
+        tiles = busy[i:j]
+        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
+        yield tiles, corner[:, None, :] + local_xy[None], tile_counts[tiles], tile_starts[tiles], busy_counts[j - 1]
+        i = j
+
+
+def _block_ids(gauss_ids, counts, starts, active, k0, n_max, depth_block):
+    """The active tiles' Gaussians k0 .. k0 + depth_block in depth order: (valid [A, B], ids [A, B], 0 where invalid)."""
+    slot = k0 + torch.arange(min(depth_block, n_max - k0), device=gauss_ids.device)
+    valid = slot[None, :] < counts[active][:, None]
+    idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
+    return valid, torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))
+
+
 @torch.no_grad()
 def _torch_composite_forward(
     means2d, conics, colors, opacities, tile_counts, gauss_ids, tile_size, width, max_chunk_elements, depth_block
@@ -117,41 +149,22 @@ def _torch_composite_forward(
     """Colours [n_tiles, P, D], alpha [n_tiles, P, 1], final log transmittance [n_tiles, P] and the saved blocks."""
     device, dtype = means2d.device, means2d.dtype
     D, P, n_tiles = colors.shape[-1], tile_size * tile_size, len(tile_counts)
-    tile_width = math.ceil(width / tile_size)
-    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
-    iy, ix = torch.meshgrid(
-        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
-    )
-    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
     out_colors = means2d.new_zeros(n_tiles, P, D)
     out_alpha = means2d.new_zeros(n_tiles, P, 1)
     log_t_final = means2d.new_zeros(n_tiles, P)  # over the composited Gaussians only: gsplat's T_final
     chunks: List[Tuple[Tensor, Tensor, list]] = []
-    busy = torch.nonzero(tile_counts).squeeze(-1)
-    busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
-    busy_counts = tile_counts[busy].tolist()
-    i = 0
-    while i < len(busy_counts):
-        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
-        j = i + 1
-        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
-            j += 1
-        tiles = busy[i:j]
-        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
-        pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
-        counts, starts = tile_counts[tiles], tile_starts[tiles]
+    for tiles, pix, counts, starts, n_max in _tile_chunks(
+        tile_counts, tile_size, width, dtype, max_chunk_elements, depth_block
+    ):
         log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block (all Gaussians)
         log_t_used = means2d.new_zeros(len(tiles), P)  # ... of the composited ones
         acc_colors = means2d.new_zeros(len(tiles), P, D)
         acc_alpha = means2d.new_zeros(len(tiles), P, 1)
         active = torch.arange(len(tiles), device=device)
         blocks = []
-        for k0 in range(0, busy_counts[j - 1], depth_block):
+        for k0 in range(0, n_max, depth_block):
             # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
-            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
-            valid = slot[None, :] < counts[active][:, None]  # [A, B]
-            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
-            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
+            valid, g = _block_ids(gauss_ids, counts, starts, active, k0, n_max, depth_block)  # [A, B]
             blocks.append((active, g, valid, log_t[active]))
             *_, alive, log_1ma, log_t_incl, _, weights = _block_alphas(
                 means2d, conics, opacities, g, valid, pix[active], log_t[active]
@@ -168,7 +181,6 @@ def _torch_composite_forward(
         out_alpha[tiles] = acc_alpha
         log_t_final[tiles] = log_t_used
         chunks.append((tiles, pix, blocks))
-        i = j
     return out_colors, out_alpha, log_t_final, chunks
 
 
@@ -245,41 +257,21 @@ def composite_tiles_autograd(
         means2d, footprint(conics, opacities, radii), depths, tile_size, tile_width, tile_height
     )
     tile_counts = torch.bincount(tile_ids, minlength=n_tiles)
-    tile_starts = torch.cumsum(tile_counts, 0) - tile_counts
-
-    # Pixel centres of a tile, relative to the tile's corner.
-    iy, ix = torch.meshgrid(
-        torch.arange(tile_size, device=device), torch.arange(tile_size, device=device), indexing="ij"
-    )
-    local_xy = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
 
     out_colors = means2d.new_zeros(n_tiles, P, D) + colors.sum() * 0.0  # graph stays connected if nothing is hit
     out_alpha = means2d.new_zeros(n_tiles, P, 1)
     # Small frames keep their intermediates for backward (fastest); large ones recompute them block by block.
     recompute = torch.is_grad_enabled() and len(gauss_ids) * P > recompute_above
-    busy = torch.nonzero(tile_counts).squeeze(-1)
-    busy = busy[torch.argsort(tile_counts[busy])]  # similar counts share a chunk: little padding
-    busy_counts = tile_counts[busy].tolist()
-    i = 0
-    while i < len(busy_counts):
-        # Grow the chunk while pixels x (one depth block of) Gaussians stays under the budget.
-        j = i + 1
-        while j < len(busy_counts) and (j + 1 - i) * P * min(busy_counts[j], depth_block) <= max_chunk_elements:
-            j += 1
-        tiles = busy[i:j]
-        corner = torch.stack([tiles % tile_width, tiles // tile_width], -1).to(dtype) * tile_size  # [T, 2]
-        pix = corner[:, None, :] + local_xy[None]  # [T, P, 2]
-        counts, starts = tile_counts[tiles], tile_starts[tiles]
+    for tiles, pix, counts, starts, n_max in _tile_chunks(
+        tile_counts, tile_size, width, dtype, max_chunk_elements, depth_block
+    ):
         log_t = means2d.new_zeros(len(tiles), P)  # log transmittance in front of the next block
         acc_colors = means2d.new_zeros(len(tiles), P, D)
         acc_alpha = means2d.new_zeros(len(tiles), P, 1)
         active = torch.arange(len(tiles), device=device)
-        for k0 in range(0, busy_counts[j - 1], depth_block):
+        for k0 in range(0, n_max, depth_block):
             # Front-to-back in depth blocks; tiles whose every pixel has terminated drop out (gsplat's early stop).
-            slot = k0 + torch.arange(min(depth_block, busy_counts[j - 1] - k0), device=device)
-            valid = slot[None, :] < counts[active][:, None]  # [A, B]
-            idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])
-            g = torch.where(valid, gauss_ids[idx], torch.zeros_like(idx))  # [A, B]
+            valid, g = _block_ids(gauss_ids, counts, starts, active, k0, n_max, depth_block)  # [A, B]
             block = functools.partial(_composite_block, absgrad_out=absgrad_out)  # not a saved input: hooks add to it
             block_args = (means2d, conics, opacities, colors, g, valid, pix[active], log_t[active])
             if recompute:
@@ -297,17 +289,10 @@ def composite_tiles_autograd(
                 break
         out_colors = out_colors.index_put((tiles,), acc_colors)
         out_alpha = out_alpha.index_put((tiles,), acc_alpha)
-        i = j
 
     if background is not None:
         out_colors = out_colors + (1.0 - out_alpha) * background
-
-    # [tiles_y, tiles_x, ty, tx, D] -> [H, W, D]
-    def to_image(t: Tensor) -> Tensor:
-        t = t.reshape(tile_height, tile_width, tile_size, tile_size, t.shape[-1]).permute(0, 2, 1, 3, 4)
-        return t.reshape(tile_height * tile_size, tile_width * tile_size, -1)[:height, :width]
-
-    return to_image(out_colors), to_image(out_alpha)
+    return _tiles_to_image(out_colors, width, height, tile_size), _tiles_to_image(out_alpha, width, height, tile_size)
 
 
 @torch.no_grad()
