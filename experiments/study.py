@@ -28,7 +28,7 @@ import numpy as np
 import yaml
 
 from reliable_depth.decode import decode, to_plain
-from reliable_depth.io import read_json, write_json
+from reliable_depth.io import code_identity, read_json, write_json
 
 STUDY = Path("configs/study_depth.yaml")
 RESULTS = Path("docs/results/study")
@@ -730,7 +730,12 @@ def run_answer(args, study: Dict) -> None:
         earlier = next((f for f in (out_file, Path(args.results) / out_file.name) if f.exists()), None)
         record = read_json(earlier) if earlier else {"stage": stage, "jobs": {}, "calls": []}
         have = _all_jobs(results)
-        call = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "card": device, "selection": to_plain(sel)}
+        call = {
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "card": device,
+            "code": code_identity(),
+            "selection": to_plain(sel),
+        }
         record["calls"].append(call)
         for arm in stage_arms(study, stage, sel, args.iters):
             cfgs = arm_sweeps(study, arm, val_scene if arm.views == "validation" else scene, work, sel, extra)
@@ -865,6 +870,9 @@ def answer_report(study: Dict, results: Path) -> Dict:
                     pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
                     entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
         entry["goal"] = {row: goal_verdict(entry, row) for row in ("tau 0.18", "tau auto") if row in entry["rows"]}
+        # which code trained the rows (timing.json's code_identity; None: trained before it was recorded)
+        codes = [(r.get("code") or {}).get("source") for recs in rows.values() for r in recs.values()]
+        entry["code"] = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
         report[prior] = entry
     return report
 
@@ -894,6 +902,9 @@ def show_answer(args, study: Dict) -> None:
             f"{net.get('space')}/{net.get('fit')} fit, bound_shift {net.get('bound_shift')}, "
             f"beyond_reach {net.get('beyond_reach')}\n"
         )
+        code = ", ".join(f"{c} ({n} models)" for c, n in entry["code"].items())
+        mixed = " - MIXED: the contrasts compare models of different code" if len(entry["code"]) > 1 else ""
+        print(f"code (source digest of reliable_depth): {code}{mixed}\n")
         print("| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|")
         for row, c in entry["rows"].items():
             cols = " | ".join(f"{c[m]['mean']:.3f} ± {c[m]['std']:.3f}" for m in ("psnr", "ssim", "depth_abs_rel"))

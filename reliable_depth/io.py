@@ -166,6 +166,22 @@ def file_hash(path: Path) -> str:
     return h.hexdigest()
 
 
+SOURCE_SUFFIXES = (".py", ".cpp", ".h")
+
+
+def code_identity(root: Optional[Path] = None) -> Dict[str, Any]:
+    """Which code made a result: the package version and a digest of its source files (Python and the compiled
+    kernels' C++) below `root` (default: this package), so results of different code are told apart even without
+    git (the GPU machine gets a copy of the checkout)."""
+    from reliable_depth import __version__
+
+    root = Path(root or Path(__file__).resolve().parent)
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.suffix in SOURCE_SUFFIXES and "__pycache__" not in p.parts):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return {"version": __version__, "source": h.hexdigest()[:12]}
+
+
 def ensure_writable_dir(path: Path, what: str = "output folder") -> Path:
     """Create folder `path` (and its parents) and check that files can be created in it, before any work starts.
 

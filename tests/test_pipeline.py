@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from reliable_depth.io import DataError
+from reliable_depth.io import DataError, code_identity
 from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
 from reliable_depth.protocol.run import run_pipeline
 from reliable_depth.protocol.training import train, trainer_config
@@ -149,6 +149,7 @@ def test_changed_settings_rerun_only_what_depends_on_them(scene, tmp_path):
     assert list((out / "masked").glob("model.stale-*"))
     result = json.loads((out / "masked" / "result.json").read_text())
     assert result["lambda"] == 0.1 and result["metrics"] == summary["masked"]
+    assert result["code"] == code_identity()  # the code that trained it, so a study never mixes code unseen
     # a new seed retrains both models
     logs.clear()
     run_pipeline(settings(scene, out, lam=0.1, seed=1), log=logs.append)

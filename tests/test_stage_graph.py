@@ -312,3 +312,23 @@ def test_a_second_process_on_an_output_folder_stops_naming_the_holder(copy):
     lines = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
     assert len(lines) == 1 and lines[0].startswith(f"error: {run.resolve()}: in use by pid {os.getpid()} on ")
     assert "Traceback" not in proc.stderr and "[run ]" not in proc.stdout
+
+
+def test_the_code_identity_changes_with_any_source_file_and_nothing_else(tmp_path):
+    """A result names the code that made it (timing.json, result.json): the digest of the package's Python and C++
+    sources, unchanged by a copy or by files that are not source, changed by an edit to any source file."""
+    import reliable_depth
+    from reliable_depth.io import code_identity
+
+    src = Path(reliable_depth.__file__).parent
+    copy = tmp_path / "pkg"
+    shutil.copytree(src, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    first = code_identity(copy)
+    assert first == code_identity(src) and first["version"] == reliable_depth.__version__
+    (copy / "notes.txt").write_text("not source")
+    (copy / "__pycache__").mkdir(exist_ok=True)
+    (copy / "__pycache__" / "x.py").write_text("cache")
+    assert code_identity(copy) == first
+    kernel = copy / "_raster_kernels" / "composite.cpp"
+    kernel.write_text(kernel.read_text() + "\n// edited\n")
+    assert code_identity(copy)["source"] != first["source"]

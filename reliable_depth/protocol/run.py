@@ -52,6 +52,8 @@ class RunResult:
     key: Optional[str] = None
     peak_gpu_memory_bytes: Optional[int] = None
     seconds_per_iteration: Optional[float] = None
+    code: Optional[Dict] = None
+    """The code that trained the model (reliable_depth.io.code_identity: version and source digest)."""
 
     def record(self, path: Path) -> Dict:
         """result.json's content at `path` (the scene's path relative to it: a run folder moves with its scene)."""
@@ -101,6 +103,7 @@ def _speed(config_path: Path, iters: int) -> Dict:
     return {
         "peak_gpu_memory_bytes": timing.get("peak_gpu_memory_bytes"),
         "seconds_per_iteration": timing["train_and_save"] / n if "train_and_save" in timing and n else None,
+        "code": timing.get("code"),
     }
 
 

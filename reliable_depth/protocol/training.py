@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
 from reliable_depth import checkpoints
-from reliable_depth.io import DataError, read_json, write_json
+from reliable_depth.io import DataError, code_identity, read_json, write_json
 from reliable_depth.protocol.config import TrainConfig
 from reliable_depth.protocol.graph import Log
 
@@ -153,7 +153,12 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print) -> Path:
         trainer.setup()
         t1 = time.perf_counter()
         trainer.train()
-    seconds = {"setup": t1 - t0, "train_and_save": time.perf_counter() - t1, "iterations": config.max_num_iterations}
+    seconds = {
+        "setup": t1 - t0,
+        "train_and_save": time.perf_counter() - t1,
+        "iterations": config.max_num_iterations,
+        "code": code_identity(),
+    }
     import torch
 
     if torch.cuda.is_available() and config.machine.device_type == "cuda":
