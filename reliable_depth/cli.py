@@ -229,9 +229,11 @@ class Pipeline(PipelineConfig):
     study's recommended recipe is configs/recommended.yaml (`reliable-depth sweep --config configs/recommended.yaml`)."""
 
     def main(self) -> None:
-        from reliable_depth.report import markdown_table
+        from reliable_depth.report import markdown_table, validation_tables
 
         summary = run_pipeline(self)
+        if (self.output / "validation" / "validation.json").exists():
+            print(validation_tables(self.output / "validation") or "mask validation: n/a (no ground-truth depth)")
         keys = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
         rows = [
             {"run": "RGB-only", **{k: summary["rgb_only"].get(k) for k in keys}},

@@ -393,6 +393,17 @@ def ablation_rows(results: List[Dict], scene: str, method: str, tau: float, lam:
     return rows
 
 
+def validation_tables(folder: Path, output: Optional[Path] = None) -> Optional[str]:
+    """The mask-validation tables of a protocol run's validation stage (FOLDER/validation.json), written to
+    `output` (default: beside it); None when the stage was n/a (no ground-truth depth)."""
+    from reliable_depth.io import read_json
+
+    result = read_json(Path(folder) / "validation.json")
+    if result.get("status") == "n/a":
+        return None
+    return mask_validation_tables(result, Path(output or folder))
+
+
 def experiment_report(
     runs: Path,
     output: Path,
@@ -442,8 +453,11 @@ def experiment_report(
             tables[f"multi_sequence_{method}"] = metric_table(
                 multi, ["seq", "run"], ["Seq", "Method"], output / f"multi_sequence_{method}"
             )
-    for path in sorted(Path(runs).rglob("validation/mask_validation.md")):
-        tables[f"mask_validation:{path.parent.parent.name}"] = path.read_text()
+    for path in sorted(Path(runs).rglob("validation/validation.json")):
+        name = path.parent.parent.name
+        md = validation_tables(path.parent, output / "validation" / name)
+        if md:
+            tables[f"mask_validation:{name}"] = md
     for path in sorted(Path(runs).rglob("anchor_density.md")):
         tables[f"anchor_density:{path.parent.parent.name}"] = path.read_text()
     auto = auto_tau_table(Path(runs), results, output)

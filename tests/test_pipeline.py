@@ -17,6 +17,7 @@ from reliable_depth.io import DataError, code_identity
 from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
 from reliable_depth.protocol.run import run_pipeline
 from reliable_depth.protocol.training import train, trainer_config
+from reliable_depth.report import validation_tables
 
 BIN = Path(sys.executable).parent
 
@@ -98,7 +99,9 @@ def test_resume_after_kills_at_chosen_points(scene, tmp_path):
     text = "\n".join(logs)
     assert "[run ] train_rgb" in text and rgb_final.stat().st_mtime_ns == mtime  # recorded, not retrained
     assert "[run ] train_masked" in text and summary["masked"]["psnr"] > 5
-    assert (out / "validation" / "mask_validation.md").exists()
+    assert not (out / "validation" / "mask_validation.md").exists()  # the protocol writes records; tables: report
+    md = validation_tables(out / "validation")
+    assert "MAE in / out" in md and (out / "validation" / "mask_validation.md").exists()
     logs.clear()
     run_pipeline(settings(scene, out), log=logs.append)  # a second rerun does nothing
     assert all(line.startswith("[skip]") for line in logs if line.startswith("["))

@@ -221,6 +221,25 @@ def test_report_reproduces_hand_checked_tables(tmp_path):
     assert (tmp_path / "report" / "psnr_heatmap_02_splatfacto-masked.png").stat().st_size > 1000
 
 
+def test_report_renders_each_runs_mask_validation_from_its_record(tmp_path):
+    """The protocol writes validation.json only; the report renders its tables (an n/a stage has none)."""
+    runs = tmp_path / "runs"
+    result(runs, "02", 0.18, 0.10, "low", 15.9, 0.47, None, 0.1, 0.1)
+    row = {"tau": 0.18, "mae_in": 3.95, "mae_out": 6.59, "abs_rel_in": 0.371, "abs_rel_out": 0.336, "ratio": 1.67}
+    row.update(mask_fraction=0.86, n_inside=900, n_outside=150, rmse_in=5.0, rmse_out=8.0, cohens_d=0.4)
+    row.update(mann_whitney_p=1e-5, welch_p=2e-5, wilcoxon_p=0.03, paired_t_p=0.04)
+    dim = {"mask": "DIM proxy", "threshold": 0.5, "fraction": 0.86, "mae_in": 4.1, "mae_out": 6.0, "ratio": 1.46}
+    record = {"split": "train", "frames": 12, "mask": "m0", "taus": [row], "dim_comparison": [dict(dim, paired_t_p=0.2)]}
+    write_json(runs / "run-a" / "validation" / "validation.json", record)
+    write_json(runs / "run-b" / "validation" / "validation.json", {"status": "n/a", "mask": "m1"})
+    tables = experiment_report(runs, tmp_path / "report")
+    md = tables["mask_validation:run-a"]
+    assert "| 0.18 | 3.95 / 6.59 | 0.371 / 0.336 | 1.67 |" in md and "mask set m0" in md
+    assert (tmp_path / "report" / "validation" / "run-a" / "mask_significance.md").exists()
+    assert "mask_validation:run-b" not in tables
+    assert not list(runs.rglob("*.md"))  # the report writes to its own folder, never into the runs
+
+
 def manifest_stages(folder: Path) -> dict:
     return json.loads((folder / "manifest.json").read_text())["stages"]
 

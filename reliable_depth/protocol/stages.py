@@ -273,9 +273,9 @@ def auto_tau(
 def validate_stage(
     at: At, cfg: ValidationConfig, mask: Dict, rgb: Dict, depth_dir: str, out: Path, log: Log = print
 ) -> Dict:
-    """Stage 6: the mask's validation tables, or n/a (one line) on a scene without ground-truth depth."""
+    """Stage 6: the mask's validation (RUN/validation/validation.json), or n/a (one line) on a scene without
+    ground-truth depth. Its tables are the report's (report.validation_tables): the protocol never calls the report."""
     from reliable_depth.masks import validate_masks
-    from reliable_depth.report import mask_validation_tables
 
     scene = at.scene
     has_gt = scene.ground_truth_dir() is not None
@@ -293,7 +293,6 @@ def validate_stage(
         config = output(rgb, "config")
         result = validate_masks(scene.root, mask["name"], cfg.split, cfg.taus, prior_dir=depth_dir, config_path=config)
         write_json(target, result)
-        mask_validation_tables(result, out / "validation")
         return {"json": at.rel(target), "status": "ok"}, [target]
 
     return at.run("validate", build, settings=cfg, reads=reads, upstream=[mask])
