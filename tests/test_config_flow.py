@@ -122,3 +122,21 @@ def test_a_call_back_into_the_first_module_is_a_return_to_an_earlier_one(toyflow
         ("toyflow.c.call", "toyflow.a.helper")
     ]
     assert s["counts"]["modules"] == 3 and s["counts"]["returns"] == 3
+
+
+def test_data_flows_one_way_the_protocol_never_imports_the_report():
+    """prior -> alignment -> masks -> protocol -> report: the protocol writes records, the report reads them (a
+    call from the protocol into report would put report on the config's path, docs/results/config_flow.json)."""
+    import ast
+    from pathlib import Path
+
+    import reliable_depth.protocol
+
+    found = []
+    for path in sorted(Path(reliable_depth.protocol.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            found += [f"{path.name}:{node.lineno} {n}" for n in names if n.startswith("reliable_depth.report")]
+    assert not found, found
