@@ -18,6 +18,10 @@ Phases (each writes OUT/cpu_step_<phase>.json; `--phases` picks them):
   process's peak RSS, old and new alternating cell by cell, each cell in a fresh process, `--repeats` rounds.
 - train: one whole 1000-iteration training per side at 621x187 (random 10k; Splatfacto's default resolution
   schedule) with its test PSNR (ns-eval's computation), old and new.
+- sensitivity: how far one training's test PSNR moves under a change far below any kernel's rounding: per seed,
+  the new side trained twice, on the scene as is and on a copy whose first camera is moved by `--nudge` metres
+  (1e-6: about one float32 ulp of its position); the bound on any same-seed comparison of two kernels that are not
+  bit-identical.
 
 The old tree is `git archive`d from the main checkout into a temp dir and run with PYTHONPATH pointing at it; every
 worker is this file run in a subprocess (`--worker JSON`), so both sides time the same code around their
@@ -69,6 +73,20 @@ def build_scene(scene: Path, downscale: int) -> Path:
     run_prior(scene, PyDNetBackend())
     align_scene(scene)
     return scene
+
+
+def nudged_scene(scene: Path, metres: float) -> Path:
+    """A copy of `scene` whose first frame's camera is moved by `metres` along its x axis (nothing else changes)."""
+    import shutil
+
+    out = scene.with_name(f"{scene.name}_nudged{metres:g}")
+    if not (out / "transforms.json").exists():
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(scene, out, symlinks=True)
+        meta = json.loads((out / "transforms.json").read_text())
+        meta["frames"][0]["transform_matrix"][0][3] += metres
+        (out / "transforms.json").write_text(json.dumps(meta, indent=1))
+    return out
 
 
 def _overrides(full_res: bool) -> dict:
@@ -333,7 +351,8 @@ def worker(job: dict) -> dict:
     import reliable_depth
 
     start = os.getloadavg()
-    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train}[job["phase"]]
+    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train}
+    fn = fn[job["phase"]]
     rec = fn(job)
     rec.update(
         side=job["side"], size=job["size"], init=job["init"], load_average_before=start,
@@ -455,6 +474,14 @@ def tables(out: Path) -> str:
                 f"\nnew - old test PSNR per seed: {', '.join(f'{d:+.3f}' for d in diffs)} "
                 f"(mean {sum(diffs) / len(diffs):+.3f} dB over {len(diffs)} seed(s))"
             )
+    recs = _records(out, "sensitivity")
+    if recs:
+        lines += ["", *_head(["seed", "as is: test PSNR", "first camera nudged: test PSNR", "difference (dB)"], "rrrr")]
+        psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
+        for seed in sorted({s for s, _ in psnr}):
+            a, b = psnr.get((seed, "new")), psnr.get((seed, "nudged"))
+            if a is not None and b is not None:
+                lines.append(f"| {seed} | {a:.3f} | {b:.3f} | {b - a:+.3f} |")
     return "\n".join(lines)
 
 
@@ -471,6 +498,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--iters", type=int, default=1000)
     ap.add_argument("--seeds", default="0", help="train phase: one old/new pair of trainings per seed, e.g. 0,1,2")
+    ap.add_argument("--nudge", type=float, default=1e-6, help="sensitivity phase: metres the first camera moves")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
     ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -491,14 +519,19 @@ def main(argv=None) -> int:
     for phase in args.phases.split(","):
         records = []
         cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]
-        if phase == "train":
+        run_sides, scene_of = sides, {s: scenes for s in sides}
+        if phase in ("train", "sensitivity"):
             cells = [("621x187", "random10k", int(seed)) for seed in args.seeds.split(",")]
+        if phase == "sensitivity":
+            run_sides = ["new", "nudged"]
+            scene_of = {"new": scenes, "nudged": {"621x187": nudged_scene(scenes["621x187"], args.nudge)}}
+            trees["nudged"] = REPO
         rounds = args.repeats if phase == "steps" else 1
         for r in range(rounds):
             for k, (size, init, seed) in enumerate(cells):
-                for side in sides if (r + k) % 2 == 0 else sides[::-1]:  # alternate who goes first
+                for side in run_sides if (r + k) % 2 == 0 else run_sides[::-1]:  # alternate who goes first
                     job = {
-                        "phase": phase, "side": side, "size": size, "init": init, "scene": str(scenes[size]),
+                        "phase": phase, "side": side, "size": size, "init": init, "scene": str(scene_of[side][size]),
                         "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
                         "seed": seed,
                     }  # fmt: skip
@@ -512,10 +545,8 @@ def main(argv=None) -> int:
                     }
                     records.append(rec)
                     print(json.dumps({k: v for k, v in rec.items() if k != "seconds_all"}), flush=True)
-                    save(
-                        args.out / f"cpu_step_{phase}.json",
-                        {"machine": machine(), "old_commit": args.old, "records": records},
-                    )
+                    meta = {"nudge_m": args.nudge} if phase == "sensitivity" else {"old_commit": args.old}
+                    save(args.out / f"cpu_step_{phase}.json", {"machine": machine(), **meta, "records": records})
     return 0
 
 

@@ -255,3 +255,21 @@ def test_throughput_smoke(packed, tmp_path):
     )
     md = (out / "throughput.md").read_text()
     assert "| N=2 | 2 |" in md and "trainings / h" in md
+
+
+def test_the_sensitivity_phase_nudges_only_the_first_camera(tmp_path):
+    """cpu_step's sensitivity phase trains on a copy of the scene whose first camera moved by --nudge metres."""
+    from benchmarks.cpu_step import nudged_scene
+
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    (scene / "images" / "a.png").write_bytes(b"png")
+    frames = [{"file_path": f"images/{k}.png", "transform_matrix": [[1, 0, 0, 2.5], [0, 1, 0, 0], [0, 0, 1, 0]]}
+              for k in "ab"]  # fmt: skip
+    (scene / "transforms.json").write_text(json.dumps({"frames": frames}))
+    out = nudged_scene(scene, 1e-6)
+    moved = json.loads((out / "transforms.json").read_text())["frames"]
+    assert moved[0]["transform_matrix"][0][3] == 2.5 + 1e-6 != 2.5
+    assert moved[1] == frames[1] and moved[0]["transform_matrix"][1:] == frames[0]["transform_matrix"][1:]
+    assert (out / "images" / "a.png").read_bytes() == b"png"
+    assert json.loads((scene / "transforms.json").read_text())["frames"] == frames  # the original is untouched
