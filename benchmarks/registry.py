@@ -26,6 +26,7 @@ TOPICS = {
     "cpu": "benchmarks.cpu",
     "cpu_step": "benchmarks.cpu_step",
     "cpu_composite": "benchmarks.cpu_composite",
+    "kernel_check": "benchmarks.kernel_check",
     "throughput": "benchmarks.throughput",
     "depth_losses": "benchmarks.depth_losses",
     "priors": "benchmarks.priors",
