@@ -426,8 +426,17 @@ CONTRASTS = (
     ("tau 0.18", "RGB-only"),
     ("tau auto", "RGB-only"),
     ("global", "RGB-only"),
+    ("paper tau 0.18", "paper global"),
+    ("paper tau 0.18", "RGB-only"),
+    ("paper global", "RGB-only"),
+    ("tau 0.18", "high"),
+    ("tau 0.18", "random"),
 )
-"""The paired differences reported per prior (masked - global, masked - RGB-only, global - RGB-only), same seed."""
+"""The paired differences reported per prior, same seed: per arm (the recipe's, the paper's) masked - its global
+run, masked - RGB-only, global - RGB-only; the matched-ratio ablation: the low-error mask - the high-error and the
+random mask of the same pixel count."""
+MASKED_ROWS = {"tau 0.18": "global", "tau auto": "global", "paper tau 0.18": "paper global"}
+"""The masked rows the goal is judged on, each with its own global run (the same loss and lambda at tau 1)."""
 GOAL_DB = 0.3
 """Issue 23's goal: a masked row beats RGB-only and its own global run by >= this, each 95 % CI above 0, at no worse
 mean AbsRel than the global run's."""
@@ -869,7 +878,7 @@ def answer_report(study: Dict, results: Path) -> Dict:
                     pa = {s: r["metrics"][m] for s, r in rows[a].items() if r["metrics"].get(m) is not None}
                     pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
                     entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
-        entry["goal"] = {row: goal_verdict(entry, row) for row in ("tau 0.18", "tau auto") if row in entry["rows"]}
+        entry["goal"] = {row: goal_verdict(entry, row, own) for row, own in MASKED_ROWS.items() if row in entry["rows"]}
         # which code trained the rows (timing.json's code_identity; None: trained before it was recorded)
         codes = [(r.get("code") or {}).get("source") for recs in rows.values() for r in recs.values()]
         entry["code"] = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
@@ -877,19 +886,22 @@ def answer_report(study: Dict, results: Path) -> Dict:
     return report
 
 
-def goal_verdict(entry: Dict, row: str) -> Dict:
-    """Issue 23's goal for one masked row of a prior: met, or which of its three conditions fail."""
+def goal_verdict(entry: Dict, row: str, own_global: str = "global") -> Dict:
+    """Issue 23's goal for one masked row of a prior (against RGB-only and `own_global`, its loss's tau-1 run): met,
+    or which of its three conditions fail."""
     c = entry["contrasts"]
     fails = []
-    for other in ("RGB-only", "global"):
+    for other in ("RGB-only", own_global):
         p = c.get(f"{row} - {other} (psnr)")
         if p is None or p["lo"] is None:
             fails.append(f"no paired interval against {other}")
         elif p["mean"] < GOAL_DB or p["lo"] <= 0:
             fails.append(f"vs {other} {p['mean']:+.3f} dB (CI {p['lo']:+.3f} .. {p['hi']:+.3f})")
-    d = c.get(f"{row} - global (depth_abs_rel)")  # paired: the same seeds as the PSNR contrast
+    d = c.get(f"{row} - {own_global} (depth_abs_rel)")  # paired: the same seeds as the PSNR contrast
     if d is None or d["mean"] > 0:
-        fails.append("no paired AbsRel against global" if d is None else f"AbsRel {d['mean']:+.3f} over global's")
+        fails.append(
+            f"no paired AbsRel against {own_global}" if d is None else f"AbsRel {d['mean']:+.3f} over {own_global}'s"
+        )
     return {"met": not fails, "fails": fails}
 
 
@@ -915,7 +927,8 @@ def show_answer(args, study: Dict) -> None:
             print(f"| {name} | {p['n']} | {p['mean']:+.3f} | {ci} | {', '.join(f'{d:+.2f}' for d in p['per_seed'])} |")
         for row, g in entry["goal"].items():
             verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
-            print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and global, CIs above 0, AbsRel no worse), {row}: {verdict}")
+            own = MASKED_ROWS[row]
+            print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and {own}, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
     sel = answer_selection(
         study,
@@ -937,7 +950,7 @@ def figure_answer(args, study: Dict) -> None:
 
     rep = answer_report(study, Path(args.results))
     names = [f"{a} - {b}" for a, b in CONTRASTS]
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax = plt.subplots(figsize=(11, 4))
     width = 0.8 / max(len(rep), 1)
     for k, (prior, entry) in enumerate(rep.items()):
         ps = [entry["contrasts"].get(f"{n} (psnr)") for n in names]
@@ -951,7 +964,7 @@ def figure_answer(args, study: Dict) -> None:
         ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds)")
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
-    ax.set_xticks(np.arange(len(names)), names, fontsize=7)
+    ax.set_xticks(np.arange(len(names)), [n.replace(" - ", "\n- ") for n in names], fontsize=7)
     ax.set_ylabel("paired PSNR difference (dB), test views")
     ax.legend(fontsize=8)
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)

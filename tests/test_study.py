@@ -220,6 +220,16 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
         assert entry["rows"]["tau auto"]["chosen_tau"] == [0.25, 0.25]
         assert entry["goal"]["tau 0.18"] == {"met": True, "fails": []}
         assert not entry["goal"]["tau auto"]["met"] and entry["goal"]["tau auto"]["fails"][-1].startswith("AbsRel")
+        # the paper's arm against its own global run, the ablation against the low-error mask of the same tau
+        assert c["paper tau 0.18 - paper global (psnr)"]["mean"] == pytest.approx(0.1, abs=1e-9)
+        assert c["paper global - RGB-only (psnr)"]["mean"] == pytest.approx(-0.2, abs=1e-9)
+        assert c["tau 0.18 - high (psnr)"]["mean"] == pytest.approx(1.1, abs=1e-9)
+        assert c["tau 0.18 - random (psnr)"]["mean"] == pytest.approx(0.7, abs=1e-9)
+        assert entry["goal"]["paper tau 0.18"]["fails"] == [
+            "vs RGB-only -0.100 dB (CI " + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - RGB-only (psnr)"]),
+            "vs paper global +0.100 dB (CI "
+            + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - paper global (psnr)"]),
+        ]
     study.main(["show", *argv])
     text = capsys.readouterr().out
     assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
