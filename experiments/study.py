@@ -180,7 +180,10 @@ def stage_sweep(
 
 
 def validation_scene(scene: Path, out: Path) -> Path:
-    """A view of `scene` whose train split leaves out HELD_OUT_POSITIONS and whose test split is those views."""
+    """A copy of `scene` whose train split leaves out HELD_OUT_POSITIONS and whose test split is those views.
+
+    A copy, not links: the stages write their outputs into the scene (priors/, aligned/, masks/), and an output
+    reached through a link into the other scene would be the test scene's file (the stage graph refuses it)."""
     meta = read_json(scene / "transforms.json")
     train = list(meta["train_filenames"])
     held = [train[i] for i in HELD_OUT_POSITIONS]
@@ -188,8 +191,15 @@ def validation_scene(scene: Path, out: Path) -> Path:
     meta["val_filenames"] = meta["test_filenames"] = held
     out.mkdir(parents=True, exist_ok=True)
     for entry in scene.iterdir():
-        if entry.name != "transforms.json" and not (out / entry.name).exists():
-            (out / entry.name).symlink_to(entry.resolve())
+        target = out / entry.name
+        if target.is_symlink():  # made by an earlier version of this function
+            target.unlink()
+        if entry.name == "transforms.json" or target.exists():
+            continue
+        if entry.is_dir():
+            shutil.copytree(entry, target, symlinks=False)
+        else:
+            shutil.copy2(entry, target)
     write_json(out / "transforms.json", meta)
     return out
 

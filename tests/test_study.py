@@ -236,3 +236,27 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
     assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel +0.020 over global's" in text
     study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
     assert (tmp_path / "ci.png").stat().st_size > 10_000
+
+
+def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scene, tmp_path):
+    """Held-out training views become its test split; its folders are copies (the stages write into the scene: an
+    output reached through a link into the test scene is refused by the stage graph), also where an earlier
+    version left links."""
+    from reliable_depth.protocol.graph import Roots
+
+    test = tmp_path / "scene"
+    shutil.copytree(scene, test)
+    write_npy(test / "priors" / "pydnet" / "000000.npy", np.ones((2, 2), np.float32))
+    val = tmp_path / "scene_val"
+    val.mkdir()
+    (val / "priors").symlink_to((test / "priors").resolve())  # what the earlier version made
+    study.validation_scene(test, val)
+    meta, held = read_json(val / "transforms.json"), read_json(test / "transforms.json")["train_filenames"]
+    assert meta["test_filenames"] == [held[i] for i in study.HELD_OUT_POSITIONS]
+    assert set(meta["train_filenames"]) == set(held) - set(meta["test_filenames"])
+    assert not [p for p in val.rglob("*") if p.is_symlink()]
+    assert Roots(run=tmp_path / "run", scene=val).label(val / "priors" / "pydnet" / "000000.npy") == (
+        "scene:priors/pydnet/000000.npy"
+    )
+    write_npy(val / "priors" / "pydnet" / "000000.npy", np.zeros((2, 2), np.float32))
+    assert np.load(test / "priors" / "pydnet" / "000000.npy").sum() == 4  # the test scene's file is untouched

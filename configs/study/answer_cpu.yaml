@@ -71,6 +71,14 @@ stages:
     parts:
       - {variants: [paper], taus: [1.0, 0.18]}
       - {variants: [recipe], taus: [0.18], ablation: {kinds: [high, random], mask_seeds: [0]}}
+  report-paper-10:
+    # the paper's rows, seeds 5-9 (10 in all), both priors. NOT fixed before the reported runs: added after seeds
+    # 0-4 showed the paper's tau 0.18 row closest to the goal (optional stopping); docs/study.md reports the
+    # 5-seed intervals beside the 10-seed ones and says so
+    views: test
+    seeds: [5, 6, 7, 8, 9]
+    parts:
+      - {variants: [paper], taus: [1.0, 0.18]}
 inits: [random]
 train: {save_every: 1000, random_points: 10000}
 executor: local-gpus
