@@ -220,9 +220,43 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
         assert entry["rows"]["tau auto"]["chosen_tau"] == [0.25, 0.25]
         assert entry["goal"]["tau 0.18"] == {"met": True, "fails": []}
         assert not entry["goal"]["tau auto"]["met"] and entry["goal"]["tau auto"]["fails"][-1].startswith("AbsRel")
+        # the paper's arm against its own global run, the ablation against the low-error mask of the same tau
+        assert c["paper tau 0.18 - paper global (psnr)"]["mean"] == pytest.approx(0.1, abs=1e-9)
+        assert c["paper global - RGB-only (psnr)"]["mean"] == pytest.approx(-0.2, abs=1e-9)
+        assert c["tau 0.18 - high (psnr)"]["mean"] == pytest.approx(1.1, abs=1e-9)
+        assert c["tau 0.18 - random (psnr)"]["mean"] == pytest.approx(0.7, abs=1e-9)
+        assert entry["goal"]["paper tau 0.18"]["fails"] == [
+            "vs RGB-only -0.100 dB (CI " + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - RGB-only (psnr)"]),
+            "vs paper global +0.100 dB (CI "
+            + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - paper global (psnr)"]),
+        ]
     study.main(["show", *argv])
     text = capsys.readouterr().out
     assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
     assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel +0.020 over global's" in text
     study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
     assert (tmp_path / "ci.png").stat().st_size > 10_000
+
+
+def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scene, tmp_path):
+    """Held-out training views become its test split; its folders are copies (the stages write into the scene: an
+    output reached through a link into the test scene is refused by the stage graph), also where an earlier
+    version left links."""
+    from reliable_depth.protocol.graph import Roots
+
+    test = tmp_path / "scene"
+    shutil.copytree(scene, test)
+    write_npy(test / "priors" / "pydnet" / "000000.npy", np.ones((2, 2), np.float32))
+    val = tmp_path / "scene_val"
+    val.mkdir()
+    (val / "priors").symlink_to((test / "priors").resolve())  # what the earlier version made
+    study.validation_scene(test, val)
+    meta, held = read_json(val / "transforms.json"), read_json(test / "transforms.json")["train_filenames"]
+    assert meta["test_filenames"] == [held[i] for i in study.HELD_OUT_POSITIONS]
+    assert set(meta["train_filenames"]) == set(held) - set(meta["test_filenames"])
+    assert not [p for p in val.rglob("*") if p.is_symlink()]
+    assert Roots(run=tmp_path / "run", scene=val).label(val / "priors" / "pydnet" / "000000.npy") == (
+        "scene:priors/pydnet/000000.npy"
+    )
+    write_npy(val / "priors" / "pydnet" / "000000.npy", np.zeros((2, 2), np.float32))
+    assert np.load(test / "priors" / "pydnet" / "000000.npy").sum() == 4  # the test scene's file is untouched
