@@ -22,7 +22,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import yaml
@@ -861,12 +861,15 @@ def answer_rows(jobs: Dict, study: Dict) -> Dict:
     return out
 
 
-def answer_report(study: Dict, results: Path) -> Dict:
-    """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages."""
+def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
+    """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages;
+    `seeds`: only these (e.g. the pre-registered 0-4 beside all 10, where seeds were added after a look)."""
     jobs = {}
     for stage, spec in study["stages"].items():
         if spec.get("views") == "test":
             jobs.update(_stage_jobs(stage, [results]))
+    if seeds is not None:
+        jobs = {k: r for k, r in jobs.items() if r["seed"] in set(seeds)}
     report: Dict = {}
     for prior, rows in answer_rows(jobs, study).items():
         entry = {"rows": {}, "contrasts": {}}
@@ -916,7 +919,7 @@ def goal_verdict(entry: Dict, row: str, own_global: str = "global") -> Dict:
 
 
 def show_answer(args, study: Dict) -> None:
-    rep = answer_report(study, Path(args.results))
+    rep = answer_report(study, Path(args.results), args.seeds)
     for prior, entry in rep.items():
         net = next(iter(entry["rows"].values()), {}).get("prior") or {}
         print(
@@ -958,7 +961,7 @@ def figure_answer(args, study: Dict) -> None:
 
     from reliable_depth.report import save_figure
 
-    rep = answer_report(study, Path(args.results))
+    rep = answer_report(study, Path(args.results), args.seeds)
     names = [f"{a} - {b}" for a, b in CONTRASTS]
     fig, ax = plt.subplots(figsize=(11, 4))
     width = 0.8 / max(len(rep), 1)
@@ -1044,11 +1047,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     s.add_argument("--study", type=Path, default=STUDY)
     s.add_argument("--results", type=Path, default=None)
     s.add_argument("--selection-from", type=Path, default=None)
+    s.add_argument("--seeds", type=int, nargs="+", default=None, help="the answer study: only these seeds' models")
     f = sub.add_parser("figure")
     f.add_argument("--stage", default="final")
     f.add_argument("--study", type=Path, default=STUDY)
     f.add_argument("--results", type=Path, default=None)
     f.add_argument("--out", type=Path, default=Path("docs/study_psnr_absrel.png"))
+    f.add_argument("--seeds", type=int, nargs="+", default=None, help="the answer study: only these seeds' models")
     p = sub.add_parser("plan", help="trainings per stage of a study with priors (configs/study/answer.yaml)")
     p.add_argument("--study", type=Path, default=ANSWER)
     p.add_argument("--stages", nargs="+", default=None)

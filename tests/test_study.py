@@ -230,6 +230,9 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
             "vs paper global +0.100 dB (CI "
             + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - paper global (psnr)"]),
         ]
+    first = study.answer_report(study.load_answer(cfg), out, seeds=[1])["pydnet-kitti"]
+    assert all(c["seeds"] == [1] for c in first["rows"].values())
+    assert first["contrasts"]["tau 0.18 - global (psnr)"]["per_seed"] == [c["tau 0.18 - global (psnr)"]["per_seed"][1]]
     study.main(["show", *argv])
     text = capsys.readouterr().out
     assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
