@@ -502,6 +502,12 @@ def option_applies(study: Dict, prior: str, option: Optional[str]) -> bool:
     return not study["align_options"][option].get("bound_shift") or align.get("space") == "disparity"
 
 
+def stage_options(study: Dict, stage: str, prior: str) -> List[Optional[str]]:
+    """The alignment options a stage with `options` trains for a prior (None: the prior's own fit)."""
+    options = [None if o == "none" else o for o in study["stages"][stage]["options"]]
+    return [o for o in options if option_applies(study, prior, o)]
+
+
 def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) -> List[Arm]:
     """The arms of a stage: every prior; with the stage's `options` each applicable one; else the selected one."""
     spec = study["stages"][stage]
@@ -509,7 +515,7 @@ def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) 
     arms = []
     for prior in study["priors"]:
         if "options" in spec:
-            options = [None if o == "none" else o for o in spec["options"]]
+            options = stage_options(study, stage, prior)
         else:
             options = [sel.get("align_option", {}).get(prior)]
         arms += [Arm(stage, prior, o, spec["views"], n) for o in options if option_applies(study, prior, o)]
@@ -672,7 +678,8 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
         if prior not in sel["recipe"]:
             continue
         recipe = sel["recipe"][prior]
-        options = [None] + [o for o in study["align_options"] if option_applies(study, prior, o)]
+        # the options val-align trains (the CPU study: the own fit only); the own fit is always the reference
+        options = [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]
         taus = study["stages"]["val-align"]["parts"][0]["taus"]
         arms = {o: _mean_rows({**forms_jobs, **align_jobs}, prior, o, "validation") for o in options}
         cells = {o: [arms[o].get((recipe["variant"], t), {}) for t in taus] for o in options}

@@ -51,6 +51,34 @@ def _sel(answer, option=None):
     }
 
 
+def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path):
+    """The CPU study's val-align trains each prior's own fit only: its taus are chosen once all of them ran, for
+    every seed (an option val-align never trains must not hold the choice back)."""
+    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    base = {"lambda": {"inverse-l1": 0.1}, "recipe": {"variant": "inverse-l1", "lambda": 0.1, "tau": "auto"}}
+    psnr = {"pydnet-kitti": {1.0: 15.0, 0.18: 15.2, "auto": 15.1}, "pydnet-wild": {1.0: 15.3, 0.18: 15.0, "auto": 15.1}}
+    jobs = {}
+    for prior, cells in psnr.items():
+        for tau, value in cells.items():
+            for seed in (0, 1, 2):
+                jobs[f"{prior}/{tau}/{seed}"] = {
+                    "arm": {"prior": prior, "option": None, "views": "validation"},
+                    "variant": "inverse-l1",
+                    "tau": 0.24 if tau == "auto" else tau,
+                    "tau_setting": "auto" if tau == "auto" else None,
+                    "seed": seed,
+                    "metrics": {"psnr": value + 0.01 * seed, "depth_abs_rel": 0.4},
+                }
+    write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
+    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    assert sel["tau"] == {"pydnet-kitti": 0.18, "pydnet-wild": 1.0} and sel["prior"] == "pydnet-wild"
+    assert sel["align_option"] == {"pydnet-kitti": None, "pydnet-wild": None}
+    del jobs["pydnet-wild/auto/2"]  # one seed short: no choice for that prior
+    write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
+    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    assert sel["tau"] == {"pydnet-kitti": 0.18} and "not complete" in sel["how"]["align_option[pydnet-wild]"]
+
+
 def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
     val = study.stage_arms(answer, "val-align", _sel(answer))
     assert [(a.prior, a.option) for a in val] == [
