@@ -950,6 +950,7 @@ def show_answer(args, study: Dict) -> None:
             own = MASKED_ROWS[row]
             print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and {own}, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
+        validation_table(study, Path(args.results), prior)
     sel = answer_selection(
         study,
         [Path(args.results)],
@@ -957,6 +958,27 @@ def show_answer(args, study: Dict) -> None:
         str(args.selection_from or args.results),
     )
     print(json.dumps(to_plain(sel), indent=1))
+
+
+def validation_table(study: Dict, results: Path, prior: str) -> None:
+    """The selection's own numbers: val-align's mean validation PSNR / AbsRel per (alignment option, tau), per seed."""
+    jobs = _stage_jobs("val-align", [results])
+    rgb = {r["seed"]: r["metrics"]["psnr"] for r in jobs.values() if r.get("variant") is None}
+    lines = []
+    for option in [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]:
+        for (variant, tau), cell in sorted(_mean_rows(jobs, prior, option, "validation").items(), key=str):
+            seeds = sorted(cell)
+            per = ", ".join(f"{cell[s][0]:.2f}" for s in seeds)
+            lines.append(
+                f"| {option or 'own fit'} | {variant} | {tau} | {len(seeds)} | {_mean(cell, 0):.3f} | "
+                f"{_mean(cell, 1):.3f} | {per} |"
+            )
+    if not lines:
+        return
+    base = f"{np.mean(list(rgb.values())):.3f} dB over seeds {sorted(rgb)}" if rgb else "n/a"
+    print(f"val-align (validation views; RGB-only {base}):\n")
+    print("| option | form | tau | seeds | PSNR | AbsRel | PSNR per seed |\n|---|---|---|---|---|---|---|")
+    print("\n".join(lines) + "\n")
 
 
 def figure_answer(args, study: Dict) -> None:

@@ -51,7 +51,7 @@ def _sel(answer, option=None):
     }
 
 
-def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path):
+def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path, capsys):
     """The CPU study's val-align trains each prior's own fit only: its taus are chosen once all of them ran, for
     every seed (an option val-align never trains must not hold the choice back)."""
     cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
@@ -73,6 +73,8 @@ def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path)
     sel = study.answer_selection(cpu, [tmp_path], base, "screen")
     assert sel["tau"] == {"pydnet-kitti": 0.18, "pydnet-wild": 1.0} and sel["prior"] == "pydnet-wild"
     assert sel["align_option"] == {"pydnet-kitti": None, "pydnet-wild": None}
+    study.validation_table(cpu, tmp_path, "pydnet-kitti")  # what `show` prints beside the choice
+    assert "| own fit | inverse-l1 | 0.18 | 3 | 15.210 | 0.400 | 15.20, 15.21, 15.22 |" in capsys.readouterr().out
     del jobs["pydnet-wild/auto/2"]  # one seed short: no choice for that prior
     write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
     sel = study.answer_selection(cpu, [tmp_path], base, "screen")
