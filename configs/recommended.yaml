@@ -1,8 +1,11 @@
-# The recommended recipe of the depth-supervision study (docs/study.md; chosen by the study's stated rule on
+# The recommended recipe of the depth-supervision study (docs/study.md; chosen by the study's stated rules on
 # validation views, never the test views): Splatfacto from a random initialisation (no ground-truth depth), the
-# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1, the mask at tau auto (chosen per RGB-only model
-# on its training views), next to its global run and RGB-only, plus the matched-ratio ablation at the paper's 0.18. On the bundled frames at 621x187, the CPU study's size (docs/study.md: the answer study ran there, 1000 iterations);
-# `make demo` runs it (on a GPU with 3000 iterations). From the repository root:
+# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1 (the CPU screening, 310x93), the shipped
+# PyDNet-KITTI prior and the paper's tau 0.18 (val-align: the best mean validation PSNR of tau 1, 0.18 and auto over
+# 3 seeds at 621x187, and the better of the two priors), next to its global run and RGB-only, plus the matched-ratio
+# ablation at the same tau. On the bundled frames at 621x187, the CPU study's size (1000 iterations); on the test
+# views its masked run is not resolved from the global one (docs/study.md: +0.08 dB, 95 % CI -0.10 .. +0.25, 10
+# seeds). `make demo` runs it (on a GPU with 3000 iterations). From the repository root:
 #   reliable-depth sweep --config configs/recommended.yaml
 name: recommended
 output: runs/recommended
@@ -12,7 +15,7 @@ scenes:
             downscale: 1, max_points: 60000}
 methods: [splatfacto-masked]
 inits: [random]
-taus: [1.0, auto]
+taus: [1.0, 0.18]
 lambdas: [0.1]
 seeds: [0]
 variants:

@@ -1003,12 +1003,19 @@ def figure_answer(args, study: Dict) -> None:
             [p["hi"] - p["mean"] if p and p["hi"] is not None else 0 for p in ps],
         ]
         n = max((p["n"] for p in ps if p), default=0)
-        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds)")
+        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds unless marked)")
+        for xi, p in zip(x, ps):
+            if p and p["n"] < n and p["lo"] is not None:  # fewer seeds than the legend says
+                ax.annotate(
+                    f"n={p['n']}", (xi, p["lo"]), textcoords="offset points", xytext=(0, -10), fontsize=6, ha="center"
+                )
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
     ax.set_xticks(np.arange(len(names)), [n.replace(" - ", "\n- ") for n in names], fontsize=7)
     ax.set_ylabel("paired PSNR difference (dB), test views")
-    ax.legend(fontsize=8)
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo - 0.1, hi + 0.25)  # room for the n= marks below and the legend above the bars
+    ax.legend(fontsize=8, ncol=3, loc="upper center")
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)
     save_figure(fig, Path(args.out))
     print(args.out)

@@ -293,3 +293,23 @@ def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scen
     )
     write_npy(val / "priors" / "pydnet" / "000000.npy", np.zeros((2, 2), np.float32))
     assert np.load(test / "priors" / "pydnet" / "000000.npy").sum() == 4  # the test scene's file is untouched
+
+
+def test_the_recommended_recipe_is_what_the_studys_rules_chose(study):
+    """configs/recommended.yaml follows the committed CPU study's selection (validation views only): its prior, the
+    prior's fit, the loss form and lambda, and the chosen tau beside the global run."""
+    from reliable_depth.sweep import load_sweep_config
+
+    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    screen = ROOT / "docs" / "results" / "study_cpu"
+    base = study.selection([screen], study.load_study(study.STUDY))
+    sel = study.answer_selection(cpu, [ROOT / "docs" / "results" / "study_answer_cpu"], base, str(screen))
+    prior = sel["prior"]
+    recipe = load_sweep_config(ROOT / "configs" / "recommended.yaml")
+    assert prior == "pydnet-kitti" and recipe.prior.checkpoint is None  # the shipped network
+    align = cpu["priors"][prior]["align"]
+    assert (recipe.align.space, recipe.align.fit) == (align["space"], align["fit"])
+    assert sel["align_option"][prior] is None and not recipe.align.bound_shift and recipe.align.beyond_reach is None
+    assert [v.model["depth_loss"] for v in recipe.variants] == [sel["recipe"][prior]["variant"]]
+    assert recipe.lambdas == [sel["recipe"][prior]["lambda"]]
+    assert recipe.taus == sorted({1.0, sel["tau"][prior]}, key=lambda t: -t) and recipe.inits == cpu["inits"]
