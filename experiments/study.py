@@ -22,7 +22,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 import yaml
@@ -502,6 +502,12 @@ def option_applies(study: Dict, prior: str, option: Optional[str]) -> bool:
     return not study["align_options"][option].get("bound_shift") or align.get("space") == "disparity"
 
 
+def stage_options(study: Dict, stage: str, prior: str) -> List[Optional[str]]:
+    """The alignment options a stage with `options` trains for a prior (None: the prior's own fit)."""
+    options = [None if o == "none" else o for o in study["stages"][stage]["options"]]
+    return [o for o in options if option_applies(study, prior, o)]
+
+
 def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) -> List[Arm]:
     """The arms of a stage: every prior; with the stage's `options` each applicable one; else the selected one."""
     spec = study["stages"][stage]
@@ -509,7 +515,7 @@ def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) 
     arms = []
     for prior in study["priors"]:
         if "options" in spec:
-            options = [None if o == "none" else o for o in spec["options"]]
+            options = stage_options(study, stage, prior)
         else:
             options = [sel.get("align_option", {}).get(prior)]
         arms += [Arm(stage, prior, o, spec["views"], n) for o in options if option_applies(study, prior, o)]
@@ -672,7 +678,8 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
         if prior not in sel["recipe"]:
             continue
         recipe = sel["recipe"][prior]
-        options = [None] + [o for o in study["align_options"] if option_applies(study, prior, o)]
+        # the options val-align trains (the CPU study: the own fit only); the own fit is always the reference
+        options = [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]
         taus = study["stages"]["val-align"]["parts"][0]["taus"]
         arms = {o: _mean_rows({**forms_jobs, **align_jobs}, prior, o, "validation") for o in options}
         cells = {o: [arms[o].get((recipe["variant"], t), {}) for t in taus] for o in options}
@@ -861,12 +868,15 @@ def answer_rows(jobs: Dict, study: Dict) -> Dict:
     return out
 
 
-def answer_report(study: Dict, results: Path) -> Dict:
-    """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages."""
+def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
+    """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages;
+    `seeds`: only these (e.g. the pre-registered 0-4 beside all 10, where seeds were added after a look)."""
     jobs = {}
     for stage, spec in study["stages"].items():
         if spec.get("views") == "test":
             jobs.update(_stage_jobs(stage, [results]))
+    if seeds is not None:
+        jobs = {k: r for k, r in jobs.items() if r["seed"] in set(seeds)}
     report: Dict = {}
     for prior, rows in answer_rows(jobs, study).items():
         entry = {"rows": {}, "contrasts": {}}
@@ -916,7 +926,7 @@ def goal_verdict(entry: Dict, row: str, own_global: str = "global") -> Dict:
 
 
 def show_answer(args, study: Dict) -> None:
-    rep = answer_report(study, Path(args.results))
+    rep = answer_report(study, Path(args.results), args.seeds)
     for prior, entry in rep.items():
         net = next(iter(entry["rows"].values()), {}).get("prior") or {}
         print(
@@ -940,6 +950,7 @@ def show_answer(args, study: Dict) -> None:
             own = MASKED_ROWS[row]
             print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and {own}, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
+        validation_table(study, Path(args.results), prior)
     sel = answer_selection(
         study,
         [Path(args.results)],
@@ -947,6 +958,27 @@ def show_answer(args, study: Dict) -> None:
         str(args.selection_from or args.results),
     )
     print(json.dumps(to_plain(sel), indent=1))
+
+
+def validation_table(study: Dict, results: Path, prior: str) -> None:
+    """The selection's own numbers: val-align's mean validation PSNR / AbsRel per (alignment option, tau), per seed."""
+    jobs = _stage_jobs("val-align", [results])
+    rgb = {r["seed"]: r["metrics"]["psnr"] for r in jobs.values() if r.get("variant") is None}
+    lines = []
+    for option in [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]:
+        for (variant, tau), cell in sorted(_mean_rows(jobs, prior, option, "validation").items(), key=str):
+            seeds = sorted(cell)
+            per = ", ".join(f"{cell[s][0]:.2f}" for s in seeds)
+            lines.append(
+                f"| {option or 'own fit'} | {variant} | {tau} | {len(seeds)} | {_mean(cell, 0):.3f} | "
+                f"{_mean(cell, 1):.3f} | {per} |"
+            )
+    if not lines:
+        return
+    base = f"{np.mean(list(rgb.values())):.3f} dB over seeds {sorted(rgb)}" if rgb else "n/a"
+    print(f"val-align (validation views; RGB-only {base}):\n")
+    print("| option | form | tau | seeds | PSNR | AbsRel | PSNR per seed |\n|---|---|---|---|---|---|---|")
+    print("\n".join(lines) + "\n")
 
 
 def figure_answer(args, study: Dict) -> None:
@@ -958,7 +990,7 @@ def figure_answer(args, study: Dict) -> None:
 
     from reliable_depth.report import save_figure
 
-    rep = answer_report(study, Path(args.results))
+    rep = answer_report(study, Path(args.results), args.seeds)
     names = [f"{a} - {b}" for a, b in CONTRASTS]
     fig, ax = plt.subplots(figsize=(11, 4))
     width = 0.8 / max(len(rep), 1)
@@ -971,12 +1003,19 @@ def figure_answer(args, study: Dict) -> None:
             [p["hi"] - p["mean"] if p and p["hi"] is not None else 0 for p in ps],
         ]
         n = max((p["n"] for p in ps if p), default=0)
-        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds)")
+        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds unless marked)")
+        for xi, p in zip(x, ps):
+            if p and p["n"] < n and p["lo"] is not None:  # fewer seeds than the legend says
+                ax.annotate(
+                    f"n={p['n']}", (xi, p["lo"]), textcoords="offset points", xytext=(0, -10), fontsize=6, ha="center"
+                )
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
     ax.set_xticks(np.arange(len(names)), [n.replace(" - ", "\n- ") for n in names], fontsize=7)
     ax.set_ylabel("paired PSNR difference (dB), test views")
-    ax.legend(fontsize=8)
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo - 0.1, hi + 0.25)  # room for the n= marks below and the legend above the bars
+    ax.legend(fontsize=8, ncol=3, loc="upper center")
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)
     save_figure(fig, Path(args.out))
     print(args.out)
@@ -1044,11 +1083,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     s.add_argument("--study", type=Path, default=STUDY)
     s.add_argument("--results", type=Path, default=None)
     s.add_argument("--selection-from", type=Path, default=None)
+    s.add_argument("--seeds", type=int, nargs="+", default=None, help="the answer study: only these seeds' models")
     f = sub.add_parser("figure")
     f.add_argument("--stage", default="final")
     f.add_argument("--study", type=Path, default=STUDY)
     f.add_argument("--results", type=Path, default=None)
     f.add_argument("--out", type=Path, default=Path("docs/study_psnr_absrel.png"))
+    f.add_argument("--seeds", type=int, nargs="+", default=None, help="the answer study: only these seeds' models")
     p = sub.add_parser("plan", help="trainings per stage of a study with priors (configs/study/answer.yaml)")
     p.add_argument("--study", type=Path, default=ANSWER)
     p.add_argument("--stages", nargs="+", default=None)

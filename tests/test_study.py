@@ -51,6 +51,36 @@ def _sel(answer, option=None):
     }
 
 
+def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path, capsys):
+    """The CPU study's val-align trains each prior's own fit only: its taus are chosen once all of them ran, for
+    every seed (an option val-align never trains must not hold the choice back)."""
+    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    base = {"lambda": {"inverse-l1": 0.1}, "recipe": {"variant": "inverse-l1", "lambda": 0.1, "tau": "auto"}}
+    psnr = {"pydnet-kitti": {1.0: 15.0, 0.18: 15.2, "auto": 15.1}, "pydnet-wild": {1.0: 15.3, 0.18: 15.0, "auto": 15.1}}
+    jobs = {}
+    for prior, cells in psnr.items():
+        for tau, value in cells.items():
+            for seed in (0, 1, 2):
+                jobs[f"{prior}/{tau}/{seed}"] = {
+                    "arm": {"prior": prior, "option": None, "views": "validation"},
+                    "variant": "inverse-l1",
+                    "tau": 0.24 if tau == "auto" else tau,
+                    "tau_setting": "auto" if tau == "auto" else None,
+                    "seed": seed,
+                    "metrics": {"psnr": value + 0.01 * seed, "depth_abs_rel": 0.4},
+                }
+    write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
+    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    assert sel["tau"] == {"pydnet-kitti": 0.18, "pydnet-wild": 1.0} and sel["prior"] == "pydnet-wild"
+    assert sel["align_option"] == {"pydnet-kitti": None, "pydnet-wild": None}
+    study.validation_table(cpu, tmp_path, "pydnet-kitti")  # what `show` prints beside the choice
+    assert "| own fit | inverse-l1 | 0.18 | 3 | 15.210 | 0.400 | 15.20, 15.21, 15.22 |" in capsys.readouterr().out
+    del jobs["pydnet-wild/auto/2"]  # one seed short: no choice for that prior
+    write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
+    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    assert sel["tau"] == {"pydnet-kitti": 0.18} and "not complete" in sel["how"]["align_option[pydnet-wild]"]
+
+
 def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
     val = study.stage_arms(answer, "val-align", _sel(answer))
     assert [(a.prior, a.option) for a in val] == [
@@ -230,6 +260,9 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
             "vs paper global +0.100 dB (CI "
             + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - paper global (psnr)"]),
         ]
+    first = study.answer_report(study.load_answer(cfg), out, seeds=[1])["pydnet-kitti"]
+    assert all(c["seeds"] == [1] for c in first["rows"].values())
+    assert first["contrasts"]["tau 0.18 - global (psnr)"]["per_seed"] == [c["tau 0.18 - global (psnr)"]["per_seed"][1]]
     study.main(["show", *argv])
     text = capsys.readouterr().out
     assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
@@ -260,3 +293,23 @@ def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scen
     )
     write_npy(val / "priors" / "pydnet" / "000000.npy", np.zeros((2, 2), np.float32))
     assert np.load(test / "priors" / "pydnet" / "000000.npy").sum() == 4  # the test scene's file is untouched
+
+
+def test_the_recommended_recipe_is_what_the_studys_rules_chose(study):
+    """configs/recommended.yaml follows the committed CPU study's selection (validation views only): its prior, the
+    prior's fit, the loss form and lambda, and the chosen tau beside the global run."""
+    from reliable_depth.sweep import load_sweep_config
+
+    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    screen = ROOT / "docs" / "results" / "study_cpu"
+    base = study.selection([screen], study.load_study(study.STUDY))
+    sel = study.answer_selection(cpu, [ROOT / "docs" / "results" / "study_answer_cpu"], base, str(screen))
+    prior = sel["prior"]
+    recipe = load_sweep_config(ROOT / "configs" / "recommended.yaml")
+    assert prior == "pydnet-kitti" and recipe.prior.checkpoint is None  # the shipped network
+    align = cpu["priors"][prior]["align"]
+    assert (recipe.align.space, recipe.align.fit) == (align["space"], align["fit"])
+    assert sel["align_option"][prior] is None and not recipe.align.bound_shift and recipe.align.beyond_reach is None
+    assert [v.model["depth_loss"] for v in recipe.variants] == [sel["recipe"][prior]["variant"]]
+    assert recipe.lambdas == [sel["recipe"][prior]["lambda"]]
+    assert recipe.taus == sorted({1.0, sel["tau"][prior]}, key=lambda t: -t) and recipe.inits == cpu["inits"]
