@@ -229,7 +229,13 @@ def test_report_renders_each_runs_mask_validation_from_its_record(tmp_path):
     row.update(mask_fraction=0.86, n_inside=900, n_outside=150, rmse_in=5.0, rmse_out=8.0, cohens_d=0.4)
     row.update(mann_whitney_p=1e-5, welch_p=2e-5, wilcoxon_p=0.03, paired_t_p=0.04)
     dim = {"mask": "DIM proxy", "threshold": 0.5, "fraction": 0.86, "mae_in": 4.1, "mae_out": 6.0, "ratio": 1.46}
-    record = {"split": "train", "frames": 12, "mask": "m0", "taus": [row], "dim_comparison": [dict(dim, paired_t_p=0.2)]}
+    record = {
+        "split": "train",
+        "frames": 12,
+        "mask": "m0",
+        "taus": [row],
+        "dim_comparison": [dict(dim, paired_t_p=0.2)],
+    }
     write_json(runs / "run-a" / "validation" / "validation.json", record)
     write_json(runs / "run-b" / "validation" / "validation.json", {"status": "n/a", "mask": "m1"})
     tables = experiment_report(runs, tmp_path / "report")
