@@ -18,6 +18,10 @@ Phases (each writes OUT/cpu_step_<phase>.json; `--phases` picks them):
   process's peak RSS, old and new alternating cell by cell, each cell in a fresh process, `--repeats` rounds.
 - train: one whole 1000-iteration training per side at 621x187 (random 10k; Splatfacto's default resolution
   schedule) with its test PSNR (ns-eval's computation), old and new.
+- trajectory: seconds of every step of one real 1000-iteration training at 621x187 (random 10k; Splatfacto's
+  resolution schedule, its densification and culling as trained), old and new: the steps phase times one fixed
+  state (full resolution from step 101, the initial Gaussians), this one the steps a training really takes; the
+  median per 100-step window and over the full-resolution steps, with the Gaussian count along the way.
 - sensitivity: how far one training's test PSNR moves under a change far below any kernel's rounding: per seed,
   the new side trained twice, on the scene as is and on a copy whose first camera is moved by `--nudge` metres
   (1e-6: about one float32 ulp of its position); the bound on any same-seed comparison of two kernels that are not
@@ -127,10 +131,10 @@ def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0
     return trainer_config(train, scene, out, "cpu", 0.1, model, None, "depth_prior")
 
 
-def make_trainer(scene: Path, init: str, out: Path, seed: int = 0):
+def make_trainer(scene: Path, init: str, out: Path, seed: int = 0, full_res: bool = True, iters: int = 1000):
     from nerfstudio.scripts.train import _set_random_seed
 
-    config = training_config(scene, init, 1000, out, seed)
+    config = training_config(scene, init, iters, out, seed, full_res)
     config.steps_per_save = 10**9
     _set_random_seed(seed)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -317,6 +321,30 @@ def worker_profile(job: dict) -> dict:
     return parts
 
 
+def worker_trajectory(job: dict) -> dict:
+    """Every step of one training as `Trainer.train` runs it (callbacks, iteration; no evaluation or saving)."""
+    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run", job.get("seed", 0), False,
+                           job["iters"])  # fmt: skip
+    model = trainer.pipeline.model
+    times, downscale, gaussians = [], [], []
+    for step in range(job["iters"]):
+        t = time.perf_counter()
+        run_iteration(trainer, step)
+        times.append(time.perf_counter() - t)
+        downscale.append(int(model._get_downscale_factor()))
+        gaussians.append(int(model.num_points))
+    full = [t for t, d in zip(times, downscale) if d == 1]
+    return {
+        "seconds_all": times,
+        "downscale": downscale,
+        "gaussians": gaussians,
+        "seconds_total": sum(times),
+        "median_full_resolution": statistics.median(full) if full else None,
+        "full_resolution_steps": len(full),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
 def _quiet(*_args) -> None:
     pass
 
@@ -351,7 +379,8 @@ def worker(job: dict) -> dict:
     import reliable_depth
 
     start = os.getloadavg()
-    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train}
+    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train,
+          "trajectory": worker_trajectory}  # fmt: skip
     fn = fn[job["phase"]]
     rec = fn(job)
     rec.update(
@@ -474,6 +503,32 @@ def tables(out: Path) -> str:
                 f"\nnew - old test PSNR per seed: {', '.join(f'{d:+.3f}' for d in diffs)} "
                 f"(mean {sum(diffs) / len(diffs):+.3f} dB over {len(diffs)} seed(s))"
             )
+    recs = _records(out, "trajectory")
+    if recs:
+        lines += ["", *_head(["round", "side", "steps", "s / step (median)", "s / step at full resolution (median)",
+                              "seconds (all steps)", "Gaussians at the end", "load avg"], "rlrrrrrl")]  # fmt: skip
+        for r in recs:
+            lines.append(
+                f"| {r.get('round', 0)} | {r['side']} | {len(r['seconds_all'])} | "
+                f"{statistics.median(r['seconds_all']):.4f} | {r['median_full_resolution']:.4f} "
+                f"({r['full_resolution_steps']} steps) | {r['seconds_total']:.1f} | {r['gaussians'][-1]} | "
+                f"{r['load_average_before'][0]:.1f} |"
+            )
+        side = {s: [r for r in recs if r["side"] == s] for s in ("old", "new")}
+        if side["old"] and side["new"]:  # every round's steps of a window pooled
+            steps = min(len(r["seconds_all"]) for r in recs)
+            lines += ["", *_head(["steps", "old s / step", "new s / step", "speed-up", "downscale (new)"], "lrrrl")]
+            for a in [*range(0, steps, 100), None]:
+                cut = slice(a, a + 100) if a is not None else slice(0, steps)
+                med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"][cut]) for s in side}
+                ds = sorted({d for r in side["new"] for d in r["downscale"][cut]})
+                label = f"{a}-{a + 99}" if a is not None else "all"
+                lines.append(
+                    f"| {label} | {med['old']:.4f} | {med['new']:.4f} | {med['old'] / med['new']:.1f}x | {ds} |"
+                )
+            total = {s: statistics.median(r["seconds_total"] for r in side[s]) for s in side}
+            lines.append(f"\nwhole training (median over rounds): old {total['old']:.1f} s, new {total['new']:.1f} s, "
+                         f"{total['old'] / total['new']:.1f}x")  # fmt: skip
     recs = _records(out, "sensitivity")
     if recs:
         lines += ["", *_head(["seed", "as is: test PSNR", "first camera nudged: test PSNR", "difference (dB)"], "rrrr")]
@@ -520,13 +575,13 @@ def main(argv=None) -> int:
         records = []
         cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]
         run_sides, scene_of = sides, {s: scenes for s in sides}
-        if phase in ("train", "sensitivity"):
+        if phase in ("train", "sensitivity", "trajectory"):
             cells = [("621x187", "random10k", int(seed)) for seed in args.seeds.split(",")]
         if phase == "sensitivity":
             run_sides = ["new", "nudged"]
             scene_of = {"new": scenes, "nudged": {"621x187": nudged_scene(scenes["621x187"], args.nudge)}}
             trees["nudged"] = REPO
-        rounds = args.repeats if phase == "steps" else 1
+        rounds = args.repeats if phase in ("steps", "trajectory") else 1
         for r in range(rounds):
             for k, (size, init, seed) in enumerate(cells):
                 for side in run_sides if (r + k) % 2 == 0 else run_sides[::-1]:  # alternate who goes first
@@ -544,7 +599,7 @@ def main(argv=None) -> int:
                         "round": r,
                     }
                     records.append(rec)
-                    print(json.dumps({k: v for k, v in rec.items() if k != "seconds_all"}), flush=True)
+                    print(json.dumps({k: v for k, v in rec.items() if not isinstance(v, list)}), flush=True)
                     meta = {"nudge_m": args.nudge} if phase == "sensitivity" else {"old_commit": args.old}
                     save(args.out / f"cpu_step_{phase}.json", {"machine": machine(), **meta, "records": records})
     return 0

@@ -273,3 +273,24 @@ def test_the_sensitivity_phase_nudges_only_the_first_camera(tmp_path):
     assert moved[1] == frames[1] and moved[0]["transform_matrix"][1:] == frames[0]["transform_matrix"][1:]
     assert (out / "images" / "a.png").read_bytes() == b"png"
     assert json.loads((scene / "transforms.json").read_text())["frames"] == frames  # the original is untouched
+
+
+def test_the_trajectory_tables_time_the_steps_a_training_takes(tmp_path):
+    """cpu_step's trajectory phase: medians per 100-step window, old against new, and over the full-resolution
+    steps only (Splatfacto trains at a quarter and a half of the resolution first)."""
+    from benchmarks.cpu_step import tables
+
+    def rec(side, seconds, downscale):
+        full = [t for t, d in zip(seconds, downscale) if d == 1]
+        return {"side": side, "seed": 0, "seconds_all": seconds, "downscale": downscale, "gaussians": [9000, 8000],
+                "seconds_total": sum(seconds), "median_full_resolution": sorted(full)[len(full) // 2],
+                "full_resolution_steps": len(full), "load_average_before": [1.0]}  # fmt: skip
+
+    downscale = [4] * 50 + [1] * 150
+    records = [rec("old", [0.4] * 150 + [0.2] * 50, downscale), rec("new", [0.05] * 50 + [0.1] * 150, downscale)]
+    (tmp_path / "cpu_step_trajectory.json").write_text(json.dumps({"records": records}))
+    text = tables(tmp_path)
+    assert "| 0-99 | 0.4000 | 0.0750 | 5.3x | [1, 4] |" in text
+    assert "| 100-199 | 0.3000 | 0.1000 | 3.0x | [1] |" in text
+    assert "| 0 | new | 200 | 0.1000 | 0.1000 (150 steps) | 17.5 | 8000 | 1.0 |" in text
+    assert "| all | 0.4000 | 0.1000 | 4.0x | [1, 4] |" in text and "old 70.0 s, new 17.5 s, 4.0x" in text
