@@ -1021,6 +1021,49 @@ def figure_answer(args, study: Dict) -> None:
     print(args.out)
 
 
+FITS = (("depth", "lsq"), ("depth", "robust"), ("disparity", "lsq"), ("disparity", "robust"))
+
+
+def fits_answer(args, study: Dict) -> None:
+    """Each prior's fit chosen again without the test frames: every (space, fit) aligned on the study's scene, MAE and
+    AbsRel against the LiDAR anchors of the training frames and, apart, of the test frames (anchor-weighted)."""
+    from reliable_depth.alignment import align_scene
+    from reliable_depth.prior import run_prior
+    from reliable_depth.protocol.config import PriorConfig
+
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    scene = answer_scene(args, study, work)
+    meta = read_json(scene / "transforms.json")
+    test = {Path(f).stem for f in meta["test_filenames"]}
+    out: Dict = {"scene": str(scene), "test_frames": sorted(test), "priors": {}}
+    print("| prior | fit | MAE train (m) | AbsRel train | MAE test (m) | AbsRel test | the study's |")
+    print("|---|---|---|---|---|---|---|")
+    for name, spec in study["priors"].items():
+        cfg = decode(PriorConfig, prior_on_this_machine(spec["prior"], scene), f"priors.{name}.prior")
+        if cfg.backend != "precomputed":
+            run_prior(scene, cfg.setup("cpu"), cfg.name)
+        rows = {}
+        for space, fit in FITS:
+            rec = align_scene(scene, cfg.folder_name(), space, fit, output=f"fits_{name}_{space}_{fit}")
+            cell = {}
+            for split, keep in (("train", lambda st: st not in test), ("test", lambda st: st in test)):
+                fr = [f for st, f in rec["frames"].items() if keep(st) and f["status"] == "ok"]
+                n = np.array([f["n_anchors"] for f in fr], float)
+                cell[split] = {m: float(np.dot(n, [f[m] for f in fr]) / n.sum()) for m in ("mae", "abs_rel")}
+            rows[f"{space}/{fit}"] = cell
+            own = (space, fit) == (spec["align"].get("space"), spec["align"].get("fit"))
+            print(
+                f"| {name} | {space}/{fit} | {cell['train']['mae']:.3f} | {cell['train']['abs_rel']:.3f} | "
+                f"{cell['test']['mae']:.3f} | {cell['test']['abs_rel']:.3f} | {'yes' if own else ''} |"
+            )
+        best = min(rows, key=lambda k: rows[k]["train"]["mae"])
+        out["priors"][name] = {"fits": rows, "lowest_train_mae": best, "study": "{space}/{fit}".format(**spec["align"])}
+        print(f"\n{name}: lowest MAE on the training frames: {best} (the study's: {out['priors'][name]['study']})\n")
+    if args.out:
+        write_json(Path(args.out), out)
+
+
 def plan_answer(args, study: Dict) -> None:
     """Trainings per stage and arm (before any shared baseline), and the 8-per-GPU rounds they need."""
     sel = {
@@ -1090,6 +1133,13 @@ def main(argv: Optional[List[str]] = None) -> None:
     f.add_argument("--results", type=Path, default=None)
     f.add_argument("--out", type=Path, default=Path("docs/study_psnr_absrel.png"))
     f.add_argument("--seeds", type=int, nargs="+", default=None, help="the answer study: only these seeds' models")
+    fp = sub.add_parser("fits", help="each prior's fit chosen again on the training frames only (answer study)")
+    fp.add_argument("--study", type=Path, default=ANSWER)
+    fp.add_argument("--work", type=Path, default=Path("/tmp/study_fits"))
+    fp.add_argument("--packed", type=Path, default=Path(".gpu/scene"))
+    fp.add_argument("--resolution", choices=["quarter", "half", "full"], default=None)
+    fp.add_argument("--smoke", action="store_true")
+    fp.add_argument("--out", type=Path, default=None, help="write the numbers as JSON here")
     p = sub.add_parser("plan", help="trainings per stage of a study with priors (configs/study/answer.yaml)")
     p.add_argument("--study", type=Path, default=ANSWER)
     p.add_argument("--stages", nargs="+", default=None)
@@ -1101,7 +1151,14 @@ def main(argv: Optional[List[str]] = None) -> None:
         study = load_answer(args.study, getattr(args, "smoke", False))
         if getattr(args, "results", None) is None:
             args.results = ANSWER_RESULTS
-        {"run": run_answer, "show": show_answer, "figure": figure_answer, "plan": plan_answer}[args.cmd](args, study)
+        cmds = {
+            "run": run_answer,
+            "show": show_answer,
+            "figure": figure_answer,
+            "plan": plan_answer,
+            "fits": fits_answer,
+        }
+        cmds[args.cmd](args, study)
         return
     if args.results is None:
         args.results = RESULTS

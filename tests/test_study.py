@@ -313,3 +313,25 @@ def test_the_recommended_recipe_is_what_the_studys_rules_chose(study):
     assert [v.model["depth_loss"] for v in recipe.variants] == [sel["recipe"][prior]["variant"]]
     assert recipe.lambdas == [sel["recipe"][prior]["lambda"]]
     assert recipe.taus == sorted({1.0, sel["tau"][prior]}, key=lambda t: -t) and recipe.inits == cpu["inits"]
+
+
+def test_fits_rechooses_each_priors_fit_on_the_training_frames_alone(study, tmp_path, capsys):
+    """`study fits`: every (space, fit) of the shipped prior aligned on the study's scene, scored apart on the training
+    and the test frames; the lowest training-frame MAE is named (the choice without the test frames)."""
+    import argparse
+
+    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    cpu["priors"] = {"pydnet-kitti": cpu["priors"]["pydnet-kitti"]}
+    args = argparse.Namespace(work=tmp_path / "w", packed=tmp_path / "none" / "scene", resolution=None, smoke=True,
+                              out=tmp_path / "fits.json")  # fmt: skip
+    study.fits_answer(args, cpu)
+    rec = read_json(tmp_path / "fits.json")
+    meta = read_json(tmp_path / "w" / "scene_quarter" / "transforms.json")
+    assert rec["test_frames"] == sorted(Path(f).stem for f in meta["test_filenames"]) and len(rec["test_frames"]) == 3
+    fits = rec["priors"]["pydnet-kitti"]["fits"]
+    assert set(fits) == {f"{a}/{b}" for a, b in study.FITS}
+    assert all(0 < c[s]["mae"] < 80 for c in fits.values() for s in ("train", "test"))
+    assert len({round(c["train"]["mae"], 6) for c in fits.values()}) == 4  # four different fits, not one
+    best = rec["priors"]["pydnet-kitti"]["lowest_train_mae"]
+    assert fits[best]["train"]["mae"] == min(c["train"]["mae"] for c in fits.values())
+    assert f"lowest MAE on the training frames: {best}" in capsys.readouterr().out
