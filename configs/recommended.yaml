@@ -1,11 +1,12 @@
 # The recommended recipe of the depth-supervision study (docs/study.md; chosen by the study's stated rules on
-# validation views, never the test views): Splatfacto from a random initialisation (no ground-truth depth), the
-# inverse-depth L1 loss (Inria 3DGS / gsplat / PVG) at lambda 0.1 (the CPU screening, 310x93), the shipped
-# PyDNet-KITTI prior and the paper's tau 0.18 (val-align: the best mean validation PSNR of tau 1, 0.18 and auto over
-# 3 seeds at 621x187, and the better of the two priors), next to its global run and RGB-only, plus the matched-ratio
-# ablation at the same tau. On the bundled frames at 621x187, the CPU study's size (1000 iterations); on the test
-# views its masked run is not resolved from the global one (docs/study.md: +0.08 dB, 95 % CI -0.10 .. +0.25, 10
-# seeds). `make demo` runs it (on a GPU with 3000 iterations). From the repository root:
+# validation views, never the test views): Splatfacto from a random initialisation (no ground-truth depth), the L1
+# depth loss at lambda 0.1 with global supervision (tau 1) and the shipped PyDNet-KITTI prior. val-forms (every
+# form at its screened lambda, tau 1 and 0.18, 3 seeds, 621x187): L1 global has the best mean validation PSNR among
+# the forms at no worse AbsRel than global MSE (15.59 dB against RGB-only 14.72); val-align: of L1 at tau 1, 0.18
+# and auto, tau 1 again. Its test-view rows over seeds are not run yet (docs/study.md). Next to it: RGB-only and the
+# matched-ratio ablation at the paper's tau 0.18 (low-, high-error and random masks of the same pixel count), so
+# the demo still shows what the mask does. On the bundled frames at 621x187, the CPU study's size (1000
+# iterations); `make demo` runs it (on a GPU with 3000 iterations). From the repository root:
 #   reliable-depth sweep --config configs/recommended.yaml
 name: recommended
 output: runs/recommended
@@ -15,11 +16,11 @@ scenes:
             downscale: 1, max_points: 60000}
 methods: [splatfacto-masked]
 inits: [random]
-taus: [1.0, 0.18]
+taus: [1.0]
 lambdas: [0.1]
 seeds: [0]
 variants:
-  - {name: inverse-l1, model: {depth_loss: inverse-l1}}
+  - {name: l1, model: {depth_loss: l1}}
 prior: {backend: pydnet}
 align: {space: disparity, fit: robust}   # PyDNet-KITTI's lowest-MAE fit (docs/priors.md)
 train: {iters: 1000, random_points: 10000}
