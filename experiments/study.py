@@ -961,12 +961,14 @@ def show_answer(args, study: Dict) -> None:
 
 
 def validation_table(study: Dict, results: Path, prior: str) -> None:
-    """The selection's own numbers: val-align's mean validation PSNR / AbsRel per (alignment option, tau), per seed."""
-    jobs = _stage_jobs("val-align", [results])
+    """The selection's own numbers: val-forms' and val-align's mean validation PSNR / AbsRel per (alignment option,
+    form, tau), per seed."""
+    jobs = {**_stage_jobs("val-forms", [results]), **_stage_jobs("val-align", [results])}
     rgb = {r["seed"]: r["metrics"]["psnr"] for r in jobs.values() if r.get("variant") is None}
     lines = []
     for option in [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]:
-        for (variant, tau), cell in sorted(_mean_rows(jobs, prior, option, "validation").items(), key=str):
+        rows = _mean_rows(jobs, prior, option, "validation")
+        for (variant, tau), cell in sorted(rows.items(), key=lambda kv: -_mean(kv[1], 0)):  # best first
             seeds = sorted(cell)
             per = ", ".join(f"{cell[s][0]:.2f}" for s in seeds)
             lines.append(
@@ -976,7 +978,7 @@ def validation_table(study: Dict, results: Path, prior: str) -> None:
     if not lines:
         return
     base = f"{np.mean(list(rgb.values())):.3f} dB over seeds {sorted(rgb)}" if rgb else "n/a"
-    print(f"val-align (validation views; RGB-only {base}):\n")
+    print(f"val-forms and val-align (validation views; RGB-only {base}):\n")
     print("| option | form | tau | seeds | PSNR | AbsRel | PSNR per seed |\n|---|---|---|---|---|---|---|")
     print("\n".join(lines) + "\n")
 
