@@ -1029,7 +1029,7 @@ FITS = (("depth", "lsq"), ("depth", "robust"), ("disparity", "lsq"), ("disparity
 def fits_answer(args, study: Dict) -> None:
     """Each prior's fit chosen again without the test frames: every (space, fit) aligned on the study's scene, MAE and
     AbsRel against the LiDAR anchors of the training frames and, apart, of the test frames (anchor-weighted)."""
-    from reliable_depth.alignment import align_scene
+    from reliable_depth.alignment import align_scene, pooled
     from reliable_depth.prior import run_prior
     from reliable_depth.protocol.config import PriorConfig
 
@@ -1050,9 +1050,8 @@ def fits_answer(args, study: Dict) -> None:
             rec = align_scene(scene, cfg.folder_name(), space, fit, output=f"fits_{name}_{space}_{fit}")
             cell = {}
             for split, keep in (("train", lambda st: st not in test), ("test", lambda st: st in test)):
-                fr = [f for st, f in rec["frames"].items() if keep(st) and f["status"] == "ok"]
-                n = np.array([f["n_anchors"] for f in fr], float)
-                cell[split] = {m: float(np.dot(n, [f[m] for f in fr]) / n.sum()) for m in ("mae", "abs_rel")}
+                fr = [{**f, "n": f["n_anchors"]} for st, f in rec["frames"].items() if keep(st) and f["status"] == "ok"]
+                cell[split] = {m: v for m, v in pooled(fr).items() if m in ("mae", "abs_rel")}
             rows[f"{space}/{fit}"] = cell
             own = (space, fit) == (spec["align"].get("space"), spec["align"].get("fit"))
             print(
