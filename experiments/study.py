@@ -22,7 +22,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import yaml
@@ -428,25 +428,42 @@ def figure(args) -> None:
 
 ANSWER = Path("configs/study/answer.yaml")
 ANSWER_RESULTS = Path("docs/results/study_answer")
-ROWS = ("RGB-only", "paper global", "paper tau 0.18", "global", "tau 0.18", "tau auto", "high", "random")
-"""The reported rows per prior (global, tau 0.18, tau auto, high, random: the recipe's; paper: MSE, lambda 0.1)."""
+KINDS = ("global", "tau 0.18", "tau auto", "high", "random")
+"""The rows of one arm (a loss form at its lambda: the paper's MSE, or a recipe's form), after RGB-only; a row is
+named "ARM KIND" ("paper tau 0.18", "l1 global"), so rows of two recipes (the screen's, the full rule's) never mix."""
 CONTRASTS = (
     ("tau 0.18", "global"),
     ("tau auto", "global"),
     ("tau 0.18", "RGB-only"),
     ("tau auto", "RGB-only"),
     ("global", "RGB-only"),
-    ("paper tau 0.18", "paper global"),
-    ("paper tau 0.18", "RGB-only"),
-    ("paper global", "RGB-only"),
     ("tau 0.18", "high"),
     ("tau 0.18", "random"),
 )
-"""The paired differences reported per prior, same seed: per arm (the recipe's, the paper's) masked - its global
-run, masked - RGB-only, global - RGB-only; the matched-ratio ablation: the low-error mask - the high-error and the
-random mask of the same pixel count."""
-MASKED_ROWS = {"tau 0.18": "global", "tau auto": "global", "paper tau 0.18": "paper global"}
-"""The masked rows the goal is judged on, each with its own global run (the same loss and lambda at tau 1)."""
+"""The paired differences reported per arm and prior, same seed: masked - its global run, masked - RGB-only, global -
+RGB-only; the matched-ratio ablation: the low-error mask - the high-error and the random mask of the same pixel
+count. Kinds of the arm (RGB-only is shared)."""
+MASKED_KINDS = ("tau 0.18", "tau auto")
+"""The masked rows the goal is judged on, each against its arm's global run (the same loss and lambda at tau 1)."""
+
+
+def split_row(row: str) -> Tuple[Optional[str], str]:
+    """("paper", "tau 0.18") of "paper tau 0.18"; (None, "RGB-only") of the shared row."""
+    kind = next((k for k in KINDS if row.endswith(" " + k)), None)
+    return (row[: -len(kind) - 1], kind) if kind else (None, row)
+
+
+def arm_contrasts(rows) -> List[Tuple[str, str]]:
+    """The (row, row) pairs of CONTRASTS for every arm present in `rows` (row names), arms in row order."""
+    out = []
+    for arm in dict.fromkeys(split_row(r)[0] for r in rows if split_row(r)[0]):
+        for a, b in CONTRASTS:
+            pair = (f"{arm} {a}", b if b == "RGB-only" else f"{arm} {b}")
+            if pair[0] in rows and pair[1] in rows:
+                out.append(pair)
+    return out
+
+
 GOAL_DB = 0.3
 """Issue 23's goal: a masked row beats RGB-only and its own global run by >= this, each 95 % CI above 0, at no worse
 mean AbsRel than the global run's."""
@@ -506,6 +523,11 @@ def stage_options(study: Dict, stage: str, prior: str) -> List[Optional[str]]:
     """The alignment options a stage with `options` trains for a prior (None: the prior's own fit)."""
     options = [None if o == "none" else o for o in study["stages"][stage]["options"]]
     return [o for o in options if option_applies(study, prior, o)]
+
+
+def own_fit_first(study: Dict, prior: str) -> List[Optional[str]]:
+    """The alignments the selection compares: the prior's own fit (None), then val-align's other options."""
+    return [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]
 
 
 def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) -> List[Arm]:
@@ -679,7 +701,7 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
             continue
         recipe = sel["recipe"][prior]
         # the options val-align trains (the CPU study: the own fit only); the own fit is always the reference
-        options = [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]
+        options = own_fit_first(study, prior)
         taus = study["stages"]["val-align"]["parts"][0]["taus"]
         arms = {o: _mean_rows({**forms_jobs, **align_jobs}, prior, o, "validation") for o in options}
         cells = {o: [arms[o].get((recipe["variant"], t), {}) for t in taus] for o in options}
@@ -847,7 +869,8 @@ def answer_scene(args, study: Dict, work: Path) -> Path:
 
 
 def answer_rows(jobs: Dict, study: Dict) -> Dict:
-    """{prior: {row: {seed: record}}} of the reported (test-view) jobs; rows as in ROWS."""
+    """{prior: {row: {seed: record}}} of the reported (test-view) jobs; a row is "RGB-only" or "ARM KIND" (KINDS),
+    ARM "paper" for the paper's loss, else the loss form (the screen's recipe and the full rule's stay apart)."""
     out: Dict = {}
     paper = study["paper"]["name"]
     for r in jobs.values():
@@ -856,16 +879,23 @@ def answer_rows(jobs: Dict, study: Dict) -> Dict:
             continue
         if r.get("variant") is None:
             row = "RGB-only"
-        elif r["variant"] == paper:
-            row = "paper global" if r.get("tau") == 1.0 else "paper tau 0.18"
-        elif r.get("mask_kind") in ("high", "random"):
-            row = r["mask_kind"]
-        elif r.get("tau_setting") == "auto":
-            row = "tau auto"
         else:
-            row = "global" if r.get("tau") == 1.0 else "tau 0.18"
+            if r.get("mask_kind") in ("high", "random"):
+                kind = r["mask_kind"]
+            elif r.get("tau_setting") == "auto":
+                kind = "tau auto"
+            else:
+                kind = "global" if r.get("tau") == 1.0 else "tau 0.18"
+            row = f"{'paper' if r['variant'] == paper else r['variant']} {kind}"
         out.setdefault(arm["prior"], {}).setdefault(row, {})[r["seed"]] = r
     return out
+
+
+def row_order(rows) -> List[str]:
+    """RGB-only, then the paper's arm, then the other arms by name; each arm's rows in KINDS order."""
+    arms = sorted({split_row(r)[0] for r in rows if split_row(r)[0]}, key=lambda a: (a != "paper", a))
+    order = ["RGB-only"] + [f"{a} {k}" for a in arms for k in KINDS]
+    return [r for r in order if r in rows]
 
 
 def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
@@ -880,25 +910,26 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
     report: Dict = {}
     for prior, rows in answer_rows(jobs, study).items():
         entry = {"rows": {}, "contrasts": {}}
-        for row in ROWS:
-            recs = rows.get(row, {})
-            if not recs:
-                continue
+        for row in row_order(rows):
+            recs = rows[row]
             cell = {"seeds": sorted(recs)}
             for m in ("psnr", "ssim", "depth_abs_rel"):
                 v = np.array([recs[s]["metrics"].get(m, np.nan) for s in cell["seeds"]], float)
                 cell[m] = {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else float("nan")}
-            tau = [recs[s].get("tau") for s in cell["seeds"]] if row == "tau auto" else None
+            tau = [recs[s].get("tau") for s in cell["seeds"]] if split_row(row)[1] == "tau auto" else None
             cell["chosen_tau"] = tau
             cell["prior"] = next(iter(recs.values())).get("prior")
             entry["rows"][row] = cell
-        for a, b in CONTRASTS:
-            if a in rows and b in rows:
-                for m in ("psnr", "depth_abs_rel"):
-                    pa = {s: r["metrics"][m] for s, r in rows[a].items() if r["metrics"].get(m) is not None}
-                    pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
-                    entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
-        entry["goal"] = {row: goal_verdict(entry, row, own) for row, own in MASKED_ROWS.items() if row in entry["rows"]}
+        for a, b in arm_contrasts(row_order(rows)):
+            for m in ("psnr", "depth_abs_rel"):
+                pa = {s: r["metrics"][m] for s, r in rows[a].items() if r["metrics"].get(m) is not None}
+                pb = {s: r["metrics"][m] for s, r in rows[b].items() if r["metrics"].get(m) is not None}
+                entry["contrasts"][f"{a} - {b} ({m})"] = paired(pa, pb)
+        entry["goal"] = {
+            row: goal_verdict(entry, row, f"{split_row(row)[0]} global")
+            for row in entry["rows"]
+            if split_row(row)[1] in MASKED_KINDS
+        }
         # which code trained the rows (timing.json's code_identity; None: trained before it was recorded)
         codes = [(r.get("code") or {}).get("source") for recs in rows.values() for r in recs.values()]
         entry["code"] = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
@@ -906,7 +937,7 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
     return report
 
 
-def goal_verdict(entry: Dict, row: str, own_global: str = "global") -> Dict:
+def goal_verdict(entry: Dict, row: str, own_global: str) -> Dict:
     """Issue 23's goal for one masked row of a prior (against RGB-only and `own_global`, its loss's tau-1 run): met,
     or which of its three conditions fail."""
     c = entry["contrasts"]
@@ -947,7 +978,7 @@ def show_answer(args, study: Dict) -> None:
             print(f"| {name} | {p['n']} | {p['mean']:+.3f} | {ci} | {', '.join(f'{d:+.2f}' for d in p['per_seed'])} |")
         for row, g in entry["goal"].items():
             verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
-            own = MASKED_ROWS[row]
+            own = f"{split_row(row)[0]} global"
             print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and {own}, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
         validation_table(study, Path(args.results), prior)
@@ -966,7 +997,7 @@ def validation_table(study: Dict, results: Path, prior: str) -> None:
     jobs = {**_stage_jobs("val-forms", [results]), **_stage_jobs("val-align", [results])}
     rgb = {r["seed"]: r["metrics"]["psnr"] for r in jobs.values() if r.get("variant") is None}
     lines = []
-    for option in [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]:
+    for option in own_fit_first(study, prior):
         rows = _mean_rows(jobs, prior, option, "validation")
         for (variant, tau), cell in sorted(rows.items(), key=lambda kv: -_mean(kv[1], 0)):  # best first
             seeds = sorted(cell)
@@ -993,8 +1024,9 @@ def figure_answer(args, study: Dict) -> None:
     from reliable_depth.report import save_figure
 
     rep = answer_report(study, Path(args.results), args.seeds)
-    names = [f"{a} - {b}" for a, b in CONTRASTS]
-    fig, ax = plt.subplots(figsize=(11, 4))
+    pairs = [p for entry in rep.values() for p in arm_contrasts(entry["rows"])]
+    names = [f"{a} - {b}" for a, b in dict.fromkeys(pairs)]
+    fig, ax = plt.subplots(figsize=(max(11, 0.6 * len(names)), 4))
     width = 0.8 / max(len(rep), 1)
     for k, (prior, entry) in enumerate(rep.items()):
         ps = [entry["contrasts"].get(f"{n} (psnr)") for n in names]

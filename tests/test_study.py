@@ -238,23 +238,27 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
     study.main(["run", *argv, "--smoke", "--stages", "report", "--work", str(work), "--out", str(out)])
     rep = study.answer_report(study.load_answer(cfg), out)
     assert set(rep) == {"pydnet-kitti", "pydnet-wild"}
+    recipe = read_json(out / "study_report.json")["jobs"]
+    (form,) = {r["variant"] for r in recipe.values()} - {None, "paper-mse"}
     for entry in rep.values():
-        assert set(entry["rows"]) == set(study.ROWS) and all(c["seeds"] == [0, 1] for c in entry["rows"].values())
+        want = ["RGB-only", "paper global", "paper tau 0.18"] + [f"{form} {k}" for k in study.KINDS]
+        assert list(entry["rows"]) == want and all(c["seeds"] == [0, 1] for c in entry["rows"].values())
         c = entry["contrasts"]
-        assert c["tau 0.18 - global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
-        assert c["tau auto - RGB-only (psnr)"]["mean"] == pytest.approx(0.6, abs=1e-9)
-        assert c["global - RGB-only (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
-        p = c["tau auto - global (psnr)"]
+        assert c[f"{form} tau 0.18 - {form} global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+        assert c[f"{form} tau auto - RGB-only (psnr)"]["mean"] == pytest.approx(0.6, abs=1e-9)
+        assert c[f"{form} global - RGB-only (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+        p = c[f"{form} tau auto - {form} global (psnr)"]
         ref = stats.t.interval(0.95, 1, loc=np.mean(p["per_seed"]), scale=stats.sem(p["per_seed"]))
         assert p["n"] == 2 and (p["lo"], p["hi"]) == pytest.approx(ref, rel=1e-9)
-        assert entry["rows"]["tau auto"]["chosen_tau"] == [0.25, 0.25]
-        assert entry["goal"]["tau 0.18"] == {"met": True, "fails": []}
-        assert not entry["goal"]["tau auto"]["met"] and entry["goal"]["tau auto"]["fails"][-1].startswith("AbsRel")
+        assert entry["rows"][f"{form} tau auto"]["chosen_tau"] == [0.25, 0.25]
+        assert entry["goal"][f"{form} tau 0.18"] == {"met": True, "fails": []}
+        auto = entry["goal"][f"{form} tau auto"]
+        assert not auto["met"] and auto["fails"][-1].startswith("AbsRel")
         # the paper's arm against its own global run, the ablation against the low-error mask of the same tau
         assert c["paper tau 0.18 - paper global (psnr)"]["mean"] == pytest.approx(0.1, abs=1e-9)
         assert c["paper global - RGB-only (psnr)"]["mean"] == pytest.approx(-0.2, abs=1e-9)
-        assert c["tau 0.18 - high (psnr)"]["mean"] == pytest.approx(1.1, abs=1e-9)
-        assert c["tau 0.18 - random (psnr)"]["mean"] == pytest.approx(0.7, abs=1e-9)
+        assert c[f"{form} tau 0.18 - {form} high (psnr)"]["mean"] == pytest.approx(1.1, abs=1e-9)
+        assert c[f"{form} tau 0.18 - {form} random (psnr)"]["mean"] == pytest.approx(0.7, abs=1e-9)
         assert entry["goal"]["paper tau 0.18"]["fails"] == [
             "vs RGB-only -0.100 dB (CI " + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - RGB-only (psnr)"]),
             "vs paper global +0.100 dB (CI "
@@ -262,11 +266,28 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
         ]
     first = study.answer_report(study.load_answer(cfg), out, seeds=[1])["pydnet-kitti"]
     assert all(c["seeds"] == [1] for c in first["rows"].values())
-    assert first["contrasts"]["tau 0.18 - global (psnr)"]["per_seed"] == [c["tau 0.18 - global (psnr)"]["per_seed"][1]]
+    name = f"{form} tau 0.18 - {form} global (psnr)"
+    assert first["contrasts"][name]["per_seed"] == [c[name]["per_seed"][1]]
     study.main(["show", *argv])
     text = capsys.readouterr().out
-    assert "| tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and "tau 0.18: met" in text
-    assert "tau auto: not met: vs global +0.200 dB" in text and "AbsRel +0.020 over global's" in text
+    assert f"| {form} tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and f"{form} tau 0.18: met" in text
+    assert f"{form} tau auto: not met: vs {form} global +0.200 dB" in text
+    assert f"AbsRel +0.020 over {form} global's" in text
+    # a second recipe's rows (the full rule naming another form later) are their own arm, never mixed with the first
+    extra = {}
+    for key, r in recipe.items():
+        if r["variant"] == form:
+            extra[key + "-other"] = {
+                **r,
+                "variant": "other",
+                "metrics": {**r["metrics"], "psnr": r["metrics"]["psnr"] + 1},
+            }
+    write_json(out / "study_report-more.json", {"stage": "report-more", "jobs": extra, "calls": []})
+    both = study.answer_report(study.load_answer(cfg), out)["pydnet-kitti"]
+    assert both["contrasts"][name] == rep["pydnet-kitti"]["contrasts"][name]
+    assert both["contrasts"]["other global - RGB-only (psnr)"]["mean"] == pytest.approx(1.4, abs=1e-9)
+    assert both["contrasts"]["other tau 0.18 - other global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+    assert [r for r in both["rows"] if r.startswith("other ")] == [f"other {k}" for k in study.KINDS]
     study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
     assert (tmp_path / "ci.png").stat().st_size > 10_000
 
