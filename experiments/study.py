@@ -1045,7 +1045,16 @@ def figure_answer(args, study: Dict) -> None:
                 )
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
-    ax.set_xticks(np.arange(len(names)), [n.replace(" - ", "\n- ") for n in names], fontsize=7)
+    # ticks name the contrast within its arm; the arm stands above its group, groups apart by a line
+    arms = [split_row(a)[0] for a, _ in dict.fromkeys(pairs)]
+    ticks = [f"{split_row(a)[1]}\n- {split_row(b)[1] if split_row(b)[0] else b}" for a, b in dict.fromkeys(pairs)]
+    ax.set_xticks(np.arange(len(names)), ticks, fontsize=7)
+    for i, arm in enumerate(arms):
+        if i == 0 or arm != arms[i - 1]:
+            n_arm = arms.count(arm)
+            if i:
+                ax.axvline(i - 0.5, color="grey", lw=0.5)
+            ax.text(i - 0.5 + n_arm / 2, 1.01, arm, transform=ax.get_xaxis_transform(), ha="center", fontsize=8)
     ax.set_ylabel("paired PSNR difference (dB), test views")
     lo, hi = ax.get_ylim()
     ax.set_ylim(lo - 0.1, hi + 0.25)  # room for the n= marks below and the legend above the bars
