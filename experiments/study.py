@@ -726,10 +726,13 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
         else:
             sel["align_option"][prior] = None
             sel["how"][f"align_option[{prior}]"] = "val-align not complete: the prior's own fit (no option)"
-    if sel.get("score"):
+    waiting = [p for p in study["priors"] if p not in sel.get("score", {})]
+    if sel.get("score") and not waiting:
         best = max(sel["score"], key=sel["score"].get)
         sel["prior"] = best
         sel["how"]["prior"] = f"val-align: the prior whose recipe scores the higher mean validation PSNR -> {best}"
+    elif sel.get("score"):  # a prior not yet scored could still win: no choice until every prior has its score
+        sel["how"]["prior"] = f"val-align not complete for {', '.join(waiting)}: no recipe prior yet"
     return sel
 
 

@@ -79,6 +79,8 @@ def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path,
     write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
     sel = study.answer_selection(cpu, [tmp_path], base, "screen")
     assert sel["tau"] == {"pydnet-kitti": 0.18} and "not complete" in sel["how"]["align_option[pydnet-wild]"]
+    # a prior not yet scored could still win: no recipe prior until every prior has its score
+    assert "prior" not in sel and "not complete for pydnet-wild" in sel["how"]["prior"]
 
 
 def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
