@@ -3,14 +3,13 @@
 # random init with 10,000 points, two trainings at once with one thread each (1.5x the throughput of one training on
 # both cores: measured 49 s vs 73 s per RGB-only training on the quiet machine). What differs from the GPU study:
 #   iterations 1000 (GPU: 3000 validation / 10,000 reported);
-#   val-forms is not run here: the loss form and its lambda are the CPU screening's (docs/results/study_cpu, 310x93,
-#     validation views; its 3-seed `screen-seeds` keeps the recipe's form in the leading group), said as such in
-#     every record's selection.how;
 #   val-align runs each prior's own fit only (the far-range options are reported in docs/priors.md, not trained);
-#   the paper's rows and the high/random ablation are their own stages (report-paper, report-paper-more), run after
-#     the recipe's rows.
+#   the order: the recipe's rows first with the screen's recipe (docs/results/study_cpu, 310x93, 1 seed: inverse-l1),
+#     then the paper's rows and the high/random ablation (report-paper, report-paper-more, report-paper-10), then
+#     val-align and val-forms (the full rule), then report / report-more again for the full rule's recipe per prior;
+#     rows are named by their loss form, so both recipes' rows are kept and reported apart.
 # Run: OMP_NUM_THREADS=1 python -m experiments.study run --study configs/study/answer_cpu.yaml --selection-from docs/results/study_cpu \
-#   --device cpu --jobs-per-gpu 2 --stages report report-more report-paper report-paper-more val-align --work W \
+#   --device cpu --jobs-per-gpu 2 --stages val-forms val-align report report-more --work W \
 #   --out docs/results/study_answer_cpu --results docs/results/study_answer_cpu --budget-s 36000 --job-s 120
 name: study_answer_cpu
 iters: 1000
@@ -33,7 +32,6 @@ align_options:
 paper: {name: paper-mse, model: {depth_loss: mse}, lambdas: [0.1]}   # the paper's loss and weight
 stages:
   val-forms:
-    # declared for the rules (answer_selection); not run on the CPU (see above)
     views: validation
     seeds: [0, 1, 2]
     parts:
