@@ -904,10 +904,13 @@ def row_order(rows) -> List[str]:
 def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
     """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior, from the report stages;
     `seeds`: only these (e.g. the pre-registered 0-4 beside all 10, where seeds were added after a look)."""
-    jobs = {}
+    jobs, twins = {}, {}
     for stage, spec in study["stages"].items():
         if spec.get("views") == "test":
-            jobs.update(_stage_jobs(stage, [results]))
+            for key, r in _stage_jobs(stage, [results]).items():
+                if key in jobs and jobs[key].get("code") != r.get("code"):  # one job, trained again by other code
+                    twins.setdefault(r["arm"]["prior"], []).append((jobs[key], r))
+                jobs[key] = r
     if seeds is not None:
         jobs = {k: r for k, r in jobs.items() if r["seed"] in set(seeds)}
     report: Dict = {}
@@ -936,6 +939,10 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
         # which code trained the rows (timing.json's code_identity; None: trained before it was recorded)
         codes = [(r.get("code") or {}).get("source") for recs in rows.values() for r in recs.values()]
         entry["code"] = {str(c): codes.count(c) for c in sorted(set(codes), key=str)}
+        # where the same job (same settings, same seed) ran under two code digests: do their metrics agree exactly?
+        pairs = twins.get(prior, [])
+        same = sum(all(a["metrics"].get(m) == b["metrics"].get(m) for m in ("psnr", "ssim")) for a, b in pairs)
+        entry["code_twins"] = {"jobs": len(pairs), "bit_identical": same}
         report[prior] = entry
     return report
 
@@ -970,6 +977,12 @@ def show_answer(args, study: Dict) -> None:
         )
         code = ", ".join(f"{c} ({n} models)" for c, n in entry["code"].items())
         mixed = " - MIXED: the contrasts compare models of different code" if len(entry["code"]) > 1 else ""
+        twins = entry["code_twins"]
+        if mixed and twins["jobs"]:
+            mixed += (
+                f"; {twins['jobs']} job(s) trained under two of them give bit-identical PSNR and SSIM in "
+                f"{twins['bit_identical']}"
+            )
         print(f"code (source digest of reliable_depth): {code}{mixed}\n")
         print("| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|")
         for row, c in entry["rows"].items():

@@ -284,10 +284,17 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
                 "variant": "other",
                 "metrics": {**r["metrics"], "psnr": r["metrics"]["psnr"] + 1},
             }
+    # two RGB-only models trained again under other code: one reproduces its metrics exactly, one does not
+    rgb = sorted(k for k, r in recipe.items() if r["variant"] is None and r["arm"]["prior"] == "pydnet-kitti")
+    extra[rgb[0]] = {**recipe[rgb[0]], "code": {"source": "other"}}
+    nudged = {**recipe[rgb[1]]["metrics"], "psnr": recipe[rgb[1]]["metrics"]["psnr"] + 1e-6}
+    extra[rgb[1]] = {**recipe[rgb[1]], "code": {"source": "other"}, "metrics": nudged}
     write_json(out / "study_report-more.json", {"stage": "report-more", "jobs": extra, "calls": []})
     both = study.answer_report(study.load_answer(cfg), out)["pydnet-kitti"]
+    assert both["code_twins"] == {"jobs": 2, "bit_identical": 1} and len(both["code"]) == 2
     assert both["contrasts"][name] == rep["pydnet-kitti"]["contrasts"][name]
-    assert both["contrasts"]["other global - RGB-only (psnr)"]["mean"] == pytest.approx(1.4, abs=1e-9)
+    # (the later stage's RGB-only record pairs: the nudged one moves this mean by 1e-6 / 2)
+    assert both["contrasts"]["other global - RGB-only (psnr)"]["mean"] == pytest.approx(1.4, abs=1e-5)
     assert both["contrasts"]["other tau 0.18 - other global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
     assert [r for r in both["rows"] if r.startswith("other ")] == [f"other {k}" for k in study.KINDS]
     study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
