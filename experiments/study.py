@@ -1042,7 +1042,7 @@ def figure_answer(args, study: Dict) -> None:
     rep = answer_report(study, Path(args.results), args.seeds)
     pairs = [p for entry in rep.values() for p in arm_contrasts(entry["rows"])]
     names = [f"{a} - {b}" for a, b in dict.fromkeys(pairs)]
-    fig, ax = plt.subplots(figsize=(max(11, 0.6 * len(names)), 4))
+    fig, ax = plt.subplots(figsize=(max(11, 0.85 * len(names)), 4))
     width = 0.8 / max(len(rep), 1)
     for k, (prior, entry) in enumerate(rep.items()):
         ps = [entry["contrasts"].get(f"{n} (psnr)") for n in names]
