@@ -963,7 +963,7 @@ def goal_verdict(entry: Dict, row: str, own_global: str) -> Dict:
         fails.append(
             f"no paired AbsRel against {own_global}" if d is None else f"AbsRel {d['mean']:+.3f} over {own_global}'s"
         )
-    return {"met": not fails, "fails": fails}
+    return {"met": not fails, "fails": fails, "own_global": own_global}
 
 
 def show_answer(args, study: Dict) -> None:
@@ -994,7 +994,7 @@ def show_answer(args, study: Dict) -> None:
             print(f"| {name} | {p['n']} | {p['mean']:+.3f} | {ci} | {', '.join(f'{d:+.2f}' for d in p['per_seed'])} |")
         for row, g in entry["goal"].items():
             verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
-            own = f"{split_row(row)[0]} global"
+            own = g["own_global"]
             print(f"\ngoal (>= {GOAL_DB} dB over RGB-only and {own}, CIs above 0, AbsRel no worse), {row}: {verdict}")
         print()
         validation_table(study, Path(args.results), prior)
@@ -1040,8 +1040,8 @@ def figure_answer(args, study: Dict) -> None:
     from reliable_depth.report import save_figure
 
     rep = answer_report(study, Path(args.results), args.seeds)
-    pairs = [p for entry in rep.values() for p in arm_contrasts(entry["rows"])]
-    names = [f"{a} - {b}" for a, b in dict.fromkeys(pairs)]
+    pairs = list(dict.fromkeys(p for entry in rep.values() for p in arm_contrasts(entry["rows"])))
+    names = [f"{a} - {b}" for a, b in pairs]
     fig, ax = plt.subplots(figsize=(max(11, 0.85 * len(names)), 4))
     width = 0.8 / max(len(rep), 1)
     for k, (prior, entry) in enumerate(rep.items()):
@@ -1062,8 +1062,8 @@ def figure_answer(args, study: Dict) -> None:
     ax.axhline(0, color="k", lw=0.8)
     ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
     # ticks name the contrast within its arm; the arm stands above its group, groups apart by a line
-    arms = [split_row(a)[0] for a, _ in dict.fromkeys(pairs)]
-    ticks = [f"{split_row(a)[1]}\n- {split_row(b)[1] if split_row(b)[0] else b}" for a, b in dict.fromkeys(pairs)]
+    arms = [split_row(a)[0] for a, _ in pairs]
+    ticks = [f"{split_row(a)[1]}\n- {split_row(b)[1] if split_row(b)[0] else b}" for a, b in pairs]
     ax.set_xticks(np.arange(len(names)), ticks, fontsize=7)
     for i, arm in enumerate(arms):
         if i == 0 or arm != arms[i - 1]:

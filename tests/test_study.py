@@ -253,7 +253,7 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
         ref = stats.t.interval(0.95, 1, loc=np.mean(p["per_seed"]), scale=stats.sem(p["per_seed"]))
         assert p["n"] == 2 and (p["lo"], p["hi"]) == pytest.approx(ref, rel=1e-9)
         assert entry["rows"][f"{form} tau auto"]["chosen_tau"] == [0.25, 0.25]
-        assert entry["goal"][f"{form} tau 0.18"] == {"met": True, "fails": []}
+        assert entry["goal"][f"{form} tau 0.18"] == {"met": True, "fails": [], "own_global": f"{form} global"}
         auto = entry["goal"][f"{form} tau auto"]
         assert not auto["met"] and auto["fails"][-1].startswith("AbsRel")
         # the paper's arm against its own global run, the ablation against the low-error mask of the same tau
