@@ -64,6 +64,10 @@ class ReliableDepthDataParserConfig(NerfstudioDataParserConfig):
     max_seed_points: Optional[int] = -1
     """Most seed points kept (uniform subsample, fixed seed). -1 = auto: 10000 when no CUDA device is visible
     (the CPU rasterizer slows steeply with the count), no cap on a GPU; None or 0 = never cap; N > 0 = cap at N."""
+    eval_filenames: Literal["test", "between"] = "test"
+    """Which list of transforms.json the test split reads: test_filenames (the held-out views) or between_filenames
+    (the frames `prepare-kitti --between` adds: skipped by the subsample, never trained on by any fold). ns-eval
+    of a run with `between` evaluates the same model on that second test set."""
     colmap_points: Literal["create", "skip"] = "create"
     """When transforms.json has no ply_file_path but colmap/sparse/0 exists (and load_3D_points is on), stock
     nerfstudio asks on the terminal whether to convert the COLMAP points (EOFError without a terminal). 'create':
@@ -123,6 +127,10 @@ class ReliableDepthDataParser(Nerfstudio):
         scene = self.config.data if self.config.data.is_dir() else self.config.data.parent
         check_frames(scene / "transforms.json", self._load_meta(scene))
         from_colmap = self._colmap_points_instead_of_prompt(scene)
+        if split == "test" and self.config.eval_filenames == "between":
+            if "between_filenames" not in self._load_meta(scene):
+                raise DataError(f"{scene / 'transforms.json'}: no between_filenames (prepare it with --between)")
+            split = "between"  # nerfstudio's parser reads the list named {split}_filenames
         outputs = super()._generate_dataparser_outputs(split)
         if from_colmap:
             self._add_colmap_points(outputs)

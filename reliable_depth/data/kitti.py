@@ -54,9 +54,32 @@ class SplitSpec:
     test_every: int = 10
     """Of the kept frames, every `test_every`-th (1-based: positions test_every-1, 2*test_every-1, ...) is a test
     frame, the rest train. 88 kept frames give 8 test frames, as in the paper's fragment 034."""
+    test_offset: Optional[int] = None
+    """0-based position among the kept frames of the first test frame; the test frames are then positions
+    test_offset, test_offset + test_every, ... None = test_every - 1 (the 1-based rule above). Offsets 0 ..
+    test_every - 1 are the folds of a cross-validation: each kept frame is a test frame of exactly one fold."""
+    between: bool = False
+    """Also write the raw frames of the selected range that `subsample` skips and list them as
+    `between_filenames` in transforms.json: a second test set that no split of any fold trains on (evaluate with
+    `reliable-depth-data --eval-filenames between`). They join the pose normalisation, so every fold of one fragment
+    is normalised alike."""
 
     def __post_init__(self) -> None:
         check_split(self)
+
+    def record(self) -> Dict:
+        """The split as transforms.json records it (fields at their default left out, so scenes prepared before
+        they existed keep their bytes)."""
+        out = asdict(self)
+        for key in ("test_offset", "between"):
+            if out[key] == SplitSpec.__dataclass_fields__[key].default:
+                del out[key]
+        return out
+
+    def is_test(self, position: int) -> bool:
+        """Whether the kept frame at 0-based `position` is a test frame."""
+        offset = self.test_every - 1 if self.test_offset is None else self.test_offset
+        return position % self.test_every == offset
 
 
 def check_split(spec: SplitSpec) -> None:
@@ -66,6 +89,12 @@ def check_split(spec: SplitSpec) -> None:
         _check_int("--num-frames", spec.num_frames, 1)
     _check_int("--subsample", spec.subsample, 1)
     _check_int("--test-every", spec.test_every, 2)
+    if spec.test_offset is not None:
+        _check_int("--test-offset", spec.test_offset, 0)
+        if spec.test_offset >= spec.test_every:
+            raise DataError(f"--test-offset {spec.test_offset} must be below --test-every {spec.test_every}")
+    if not isinstance(spec.between, bool):
+        raise DataError(f"--between must be true or false, got {spec.between!r}")
 
 
 @dataclass(kw_only=True)
@@ -91,7 +120,7 @@ class KittiFragment(SplitSpec):
 
     def prepare(self, output: Path) -> Dict:
         # A plain SplitSpec: transforms.json records the split fields alone.
-        split = SplitSpec(self.first, self.num_frames, self.subsample, self.test_every)
+        split = SplitSpec(self.first, self.num_frames, self.subsample, self.test_every, self.test_offset, self.between)
         return prepare_kitti(
             self.root,
             self.sequence,
@@ -121,16 +150,30 @@ def split_frames(n_raw: int, spec: SplitSpec) -> Tuple[List[int], List[int]]:
         raise DataError(
             f"--first {spec.first} / --num-frames {spec.num_frames}: no frames selected of the {n_raw} frames"
         )
-    test = [f for i, f in enumerate(kept) if (i + 1) % spec.test_every == 0]
-    train = [f for i, f in enumerate(kept) if (i + 1) % spec.test_every != 0]
+    test = [f for i, f in enumerate(kept) if spec.is_test(i)]
+    train = [f for i, f in enumerate(kept) if not spec.is_test(i)]
     if not test:
+        offset = "" if spec.test_offset is None else f" / --test-offset {spec.test_offset}"
         raise DataError(
-            f"--test-every {spec.test_every}: no test frame among the {len(kept)} kept frames "
+            f"--test-every {spec.test_every}{offset}: no test frame among the {len(kept)} kept frames "
             f"(--test-every must be at most {len(kept)}, or select more frames)"
         )
     if not train:
         raise DataError(f"--test-every {spec.test_every}: no training frame among the {len(kept)} kept frames")
     return train, test
+
+
+def between_frames(n_raw: int, spec: SplitSpec) -> List[int]:
+    """Raw frame indices of the selected range (--first, --num-frames) that `spec.subsample` skips: the second test
+    set of `between`; a DataError when `between` is asked for and the subsample skips none."""
+    if not spec.between:
+        return []
+    train, test = split_frames(n_raw, spec)
+    last = n_raw if spec.num_frames is None else min(n_raw, spec.first + spec.num_frames)
+    skipped = sorted(set(range(spec.first, last)) - set(train) - set(test))
+    if not skipped:
+        raise DataError(f"--between: --subsample {spec.subsample} skips no frame of {spec.first} .. {last - 1}")
+    return skipped
 
 
 CALIB_KEYS = ("P2", "Tr")
@@ -313,7 +356,8 @@ def prepare_kitti(
     if not (seq_dir / "times.txt").exists():
         raise DataError(f"{seq_dir / 'times.txt'}: timestamps file not found")
     train, test = split_frames(len(image_files), split)
-    frames = sorted(train + test)
+    between = between_frames(len(image_files), split)
+    frames = sorted(train + test + between)
     scan_files = {}
     width = height = None
     for f in frames:
@@ -343,6 +387,7 @@ def prepare_kitti(
     rng = np.random.default_rng(seed)
     points_world, colors = [], []
     out_frames = []
+    between_set = set(between)
     for f in tqdm(frames, desc=f"prepare-kitti {sequence}", unit="frame"):
         stem = image_files[f].stem
         image = downscale_image(np.asarray(load_image(image_files[f], "RGB")), downscale)
@@ -350,6 +395,10 @@ def prepare_kitti(
         rows, cols, z, idx = project_lidar(scan, P2, Tr, width, height)
         write_image(output / "images" / f"{stem}.png", image)
         write_npy(output / "lidar_depth" / f"{stem}.npy", lidar_depth_image(rows, cols, z, width, height))
+        c2w = poses[f] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
+        out_frames.append({"file_path": f"images/{stem}.png", "transform_matrix": c2w.tolist(), "kitti_frame": f})
+        if f in between_set:
+            continue  # a second test set: none of its geometry seeds a model (nor draws from the seed RNG)
         near = z <= max_depth
         xyz_cam0 = np.concatenate([scan[idx[near], :3], np.ones((near.sum(), 1))], 1) @ Tr.T
         points_world.append((xyz_cam0 @ poses[f].T)[:, :3])
@@ -357,8 +406,6 @@ def prepare_kitti(
         far_xyz, far_rgb = _far_seed_points(image, rows, cols, K, max_depth, far_points_per_frame, rng)
         points_world.append((far_xyz @ T_cam0_cam2.T @ poses[f].T)[:, :3])
         colors.append(far_rgb)
-        c2w = poses[f] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
-        out_frames.append({"file_path": f"images/{stem}.png", "transform_matrix": c2w.tolist(), "kitti_frame": f})
 
     xyz, rgb = _voxel_downsample(np.concatenate(points_world), np.concatenate(colors), voxel_size)
     if len(xyz) > max_points:
@@ -385,11 +432,12 @@ def prepare_kitti(
         "train_filenames": [names[f] for f in train],
         "val_filenames": [names[f] for f in test],
         "test_filenames": [names[f] for f in test],
+        **({"between_filenames": [names[f] for f in between]} if between else {}),
         "reliable_depth": {
             "source": "kitti-odometry",
             "kitti_root": str(kitti_root),
             "sequence": sequence,
-            "split": asdict(split),
+            "split": split.record(),
             "downscale": downscale,
             "lidar_depth_dir": "lidar_depth",
             "num_seed_points": int(len(xyz)),
