@@ -1,15 +1,71 @@
-"""The experiment report's figures (PNG): PSNR vs lambda per tau, a PSNR heat map over (tau, lambda), a qualitative
-grid of one test view, and mask overlays."""
+"""The figures (PNG) of the reports: the prior's scatter against LiDAR and its depth panels; the experiment report's
+PSNR vs lambda per tau, PSNR heat map over (tau, lambda), qualitative grid of one test view, and mask overlays."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import numpy as np
 
 from reliable_depth.data.scene import MASKS_DIR
-from reliable_depth.report import _pyplot, _same, aggregate, fmt, save_figure
+from reliable_depth.io import atomic_path
+from reliable_depth.results import aggregate, same
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: Path) -> None:
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    pyplot().close(fig)
+
+
+def depth_scatter(pred: np.ndarray, gt: np.ndarray, path: Path, title: str, max_depth: float = 80.0) -> None:
+    """2-D histogram of prior vs LiDAR depth over all valid pixels, with the identity line."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.hist2d(gt, pred, bins=120, range=[[0, max_depth], [0, max_depth]], cmap="magma", cmin=1, norm="log")
+    ax.plot([0, max_depth], [0, max_depth], "c--", lw=1)
+    ax.set_xlabel("LiDAR depth (m)")
+    ax.set_ylabel("aligned prior depth (m)")
+    ax.set_title(title, fontsize=9)
+    save_figure(fig, path)
+
+
+def depth_panels(
+    images: List[np.ndarray],
+    lidar: List[np.ndarray],
+    prior: List[np.ndarray],
+    names,
+    path: Path,
+    max_depth: float = 80.0,
+) -> None:
+    """Rows of image | LiDAR depth | aligned prior, one colour scale (inverse depth, near = bright)."""
+    plt = pyplot()
+    n = len(images)
+    fig, axes = plt.subplots(n, 3, figsize=(15, 1.6 * n + 0.6), squeeze=False)
+    for i in range(n):
+        axes[i, 0].imshow(images[i])
+        lid = np.where(lidar[i] > 0, 1.0 / np.maximum(lidar[i], 1e-3), np.nan)
+        axes[i, 1].imshow(np.zeros_like(lidar[i]), cmap="gray", vmin=0, vmax=1)
+        axes[i, 1].imshow(lid, cmap="turbo", vmin=1 / max_depth, vmax=0.25, interpolation="nearest")
+        pri = np.where(prior[i] > 0, 1.0 / np.maximum(prior[i], 1e-3), np.nan)
+        axes[i, 2].imshow(pri, cmap="turbo", vmin=1 / max_depth, vmax=0.25)
+        axes[i, 0].set_ylabel(names[i], fontsize=8)
+        for ax in axes[i]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    for ax, t in zip(axes[0], ["image", "LiDAR (1/d)", "aligned prior (1/d)"]):
+        ax.set_title(t, fontsize=9)
+    save_figure(fig, path)
 
 
 def _grid(results, scene, method):
@@ -23,7 +79,7 @@ def psnr_vs_lambda(results, scene, method, path: Path) -> None:
     rs, taus, lams = _grid(results, scene, method)
     if not rs:
         return
-    plt = _pyplot()
+    plt = pyplot()
     rgb = aggregate([r for r in results if r["scene"] == scene and r["method"] == method], mask_kind=None)
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for tau in taus:
@@ -45,7 +101,7 @@ def psnr_heatmap(results, scene, method, path: Path) -> None:
     rs, taus, lams = _grid(results, scene, method)
     if not rs:
         return
-    plt = _pyplot()
+    plt = pyplot()
     grid = np.full((len(lams), len(taus)), np.nan)
     for i, lam in enumerate(lams):
         for j, tau in enumerate(taus):
@@ -63,7 +119,7 @@ def psnr_heatmap(results, scene, method, path: Path) -> None:
             ax.text(
                 j,
                 i,
-                fmt(grid[i, j] if np.isfinite(grid[i, j]) else None, 2),
+                f"{grid[i, j]:.2f}" if np.isfinite(grid[i, j]) else "n/a",
                 ha="center",
                 va="center",
                 color="w",
@@ -93,14 +149,14 @@ def qualitative_grid(results, scene, method, path: Path, view: int = 0) -> None:
     if base is None:
         return
     w = base.shape[1] // 2
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(
         len(lams) + 1, len(taus), figsize=(2.6 * len(taus), 0.9 * (len(lams) + 1) + 0.6), squeeze=False
     )
     for i, lam in enumerate(lams):
         for j, tau in enumerate(taus):
             ax = axes[i, j]
-            run = next((r for r in rs if _same(r["tau"], tau) and _same(r["lambda"], lam)), None)
+            run = next((r for r in rs if same(r["tau"], tau) and same(r["lambda"], lam)), None)
             img = _eval_image(Path(run["run"]), view) if run else None
             if img is not None:
                 ax.imshow(img[:, w:])
@@ -135,7 +191,7 @@ def mask_overlays(results, path: Path, frames: int = 3) -> None:
     masks = sorted({(t, str(p)) for t, p in masks})
     if not masks:
         return
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(len(masks), frames, figsize=(4 * frames, 1.4 * len(masks) + 0.5), squeeze=False)
     for i, (tau, folder) in enumerate(masks):
         stems = sorted(p.stem for p in Path(folder).glob("*.png"))[:frames]

@@ -1,4 +1,5 @@
-"""Tables (Markdown + CSV) and figures (PNG) for every stage's results.
+"""Tables (Markdown + CSV) for every stage's results, and the reports that gather them with their figures
+(reliable_depth/figures.py).
 
 Tables follow the layout of the paper's tables. Missing numbers print as n/a, never as 0.
 """
@@ -13,7 +14,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from reliable_depth.io import atomic_path, write_text
+from reliable_depth.io import write_text
+from reliable_depth.results import BEST, METRIC_HEADERS, METRICS, aggregate, collect_results, same
 
 
 def fmt(value, digits: int = 3, sci: bool = False) -> str:
@@ -68,66 +70,12 @@ def write_table(rows: Sequence[Dict], columns: Sequence[str], stem: Path, **mark
     return md
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def save_figure(fig, path: Path) -> None:
-    with atomic_path(Path(path)) as tmp:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    _pyplot().close(fig)
-
-
-def depth_scatter(pred: np.ndarray, gt: np.ndarray, path: Path, title: str, max_depth: float = 80.0) -> None:
-    """2-D histogram of prior vs LiDAR depth over all valid pixels, with the identity line."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 5))
-    ax.hist2d(gt, pred, bins=120, range=[[0, max_depth], [0, max_depth]], cmap="magma", cmin=1, norm="log")
-    ax.plot([0, max_depth], [0, max_depth], "c--", lw=1)
-    ax.set_xlabel("LiDAR depth (m)")
-    ax.set_ylabel("aligned prior depth (m)")
-    ax.set_title(title, fontsize=9)
-    save_figure(fig, path)
-
-
-def depth_panels(
-    images: List[np.ndarray],
-    lidar: List[np.ndarray],
-    prior: List[np.ndarray],
-    names,
-    path: Path,
-    max_depth: float = 80.0,
-) -> None:
-    """Rows of image | LiDAR depth | aligned prior, one colour scale (inverse depth, near = bright)."""
-    plt = _pyplot()
-    n = len(images)
-    fig, axes = plt.subplots(n, 3, figsize=(15, 1.6 * n + 0.6), squeeze=False)
-    for i in range(n):
-        axes[i, 0].imshow(images[i])
-        lid = np.where(lidar[i] > 0, 1.0 / np.maximum(lidar[i], 1e-3), np.nan)
-        axes[i, 1].imshow(np.zeros_like(lidar[i]), cmap="gray", vmin=0, vmax=1)
-        axes[i, 1].imshow(lid, cmap="turbo", vmin=1 / max_depth, vmax=0.25, interpolation="nearest")
-        pri = np.where(prior[i] > 0, 1.0 / np.maximum(prior[i], 1e-3), np.nan)
-        axes[i, 2].imshow(pri, cmap="turbo", vmin=1 / max_depth, vmax=0.25)
-        axes[i, 0].set_ylabel(names[i], fontsize=8)
-        for ax in axes[i]:
-            ax.set_xticks([])
-            ax.set_yticks([])
-    for ax, t in zip(axes[0], ["image", "LiDAR (1/d)", "aligned prior (1/d)"]):
-        ax.set_title(t, fontsize=9)
-    save_figure(fig, path)
-
-
 def prior_report(
     scene: Path, output: Path, prior: Optional[str] = None, space=None, fit="lsq", holdout=0.2, seed=0, panels: int = 4
 ) -> Dict:
     """Prior quality vs LiDAR: per-frame and overall tables, a scatter plot and colour-mapped depth panels."""
     from reliable_depth.alignment import prior_quality
+    from reliable_depth.figures import depth_panels, depth_scatter
     from reliable_depth.io import read_image, write_json
     from reliable_depth.prior import scene_images
 
@@ -281,47 +229,6 @@ def mask_validation_tables(result: Dict, output: Path) -> str:
 # ---------------------------------------------------------------------------------------------------------------
 # Experiment reports: tables and figures over a folder of runs (each run folder holds a result.json).
 
-METRICS = ("psnr", "ssim", "lpips", "depth_abs_rel", "depth_rmse")
-METRIC_HEADERS = ("PSNR", "SSIM", "LPIPS", "AbsRel", "RMSE (m)")
-BEST = {"psnr": "max", "ssim": "max", "lpips": "min", "depth_abs_rel": "min", "depth_rmse": "min"}
-
-
-def collect_results(runs: Path) -> List[Dict]:
-    from reliable_depth.io import read_json
-
-    records = []
-    for p in sorted(Path(runs).rglob("result.json")):
-        r = read_json(p)
-        # paths in a record are relative to its own folder (or absolute): resolve them for the reader
-        r["scene_path"] = str((p.parent / r.get("scene_path", ".")).resolve())
-        r["run"] = str((p.parent / r.get("run", ".")).resolve())
-        records.append(r)
-    return records
-
-
-def _mean_std(values: List[Optional[float]]):
-    vals = [v for v in values if v is not None and math.isfinite(v)]
-    if not vals:
-        return None, None
-    return float(np.mean(vals)), (float(np.std(vals)) if len(vals) > 1 else None)
-
-
-def aggregate(results: List[Dict], **match) -> Optional[Dict]:
-    """Mean (and std over seeds) of the runs whose fields equal `match`; None when there are none."""
-    sel = [r for r in results if all(_same(r.get(k), v) for k, v in match.items())]
-    if not sel:
-        return None
-    row = {"n_seeds": len(sel)}
-    for m in METRICS:
-        row[m], row[f"{m}_std"] = _mean_std([r["metrics"].get(m) for r in sel])
-    return row
-
-
-def _same(a, b) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
-    return a == b
-
 
 def compact_rows(results: List[Dict], scene: str, method: str) -> List[Dict]:
     """RGB-only, then per tau the lambda with the best PSNR (the paper's compact summary), global (tau 1) last."""
@@ -334,9 +241,9 @@ def compact_rows(results: List[Dict], scene: str, method: str) -> List[Dict]:
     for tau in [t for t in taus if t < 1] + [t for t in taus if t >= 1]:
         cands = [
             aggregate(rs, mask_kind="low", tau=tau, **{"lambda": lam})
-            for lam in sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and _same(r["tau"], tau)})
+            for lam in sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and same(r["tau"], tau)})
         ]
-        lams = sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and _same(r["tau"], tau)})
+        lams = sorted({r["lambda"] for r in rs if r.get("mask_kind") == "low" and same(r["tau"], tau)})
         best = max(zip(lams, cands), key=lambda lc: -math.inf if lc[1]["psnr"] is None else lc[1]["psnr"])
         label = f"{tau:.2f}" + (" (global)" if tau >= 1 else "")
         rows.append({"tau": label, "lambda": best[0], **best[1]})
@@ -382,8 +289,8 @@ def ablation_rows(results: List[Dict], scene: str, method: str, tau: float, lam:
         if r["scene"] == scene
         and r["method"] == method
         and r["tau"] is not None
-        and _same(r["tau"], tau)
-        and _same(r["lambda"], lam)
+        and same(r["tau"], tau)
+        and same(r["lambda"], lam)
     ]
     rows = []
     for kind, label in (("high", "High-error"), ("random", "Random"), ("low", "Low-error (ours)")):
@@ -412,6 +319,7 @@ def experiment_report(
     masked_tau: float = 0.18,
 ) -> Dict[str, str]:
     """Every table and figure for the runs under `runs`; returns the Markdown of each table by name."""
+
     from reliable_depth.figures import mask_overlays, psnr_heatmap, psnr_vs_lambda, qualitative_grid
 
     output = Path(output)
@@ -481,7 +389,7 @@ def auto_tau_table(runs: Path, results: List[Dict], output: Path) -> str:
         auto = summary.get("auto_tau")
         if not auto:
             continue
-        rows = [{**r, "chosen": "<- auto" if _same(r["tau"], auto["tau"]) else ""} for r in auto["grid"]]
+        rows = [{**r, "chosen": "<- auto" if same(r["tau"], auto["tau"]) else ""} for r in auto["grid"]]
         md = markdown_table(
             rows,
             ["tau", "mask_fraction", "mae_in", "mae_out", "ratio", "chosen"],

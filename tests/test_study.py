@@ -1,5 +1,5 @@
-"""The answer study's machinery (experiments/study.py, configs/study/answer.yaml): paired t-intervals, the arms and seeds
-of each stage, resumability, the prior record of every result, the selection rules."""
+"""The study's machinery (experiments/study/, configs/study/answer.yaml): paired t-intervals, the arms and seeds of each
+stage, resumability, the prior record of every result, the selection rules, and `show` on the committed records."""
 
 from __future__ import annotations
 
@@ -10,37 +10,66 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from experiments.study import cli, records, report, scenes, selection, spec, sweeps
+from experiments.study import fits as study_fits
 from reliable_depth.io import read_json, write_json, write_npy
+from reliable_depth.protocol.run import RunResult
 from reliable_depth.sweep import plan
 
 ROOT = Path(__file__).resolve().parents[1]
+KINDS = ("global", "tau 0.18", "tau auto", "high", "random")
+"""An arm's rows at the paper's tau, in `show`'s order."""
 
 
 @pytest.fixture(scope="module")
-def study():
-    from experiments import study as module
-
-    return module
+def answer():
+    return spec.load_answer(ROOT / "configs" / "study" / "answer.yaml")
 
 
-@pytest.fixture(scope="module")
-def answer(study):
-    return study.load_answer(ROOT / "configs" / "study" / "answer.yaml")
+def write_result(job, metrics, chosen_tau=0.25, iters=1000):
+    """The protocol's record of a finished job (result.json), as run_protocol writes it; `chosen_tau` for tau auto."""
+    folder = Path(job.run or job.baseline)
+    folder.mkdir(parents=True, exist_ok=True)
+    auto = job.tau == "auto"
+    result = RunResult(
+        scene=job.scene,
+        scene_path=job.scene_path,
+        method=job.method,
+        seed=job.seed,
+        init=job.init,
+        tau=chosen_tau if auto else job.tau,
+        lam=job.lam or 0.0,
+        mask_kind=job.mask_kind,
+        mask_seed=job.mask_seed if job.mask_kind == "random" else None,
+        iters=iters,
+        metrics=metrics,
+        tau_setting="auto" if auto else None,
+        variant=job.variant,
+    )
+    write_json(folder / "result.json", result.record(folder / "result.json"))
 
 
-def test_paired_t_interval_matches_scipy(study):
+def test_paired_t_interval_matches_scipy():
     rng = np.random.default_rng(0)
     a = {s: 15 + rng.normal() for s in range(10)}
     b = {s: a[s] - 0.3 + 0.2 * rng.normal() for s in range(10)}
     b[10] = 1.0  # a seed only one side has is not paired
-    p = study.paired(a, b)
+    p = report.paired(a, b)
     ref = stats.ttest_rel([a[s] for s in range(10)], [b[s] for s in range(10)]).confidence_interval(0.95)
     assert p["n"] == 10 and p["seeds"] == list(range(10))
     assert (p["lo"], p["hi"]) == pytest.approx((ref.low, ref.high), rel=1e-12)
-    known = study.t_interval([1.0, 2.0, 3.0])  # mean 2, sd 1, t(0.975, 2) = 4.3027
+    known = report.t_interval([1.0, 2.0, 3.0])  # mean 2, sd 1, t(0.975, 2) = 4.3027
     assert known["mean"] == 2 and known["std"] == pytest.approx(1.0)
     assert known["hi"] - 2 == pytest.approx(4.302653 / np.sqrt(3), rel=1e-6)
-    assert study.t_interval([0.5])["lo"] is None  # one pair: no interval
+    assert report.t_interval([0.5])["lo"] is None  # one pair: no interval
+
+
+def _record(arm=None, **fields):
+    """A study record as the run loop writes it: the protocol's RunResult of a model plus the study's arm."""
+    result = dict(scene="s", scene_path="scene", method="splatfacto-masked", init="random", mask_kind="low")
+    result.update(mask_seed=None, iters=1000, lam=0.1)
+    result.update(fields)
+    return records.Record(RunResult(**result), machine="cpu", arm=arm).to_json()
 
 
 def _sel(answer, option=None):
@@ -51,40 +80,40 @@ def _sel(answer, option=None):
     }
 
 
-def test_the_selection_reads_the_options_that_val_align_trained(study, tmp_path, capsys):
+def test_the_selection_reads_the_options_that_val_align_trained(tmp_path):
     """The CPU study's val-align trains each prior's own fit only: its taus are chosen once all of them ran, for
     every seed (an option val-align never trains must not hold the choice back)."""
-    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    cpu = spec.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
     base = {"lambda": {"inverse-l1": 0.1}, "recipe": {"variant": "inverse-l1", "lambda": 0.1, "tau": "auto"}}
     psnr = {"pydnet-kitti": {1.0: 15.0, 0.18: 15.2, "auto": 15.1}, "pydnet-wild": {1.0: 15.3, 0.18: 15.0, "auto": 15.1}}
     jobs = {}
     for prior, cells in psnr.items():
         for tau, value in cells.items():
             for seed in (0, 1, 2):
-                jobs[f"{prior}/{tau}/{seed}"] = {
-                    "arm": {"prior": prior, "option": None, "views": "validation"},
-                    "variant": "inverse-l1",
-                    "tau": 0.24 if tau == "auto" else tau,
-                    "tau_setting": "auto" if tau == "auto" else None,
-                    "seed": seed,
-                    "metrics": {"psnr": value + 0.01 * seed, "depth_abs_rel": 0.4},
-                }
+                jobs[f"{prior}/{tau}/{seed}"] = _record(
+                    arm={"prior": prior, "option": None, "views": "validation"},
+                    variant="inverse-l1",
+                    tau=0.24 if tau == "auto" else tau,
+                    tau_setting="auto" if tau == "auto" else None,
+                    seed=seed,
+                    metrics={"psnr": value + 0.01 * seed, "depth_abs_rel": 0.4},
+                )
     write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
-    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    sel = selection.answer_selection(cpu, [tmp_path], base, "screen")
     assert sel["tau"] == {"pydnet-kitti": 0.18, "pydnet-wild": 1.0} and sel["prior"] == "pydnet-wild"
     assert sel["align_option"] == {"pydnet-kitti": None, "pydnet-wild": None}
-    study.validation_table(cpu, tmp_path, "pydnet-kitti")  # what `show` prints beside the choice
-    assert "| own fit | inverse-l1 | 0.18 | 3 | 15.210 | 0.400 | 15.20, 15.21, 15.22 |" in capsys.readouterr().out
+    text = report.validation_text(cpu, tmp_path, "pydnet-kitti")  # what `show` prints beside the choice
+    assert "| own fit | inverse-l1 | 0.18 | 3 | 15.210 | 0.400 | 15.20, 15.21, 15.22 |" in text
     del jobs["pydnet-wild/auto/2"]  # one seed short: no choice for that prior
     write_json(tmp_path / "study_val-align.json", {"stage": "val-align", "jobs": jobs, "calls": []})
-    sel = study.answer_selection(cpu, [tmp_path], base, "screen")
+    sel = selection.answer_selection(cpu, [tmp_path], base, "screen")
     assert sel["tau"] == {"pydnet-kitti": 0.18} and "not complete" in sel["how"]["align_option[pydnet-wild]"]
     # a prior not yet scored could still win: no recipe prior until every prior has its score
     assert "prior" not in sel and "not complete for pydnet-wild" in sel["how"]["prior"]
 
 
-def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
-    val = study.stage_arms(answer, "val-align", _sel(answer))
+def test_arms_and_seeds_of_each_stage(answer, tmp_path):
+    val = sweeps.stage_arms(answer, "val-align", _sel(answer))
     assert [(a.prior, a.option) for a in val] == [
         ("pydnet-kitti", None),
         ("pydnet-kitti", "bound-shift"),
@@ -92,14 +121,12 @@ def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
         ("pydnet-wild", None),
         ("pydnet-wild", "beyond-reach"),  # bound_shift: the wild prior is fitted in depth space
     ]
-    report = study.stage_arms(answer, "report", _sel(answer, "beyond-reach"))
-    assert [(a.prior, a.option, a.iters) for a in report] == [
-        ("pydnet-kitti", "beyond-reach", 10000),
-        ("pydnet-wild", None, 10000),
+    arms = sweeps.stage_arms(answer, "report", _sel(answer, "beyond-reach"))
+    assert [(a.prior, a.option, a.iters, a.fold) for a in arms] == [
+        ("pydnet-kitti", "beyond-reach", 10000, None),
+        ("pydnet-wild", None, 10000, None),
     ]
-    paper, recipe = study.arm_sweeps(
-        answer, report[0], tmp_path / "scene", tmp_path / "w", _sel(answer, "beyond-reach")
-    )
+    paper, recipe = sweeps.arm_sweeps(answer, arms[0], tmp_path / "scene", tmp_path / "w", _sel(answer, "beyond-reach"))
     assert paper.align.beyond_reach == 0.5 and paper.align.space == "disparity" and paper.align.fit == "robust"
     assert paper.seeds == [0, 1, 2, 3, 4] and paper.output == recipe.output  # one folder: one RGB-only per seed
     b, s = plan(paper)
@@ -110,62 +137,51 @@ def test_arms_and_seeds_of_each_stage(study, answer, tmp_path):
     b, s = plan(recipe)
     cells = {(j.tau, j.mask_kind) for j in s}
     assert len(s) == 25 and cells == {(1.0, "low"), (0.18, "low"), ("auto", "low"), (0.18, "high"), (0.18, "random")}
-    more = study.arm_sweeps(
-        answer, study.stage_arms(answer, "report-more", _sel(answer))[1], tmp_path, tmp_path, _sel(answer)
+    more = sweeps.arm_sweeps(
+        answer, sweeps.stage_arms(answer, "report-more", _sel(answer))[1], tmp_path, tmp_path, _sel(answer)
     )
     assert more[0].seeds == [5, 6, 7, 8, 9] and more[0].prior.checkpoint.name == "optimized_pydnet++.tflite"
-    smoke = study.load_answer(ROOT / "configs" / "study" / "answer.yaml", smoke=True)
+    smoke = spec.load_answer(ROOT / "configs" / "study" / "answer.yaml", smoke=True)
     assert all(len(s["seeds"]) == 2 for s in smoke["stages"].values()) and len(smoke["forms"]) == 2
 
 
-def test_packed_wild_maps_stand_in_for_weights_that_are_not_here(study, tmp_path):
+def test_packed_wild_maps_stand_in_for_weights_that_are_not_here(tmp_path):
     prior = {"backend": "pydnet", "checkpoint": str(tmp_path / "absent.tflite"), "name": "pydnet_wild"}
-    assert study.prior_on_this_machine(prior, tmp_path) == prior  # nothing packed: the config as it is
+    assert sweeps.prior_on_this_machine(prior, tmp_path) == prior  # nothing packed: the config as it is
     write_json(tmp_path / "priors" / "pydnet_wild" / "prior.json", {})
-    assert study.prior_on_this_machine(prior, tmp_path) == {"backend": "precomputed", "name": "pydnet_wild"}
+    assert sweeps.prior_on_this_machine(prior, tmp_path) == {"backend": "precomputed", "name": "pydnet_wild"}
 
 
 def _fake_run_local(calls):
     def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
         calls.append((len(baselines), len(supervised)))
         for job in baselines + supervised:
-            folder = Path(job.run or job.baseline)
-            folder.mkdir(parents=True, exist_ok=True)
-            write_json(
-                folder / "result.json",
-                {
-                    "variant": job.variant,
-                    "tau": job.tau,
-                    "seed": job.seed,
-                    "mask_kind": job.mask_kind,
-                    "metrics": {"psnr": 15.0 + job.seed, "depth_abs_rel": 0.4},
-                },
-            )
+            write_result(job, {"psnr": 15.0 + job.seed, "depth_abs_rel": 0.4})
             on_done(job, True)
         return {"wall_seconds": 0.0}
 
     return run_local
 
 
-def test_a_stage_skips_finished_jobs_and_max_groups_limits_a_call(study, scene, tmp_path, monkeypatch):
+def test_a_stage_skips_finished_jobs_and_max_groups_limits_a_call(scene, tmp_path, monkeypatch):
     from reliable_depth import sweep
 
     calls = []
     monkeypatch.setattr(sweep, "run_local", _fake_run_local(calls))
-    monkeypatch.setattr(study, "prior_record", lambda job: {"prior_model": "net", "fit": "robust"})
+    monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net", "fit": "robust"})
     work = tmp_path / "work"
     shutil.copytree(scene, work / "scene_quarter")
     cpu = ROOT / "docs" / "results" / "study_cpu"
     argv = ["run", "--study", str(ROOT / "configs" / "study" / "answer.yaml"), "--smoke", "--stages", "report"]
     argv += ["--work", str(work), "--selection-from", str(cpu), "--results", str(tmp_path / "none")]
-    study.main([*argv, "--out", str(tmp_path / "o1"), "--max-groups", "1"])
+    cli.main([*argv, "--out", str(tmp_path / "o1"), "--max-groups", "1"])
     # one (arm, seed) group: its baseline with the paper's 2 rows, then (a no-op rerun of it) with the recipe's 5
     assert calls == [(1, 2), (1, 5)]
-    study.main([*argv, "--out", str(tmp_path / "o1")])
+    cli.main([*argv, "--out", str(tmp_path / "o1")])
     assert calls[2:] == [(1, 2), (1, 5), (2, 4), (2, 10)]  # the rest: seed 1 of one prior, both seeds of the other
     record = read_json(tmp_path / "o1" / "study_report.json")
     assert len(record["jobs"]) == 2 * 2 * 8
-    study.main([*argv, "--out", str(tmp_path / "o1")])
+    cli.main([*argv, "--out", str(tmp_path / "o1")])
     assert len(calls) == 6  # nothing left to run
     job = next(r for r in record["jobs"].values() if r["variant"] == "inverse-l1")
     assert job["prior"] == {"prior_model": "net", "fit": "robust"} and job["arm"]["prior"] in (
@@ -175,7 +191,7 @@ def test_a_stage_skips_finished_jobs_and_max_groups_limits_a_call(study, scene, 
     assert "recipe[pydnet-kitti]" in record["calls"][0]["selection"]["how"]
 
 
-def test_prior_record_names_the_network_and_fit_of_a_job(study, tmp_path):
+def test_prior_record_names_the_network_and_fit_of_a_job(tmp_path):
     from reliable_depth.alignment import align_scene
     from reliable_depth.io import write_image
     from reliable_depth.prior import image_inputs
@@ -195,10 +211,14 @@ def test_prior_record_names_the_network_and_fit_of_a_job(study, tmp_path):
         scene / "priors" / "net" / "prior.json", {**record, "sense": "depth", "status": "complete", "inputs": inputs}
     )
     align_scene(scene, prior="net", fit="robust", output="aligned/k1", beyond_reach=0.5)
+    from reliable_depth.protocol.graph import Records
+
     base = tmp_path / "w" / "runs" / "s" / "m" / "random" / "seed0" / "rgb"
-    write_json(base / "manifest.json", {"stages": {"align": {"outputs": {"depth_dir": "aligned/k1"}}}})
-    job = Job("baseline", "s", str(scene), "m", "random", 0, str(base))
-    rec = study.prior_record(job)
+    job = Job("baseline", "s", str(scene), "splatfacto-masked", "random", 0, str(base))
+    write_result(job, {"psnr": 15.0})
+    align = {"key": "k", "files": {}, "outputs": {"depth_dir": "aligned/k1"}, "digest": "d", "seconds": 0.1}
+    Records(base).put("align", align)  # what the protocol's align stage records
+    rec = records.prior_provenance(base)
     assert (rec["prior_model"], rec["prior_checkpoint_id"], rec["backend"]) == ("net-a", "c0ffee", "pydnet")
     assert (rec["space"], rec["fit"], rec["beyond_reach"], rec["bound_shift"]) == ("depth", "robust", 0.5, False)
     assert rec["mae"] == pytest.approx(0.0, abs=1e-4) and rec["left_out_fraction"] == 0.0
@@ -218,32 +238,27 @@ def _row_run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=
         else:
             effect, abs_rel = RECIPE[job.tau], {1.0: 0.40, 0.18: 0.39, "auto": 0.42}[job.tau]
         wobble = 0.001 * (-1) ** job.seed * (1 + len(str(job.tau)))
-        folder = Path(job.run or job.baseline)
-        folder.mkdir(parents=True, exist_ok=True)
-        record = {"variant": job.variant, "seed": job.seed, "mask_kind": job.mask_kind}
-        record.update(tau=0.25 if job.tau == "auto" else job.tau, tau_setting="auto" if job.tau == "auto" else None)
-        record["metrics"] = {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel}
-        write_json(folder / "result.json", record)
+        write_result(job, {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel})
         on_done(job, True)
     return {"wall_seconds": 0.0}
 
 
-def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_path, monkeypatch, capsys):
+def test_the_report_pairs_rows_by_seed_and_states_the_goal(scene, tmp_path, monkeypatch, capsys):
     from reliable_depth import sweep
 
     monkeypatch.setattr(sweep, "run_local", _row_run_local)
-    monkeypatch.setattr(study, "prior_record", lambda job: {"prior_model": "net", "fit": "robust"})
+    monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net", "fit": "robust"})
     work = tmp_path / "work"
     shutil.copytree(scene, work / "scene_quarter")
     cfg, cpu, out = ROOT / "configs" / "study" / "answer.yaml", ROOT / "docs" / "results" / "study_cpu", tmp_path / "o"
     argv = ["--study", str(cfg), "--selection-from", str(cpu), "--results", str(out)]
-    study.main(["run", *argv, "--smoke", "--stages", "report", "--work", str(work), "--out", str(out)])
-    rep = study.answer_report(study.load_answer(cfg), out)
+    cli.main(["run", *argv, "--smoke", "--stages", "report", "--work", str(work), "--out", str(out)])
+    rep = report.answer_report(spec.load_answer(cfg), out)
     assert set(rep) == {"pydnet-kitti", "pydnet-wild"}
     recipe = read_json(out / "study_report.json")["jobs"]
     (form,) = {r["variant"] for r in recipe.values()} - {None, "paper-mse"}
     for entry in rep.values():
-        want = ["RGB-only", "paper global", "paper tau 0.18"] + [f"{form} {k}" for k in study.KINDS]
+        want = ["RGB-only", "paper global", "paper tau 0.18"] + [f"{form} {k}" for k in KINDS]
         assert list(entry["rows"]) == want and all(c["seeds"] == [0, 1] for c in entry["rows"].values())
         c = entry["contrasts"]
         assert c[f"{form} tau 0.18 - {form} global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
@@ -266,11 +281,11 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
             "vs paper global +0.100 dB (CI "
             + "{lo:+.3f} .. {hi:+.3f})".format(**c["paper tau 0.18 - paper global (psnr)"]),
         ]
-    first = study.answer_report(study.load_answer(cfg), out, seeds=[1])["pydnet-kitti"]
+    first = report.answer_report(spec.load_answer(cfg), out, seeds=[1])["pydnet-kitti"]
     assert all(c["seeds"] == [1] for c in first["rows"].values())
     name = f"{form} tau 0.18 - {form} global (psnr)"
     assert first["contrasts"][name]["per_seed"] == [c[name]["per_seed"][1]]
-    study.main(["show", *argv])
+    cli.main(["show", *argv])
     text = capsys.readouterr().out
     assert f"| {form} tau 0.18 - RGB-only (psnr) | 2 | +0.800 |" in text and f"{form} tau 0.18: met" in text
     assert f"{form} tau auto: not met: vs {form} global +0.200 dB" in text
@@ -290,18 +305,18 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(study, scene, tmp_pat
     nudged = {**recipe[rgb[1]]["metrics"], "psnr": recipe[rgb[1]]["metrics"]["psnr"] + 1e-6}
     extra[rgb[1]] = {**recipe[rgb[1]], "code": {"source": "other"}, "metrics": nudged}
     write_json(out / "study_report-more.json", {"stage": "report-more", "jobs": extra, "calls": []})
-    both = study.answer_report(study.load_answer(cfg), out)["pydnet-kitti"]
+    both = report.answer_report(spec.load_answer(cfg), out)["pydnet-kitti"]
     assert both["code_twins"] == {"jobs": 2, "bit_identical": 1} and len(both["code"]) == 2
     assert both["contrasts"][name] == rep["pydnet-kitti"]["contrasts"][name]
     # (the later stage's RGB-only record pairs: the nudged one moves this mean by 1e-6 / 2)
     assert both["contrasts"]["other global - RGB-only (psnr)"]["mean"] == pytest.approx(1.4, abs=1e-5)
     assert both["contrasts"]["other tau 0.18 - other global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
-    assert [r for r in both["rows"] if r.startswith("other ")] == [f"other {k}" for k in study.KINDS]
-    study.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
+    assert [r for r in both["rows"] if r.startswith("other ")] == [f"other {k}" for k in KINDS]
+    cli.main(["figure", "--study", str(cfg), "--results", str(out), "--out", str(tmp_path / "ci.png")])
     assert (tmp_path / "ci.png").stat().st_size > 10_000
 
 
-def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scene, tmp_path):
+def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(scene, tmp_path):
     """Held-out training views become its test split; its folders are copies (the stages write into the scene: an
     output reached through a link into the test scene is refused by the stage graph), also where an earlier
     version left links."""
@@ -313,9 +328,9 @@ def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scen
     val = tmp_path / "scene_val"
     val.mkdir()
     (val / "priors").symlink_to((test / "priors").resolve())  # what the earlier version made
-    study.validation_scene(test, val)
+    scenes.validation_scene(test, val)
     meta, held = read_json(val / "transforms.json"), read_json(test / "transforms.json")["train_filenames"]
-    assert meta["test_filenames"] == [held[i] for i in study.HELD_OUT_POSITIONS]
+    assert meta["test_filenames"] == [held[i] for i in scenes.HELD_OUT_POSITIONS]
     assert set(meta["train_filenames"]) == set(held) - set(meta["test_filenames"])
     assert not [p for p in val.rglob("*") if p.is_symlink()]
     assert Roots(run=tmp_path / "run", scene=val).label(val / "priors" / "pydnet" / "000000.npy") == (
@@ -325,15 +340,15 @@ def test_the_validation_scene_is_a_copy_whose_outputs_stay_inside_it(study, scen
     assert np.load(test / "priors" / "pydnet" / "000000.npy").sum() == 4  # the test scene's file is untouched
 
 
-def test_the_recommended_recipe_is_what_the_studys_rules_chose(study):
+def test_the_recommended_recipe_is_what_the_studys_rules_chose():
     """configs/recommended.yaml follows the committed CPU study's selection (validation views only): its prior, the
     prior's fit, the loss form and lambda, and the chosen tau beside the global run."""
     from reliable_depth.sweep import load_sweep_config
 
-    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    cpu = spec.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
     screen = ROOT / "docs" / "results" / "study_cpu"
-    base = study.selection([screen], study.load_study(study.STUDY))
-    sel = study.answer_selection(cpu, [ROOT / "docs" / "results" / "study_answer_cpu"], base, str(screen))
+    base = selection.depth_selection([screen], spec.load_depth(ROOT / spec.STUDY))
+    sel = selection.answer_selection(cpu, [ROOT / "docs" / "results" / "study_answer_cpu"], base, str(screen))
     prior = sel["prior"]
     recipe = load_sweep_config(ROOT / "configs" / "recommended.yaml")
     assert prior == "pydnet-kitti" and recipe.prior.checkpoint is None  # the shipped network
@@ -345,23 +360,68 @@ def test_the_recommended_recipe_is_what_the_studys_rules_chose(study):
     assert recipe.taus == sorted({1.0, sel["tau"][prior]}, key=lambda t: -t) and recipe.inits == cpu["inits"]
 
 
-def test_fits_rechooses_each_priors_fit_on_the_training_frames_alone(study, tmp_path, capsys):
+def test_fits_rechooses_each_priors_fit_on_the_training_frames_alone(tmp_path, capsys):
     """`study fits`: every (space, fit) of the shipped prior aligned on the study's scene, scored apart on the training
     and the test frames; the lowest training-frame MAE is named (the choice without the test frames)."""
     import argparse
 
-    cpu = study.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    cpu = spec.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
     cpu["priors"] = {"pydnet-kitti": cpu["priors"]["pydnet-kitti"]}
     args = argparse.Namespace(work=tmp_path / "w", packed=tmp_path / "none" / "scene", resolution=None, smoke=True,
                               out=tmp_path / "fits.json")  # fmt: skip
-    study.fits_answer(args, cpu)
+    study_fits.fits(args, cpu)
     rec = read_json(tmp_path / "fits.json")
     meta = read_json(tmp_path / "w" / "scene_quarter" / "transforms.json")
     assert rec["test_frames"] == sorted(Path(f).stem for f in meta["test_filenames"]) and len(rec["test_frames"]) == 3
     fits = rec["priors"]["pydnet-kitti"]["fits"]
-    assert set(fits) == {f"{a}/{b}" for a, b in study.FITS}
+    assert set(fits) == {f"{a}/{b}" for a, b in study_fits.FITS}
     assert all(0 < c[s]["mae"] < 80 for c in fits.values() for s in ("train", "test"))
     assert len({round(c["train"]["mae"], 6) for c in fits.values()}) == 4  # four different fits, not one
     best = rec["priors"]["pydnet-kitti"]["lowest_train_mae"]
     assert fits[best]["train"]["mae"] == min(c["train"]["mae"] for c in fits.values())
     assert f"lowest MAE on the training frames: {best}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("seeds", [[], ["--seeds", "0", "1", "2", "3", "4"]], ids=["all seeds", "seeds 0-4"])
+def test_show_reproduces_the_committed_tables_of_docs_study_md(seeds, capsys):
+    """`show` on the committed records prints, digit for digit, what docs/study.md reports: every table as one block,
+    every prior's heading, code line and goal verdict."""
+    doc = (ROOT / "docs" / "study.md").read_text()
+    argv = ["show", "--study", str(ROOT / "configs" / "study" / "answer_cpu.yaml")]
+    argv += ["--results", str(ROOT / "docs" / "results" / "study_answer_cpu")]
+    cli.main([*argv, "--selection-from", str(ROOT / "docs" / "results" / "study_cpu"), *seeds])
+    text = capsys.readouterr().out
+    blocks = [b for b in text.split("\n\n") if b.startswith("|")]
+    lines = [line for line in text.splitlines() if line.startswith(("## ", "code (", "goal ("))]
+    assert len(blocks) == 6 and len(lines) == 2 + 2 + 10  # per prior: rows, contrasts, validation; 10 masked rows
+    for part in blocks + lines:
+        assert part in doc, part.splitlines()[0]
+
+
+def test_a_row_says_its_real_tau_and_pairs_with_its_own_global_run(tmp_path):
+    """A fixed tau other than the paper's is its own row ("l1 tau 0.14"), contrasted with the arm's global run and
+    with RGB-only, and judged by the goal; the high/random ablation pairs with the low-error mask of its tau."""
+    cfg = spec.load_answer(ROOT / "configs" / "study" / "answer_cpu.yaml")
+    arm = {"stage": "report", "prior": "pydnet-kitti", "option": None, "views": "test"}
+    jobs = {}
+    for seed in (0, 1, 2):
+        for name, tau, kind, lam, gain in [
+            ("rgb", None, None, 0.0, 0.0),
+            ("g", 1.0, "low", 0.1, 0.2),
+            ("t14", 0.14, "low", 0.1, 0.5 + 0.01 * seed),
+            ("t18", 0.18, "low", 0.1, 0.3),
+            ("hi", 0.14, "high", 0.1, 0.1),
+        ]:
+            metrics = {"psnr": 15.0 + 0.1 * seed + gain, "ssim": 0.5, "depth_abs_rel": 0.4 - gain / 10}
+            jobs[f"{name}/{seed}"] = _record(arm, variant=None if tau is None else "l1", tau=tau, mask_kind=kind,
+                                             lam=lam, seed=seed, metrics=metrics)  # fmt: skip
+    write_json(tmp_path / "study_report.json", {"stage": "report", "jobs": jobs, "calls": []})
+    entry = report.answer_report(cfg, tmp_path)["pydnet-kitti"]
+    assert list(entry["rows"]) == ["RGB-only", "l1 global", "l1 tau 0.18", "l1 tau 0.14", "l1 high"]
+    c = entry["contrasts"]
+    assert c["l1 tau 0.14 - l1 global (psnr)"]["mean"] == pytest.approx(0.31, abs=1e-9)
+    assert c["l1 tau 0.14 - RGB-only (psnr)"]["per_seed"] == pytest.approx([0.5, 0.51, 0.52])
+    assert c["l1 tau 0.14 - l1 high (psnr)"]["mean"] == pytest.approx(0.41, abs=1e-9)
+    assert "l1 tau 0.18 - l1 high (psnr)" not in c  # the ablation ran at tau 0.14
+    assert set(entry["goal"]) == {"l1 tau 0.18", "l1 tau 0.14"}
+    assert entry["goal"]["l1 tau 0.14"]["own_global"] == "l1 global"

@@ -1,0 +1,94 @@
+"""`figure`: the depth study's PSNR / AbsRel bars per loss form; an answer-kind study's paired PSNR differences with
+their 95 % t-intervals per contrast and prior."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from experiments.study.records import stage_records
+from experiments.study.report import GOAL_DB, answer_report
+from experiments.study.selection import depth_selection
+from experiments.study.sweeps import VALIDATION_STAGES
+from reliable_depth.figures import pyplot, save_figure
+
+
+def depth_figure(study: Dict, stage: str, results: Path, out: Path) -> None:
+    """PSNR and AbsRel per loss form (its selected lambda) for RGB-only, global (tau 1) and masked runs of a stage."""
+    plt = pyplot()
+    jobs = [r.result for r in stage_records(stage, results).values()]
+    machine = next(iter(stage_records(stage, results).values())).machine if jobs else ""
+    sel = depth_selection(results, study)
+    forms = [v["name"] for v in study["stages"]["screen"]["variants"]]
+    rgb = [r for r in jobs if r.variant is None]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    views = "validation" if stage in VALIDATION_STAGES else "test"
+    picks = (
+        ("global (tau 1)", lambda r: r.tau == 1.0),
+        ("masked (fixed tau < 1)", lambda r: (r.tau or 1) < 1 and r.tau_setting != "auto"),
+    )
+    for ax, metric, name in zip(
+        axes, ("psnr", "depth_abs_rel"), (f"PSNR (dB), {views} views", f"AbsRel, {views} views")
+    ):
+        width = 0.38
+        for k, (label, pick) in enumerate(picks):
+            vals = []
+            for f in forms:
+                rs = [r for r in jobs if r.variant == f and pick(r) and r.lam == sel["lambda"].get(f)]
+                vals.append(np.mean([r.metrics[metric] for r in rs]) if rs else np.nan)
+            ax.bar(np.arange(len(forms)) + (k - 0.5) * width, vals, width, label=label)
+        if rgb:
+            ax.axhline(np.mean([r.metrics[metric] for r in rgb]), color="k", ls="--", lw=1, label="RGB-only")
+        ax.set_xticks(np.arange(len(forms)), [f"{f}\n\u03bb {sel['lambda'].get(f, float('nan')):g}" for f in forms])
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_ylabel(name)
+        lo = np.nanmin([b.get_height() for b in ax.patches] + ([ax.lines[0].get_ydata()[0]] if ax.lines else []))
+        ax.set_ylim(bottom=lo * 0.9 if metric == "psnr" else 0)
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"{study['name']}, stage {stage} ({machine or ''})", fontsize=9)
+    save_figure(fig, out)
+
+
+def answer_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequence[int]] = None) -> None:
+    """Paired PSNR differences (mean and 95 % t-interval) per contrast and prior (and length)."""
+    plt = pyplot()
+    rep = answer_report(study, results, seeds)
+    pairs = list(dict.fromkeys(p for entry in rep.values() for p in entry["pairs"]))
+    names = [f"{a.label} - {b.label}" for a, b in pairs]
+    fig, ax = plt.subplots(figsize=(max(11, 0.85 * len(names)), 4))
+    width = 0.8 / max(len(rep), 1)
+    for k, (prior, entry) in enumerate(rep.items()):
+        ps = [entry["contrasts"].get(f"{n} (psnr)") for n in names]
+        x = np.arange(len(names)) + (k - (len(rep) - 1) / 2) * width
+        mean = [p["mean"] if p else np.nan for p in ps]
+        err = [
+            [p["mean"] - p["lo"] if p and p["lo"] is not None else 0 for p in ps],
+            [p["hi"] - p["mean"] if p and p["hi"] is not None else 0 for p in ps],
+        ]
+        n = max((p["n"] for p in ps if p), default=0)
+        ax.errorbar(x, mean, yerr=err, fmt="o", capsize=4, label=f"{prior} (n = {n} seeds unless marked)")
+        for xi, p in zip(x, ps):
+            if p and p["n"] < n and p["lo"] is not None:  # fewer seeds than the legend says
+                ax.annotate(
+                    f"n={p['n']}", (xi, p["lo"]), textcoords="offset points", xytext=(0, -10), fontsize=6, ha="center"
+                )
+    ax.axhline(0, color="k", lw=0.8)
+    ax.axhline(GOAL_DB, color="grey", lw=0.8, ls="--", label=f"goal (+{GOAL_DB} dB)")
+    # ticks name the contrast within its arm; the arm stands above its group, groups apart by a line
+    arms = [a.arm for a, _ in pairs]
+    ax.set_xticks(np.arange(len(names)), [f"{a.what}\n- {b.what}" for a, b in pairs], fontsize=7)
+    for i, arm in enumerate(arms):
+        if i == 0 or arm != arms[i - 1]:
+            if i:
+                ax.axvline(i - 0.5, color="grey", lw=0.5)
+            ax.text(
+                i - 0.5 + arms.count(arm) / 2, 1.01, arm, transform=ax.get_xaxis_transform(), ha="center", fontsize=8
+            )
+    ax.set_ylabel("paired PSNR difference (dB), test views")
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo - 0.1, hi + 0.25)  # room for the n= marks below and the legend above the bars
+    ax.legend(fontsize=8, ncol=3, loc="upper center")
+    fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)
+    save_figure(fig, out)

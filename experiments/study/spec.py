@@ -1,0 +1,62 @@
+"""The study configs, loaded into one dict whose `kind` says which study it is.
+
+- "depth": the frozen depth study (configs/study_depth.yaml): stages of single sweeps, the screen's rules.
+- "answer": a study with `priors` (configs/study/answer*.yaml): stages of parts per (prior, alignment option), seeds,
+  and two optional axes for every stage (a stage may override either):
+    folds: [0, 1, 2, 3, 4]      # fold k: the scene prepared with test offset k (scenes.fold_scene); pairs by (fold, seed)
+    iters: [1000, 3000, 10000]  # training lengths (a list; a single number is one length)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import yaml
+
+STUDY = Path("configs/study_depth.yaml")
+ANSWER = Path("configs/study/answer.yaml")
+RESULTS = {"depth": Path("docs/results/study"), "answer": Path("docs/results/study_answer")}
+"""Where each kind's committed results are read from when --results is not given."""
+
+
+def load_yaml(path: Path = STUDY) -> Dict:
+    return yaml.safe_load(Path(path).read_text())
+
+
+def study_kind(path: Path) -> str:
+    return "answer" if "priors" in load_yaml(path) else "depth"
+
+
+def load_depth(path: Path = STUDY) -> Dict:
+    return {**load_yaml(path), "kind": "depth"}
+
+
+def load_answer(path: Path = ANSWER, smoke: bool = False) -> Dict:
+    """An answer-kind config, with the loss forms of configs/study_depth.yaml's screen (declared once, there).
+    smoke: 2 forms (mse and the next), 2 seeds per stage: a CPU check of the whole chain."""
+    study = {**load_yaml(path), "kind": "answer"}
+    study["forms"] = [
+        {k: v for k, v in f.items() if k != "lambdas"} for f in load_yaml(STUDY)["stages"]["screen"]["variants"]
+    ]
+    study["all_forms"] = list(study["forms"])  # a recipe from another screening may be a form the smoke leaves out
+    if smoke:
+        study["forms"] = study["forms"][:2]
+        for spec in study["stages"].values():
+            spec["seeds"] = spec["seeds"][:2]
+    return study
+
+
+def load(path: Path, smoke: bool = False) -> Dict:
+    return load_answer(path, smoke) if study_kind(path) == "answer" else load_depth(path)
+
+
+def lengths(study: Dict, stage: str, override: Optional[int] = None) -> List[int]:
+    """The training lengths of a stage: --iters, else the stage's `iters`, else the study's (a number or a list)."""
+    n = override or study["stages"][stage].get("iters") or study["iters"]
+    return [int(x) for x in n] if isinstance(n, list) else [int(n)]
+
+
+def folds(study: Dict, stage: str) -> List[Optional[int]]:
+    """The folds of a stage ([None]: no fold axis, the scene's own split)."""
+    return list(study["stages"][stage].get("folds", study.get("folds")) or [None])
