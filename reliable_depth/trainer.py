@@ -17,10 +17,11 @@ import os
 import random
 import shutil
 import signal
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Optional, Type
+from typing import Callable, Dict, Optional, Type
 
 import numpy as np
 import torch
@@ -31,6 +32,7 @@ from reliable_depth import checkpoints
 from reliable_depth.io import DataError
 
 KILL_ENV = "RELIABLE_DEPTH_KILL_AT"
+TMP_DIR = ".checkpoint_tmp"
 
 
 def _kill_point(where: str, step: int) -> None:
@@ -60,8 +62,71 @@ def _set_rng_state(state: Dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def remove_orphans(tmp_dir: Path) -> None:
+    """Delete what a killed save left in `tmp_dir`: one process writes a run folder at a time (the output folder's
+    lock), so any temporary file there when a save starts is an orphan."""
+    if tmp_dir.is_dir():
+        for orphan in tmp_dir.glob("*.tmp"):
+            orphan.unlink(missing_ok=True)
+
+
+def canonical(obj):
+    """`obj` with every dict, list and tuple rebuilt and every string interned: pickle writes an object seen before
+    as a back-reference, so the bytes of equal states would differ with which equal strings or containers happen to
+    be one object (a key read back from a checkpoint is a new string, a default argument's tuple is shared)."""
+    if isinstance(obj, dict):
+        out = type(obj)((canonical(k), canonical(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):  # a module state_dict's versions (an OrderedDict attribute)
+            out._metadata = canonical(obj._metadata)
+        return out
+    if type(obj) in (list, tuple):
+        return type(obj)(canonical(v) for v in obj)
+    return sys.intern(obj) if type(obj) is str else obj
+
+
+def write_checkpoint(state: Dict, path: Path, tmp_dir: Path, before_rename: Callable[[], None] = lambda: None) -> None:
+    """torch.save `state` to `path` atomically, with bytes that depend only on the content.
+
+    torch.save names every zip entry after the file it writes to (`step-000000029.<random>/data.pkl` for a temporary
+    name); written through a file object the entries are named `archive/...` whatever the file is called, and the
+    state is pickled in `canonical` form, so two checkpoints of identical state have one sha256. The temporary file
+    lives in `tmp_dir` beside nerfstudio_models/, not in it (nerfstudio parses every name there as a step); same
+    filesystem, so the rename is atomic.
+    """
+    tmp_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f"{path.stem}.", suffix=".tmp", dir=tmp_dir)
+    try:
+        try:
+            with os.fdopen(fd, "wb") as f:
+                torch.save(canonical(state), f)
+        except (RuntimeError, OSError) as err:  # a full disk surfaces as torch's "unexpected pos ..."
+            free = shutil.disk_usage(tmp_dir).free
+            raise DataError(f"{path}: could not write the checkpoint ({free} bytes free): {err}") from None
+        before_rename()  # the temporary file is complete but not yet renamed
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def _as_tuple(x):
     return tuple(_as_tuple(v) for v in x) if isinstance(x, (list, tuple)) else x
+
+
+SAMPLER_COUNTERS = ("_step", "_steps_since_update")
+"""nerfstudio's ProposalNetworkSampler trains its proposal networks when _steps_since_update exceeds its schedule
+at _step (and always while _step < 10): two counters outside the state_dict that step_cb advances every step."""
+
+
+def _samplers(model: torch.nn.Module):
+    """(name, module) of every submodule that keeps the proposal sampler's step counters."""
+    return [
+        (n, m) for n, m in model.named_modules() if all(isinstance(getattr(m, a, None), int) for a in SAMPLER_COUNTERS)
+    ]
+
+
+def _sampler_counters(model: torch.nn.Module) -> Dict[str, Dict[str, int]]:
+    return {n: {a: int(getattr(m, a)) for a in SAMPLER_COUNTERS} for n, m in _samplers(model)}
 
 
 @dataclass
@@ -83,10 +148,32 @@ class ReliableTrainer(Trainer):
         dm = self.pipeline.datamanager
         if hasattr(dm, "train_unseen_cameras"):
             extra["train_unseen_cameras"] = [int(i) for i in dm.train_unseen_cameras]
+        # FullImageDatamanager refills its camera queue from its own random.Random (seeded once, at setup): without
+        # its state a resumed run draws the first refill's order again.
+        if isinstance(getattr(dm, "random_generator", None), random.Random):
+            extra["camera_sampling_rng"] = dm.random_generator.getstate()
         model = self.pipeline.model
         if isinstance(getattr(model, "strategy_state", None), dict):
             extra["strategy_state"] = model.strategy_state
+        extra["sampler_counters"] = _sampler_counters(model)
         return extra
+
+    def _restore_extra_state(self, extra: Dict) -> None:
+        _set_rng_state(extra["rng"])
+        dm = self.pipeline.datamanager
+        if "train_unseen_cameras" in extra and hasattr(dm, "train_unseen_cameras"):
+            dm.train_unseen_cameras = list(extra["train_unseen_cameras"])
+        if "camera_sampling_rng" in extra and isinstance(getattr(dm, "random_generator", None), random.Random):
+            dm.random_generator.setstate(_as_tuple(extra["camera_sampling_rng"]))
+        model = self.pipeline.model
+        if "strategy_state" in extra and isinstance(getattr(model, "strategy_state", None), dict):
+            model.strategy_state.update(
+                {k: (v.to(model.device) if torch.is_tensor(v) else v) for k, v in extra["strategy_state"].items()}
+            )
+        samplers = dict(_samplers(model))
+        for name, counters in extra.get("sampler_counters", {}).items():
+            for attr, value in counters.items():
+                setattr(samplers[name], attr, int(value))
 
     def save_checkpoint(self, step: int) -> None:
         """nerfstudio's checkpoint content plus the run state, written atomically; older checkpoints pruned."""
@@ -103,23 +190,9 @@ class ReliableTrainer(Trainer):
             "scalers": self.grad_scaler.state_dict(),
             "reliable_depth": self._extra_state(),
         }
-        # The temporary file lives beside nerfstudio_models/, not in it (nerfstudio parses every name there as a
-        # step); same filesystem, so the rename is atomic.
-        tmp_dir = self.checkpoint_dir.parent / ".checkpoint_tmp"
-        tmp_dir.mkdir(exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f"{ckpt_path.stem}.", suffix=".tmp", dir=tmp_dir)
-        os.close(fd)
-        try:
-            try:
-                torch.save(state, tmp)
-            except (RuntimeError, OSError) as err:  # a full disk surfaces as torch's "unexpected pos ..."
-                free = shutil.disk_usage(tmp_dir).free
-                raise DataError(f"{ckpt_path}: could not write the checkpoint ({free} bytes free): {err}") from None
-            _kill_point("during", step)  # the temporary file is complete but not yet renamed
-            os.replace(tmp, ckpt_path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        tmp_dir = self.checkpoint_dir.parent / TMP_DIR
+        remove_orphans(tmp_dir)
+        write_checkpoint(state, ckpt_path, tmp_dir, lambda: _kill_point("during", step))
         keep = 1 if self.config.save_only_latest_checkpoint else max(1, self.config.keep_checkpoints)
         checkpoints.rotate(self.checkpoint_dir, keep)
         _kill_point("after", step)
@@ -148,15 +221,7 @@ class ReliableTrainer(Trainer):
         self.grad_scaler.load_state_dict(loaded["scalers"])
         extra = loaded.get("reliable_depth")
         if extra is not None:
-            _set_rng_state(extra["rng"])
-            dm = self.pipeline.datamanager
-            if "train_unseen_cameras" in extra and hasattr(dm, "train_unseen_cameras"):
-                dm.train_unseen_cameras = list(extra["train_unseen_cameras"])
-            model = self.pipeline.model
-            if "strategy_state" in extra and isinstance(getattr(model, "strategy_state", None), dict):
-                model.strategy_state.update(
-                    {k: (v.to(model.device) if torch.is_tensor(v) else v) for k, v in extra["strategy_state"].items()}
-                )
+            self._restore_extra_state(extra)
         CONSOLE.print(f"Done loading Nerfstudio checkpoint from {load_path}")
 
 
