@@ -42,7 +42,6 @@ import resource
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -56,13 +55,17 @@ FIRST_STEP = 101
 """Timed steps start here: past the first refinement (step 100) and with the full SH degree (3 from step 99 of a
 1000-iteration schedule), as most of a training's steps are."""
 INITS = {"random10k": ("random", 10_000), "lidar60k": ("lidar", 60_000)}
+RECIPE_ALIGN = {"space": "disparity", "fit": "robust"}
+RECIPE_LOSS = "l1"
+"""configs/recommended.yaml's alignment and depth loss (lambda 0.1, global: as every phase here): the `long` phase's."""
 
 
 # ---------------------------------------------------------------------------------------------- worker side
 
 
-def build_scene(scene: Path, downscale: int) -> Path:
-    """The bundled frames as the recommended recipe's scene (subsample 2, test every 5), prior and alignment."""
+def build_scene(scene: Path, downscale: int, **align) -> Path:
+    """The bundled frames as the recommended recipe's scene (subsample 2, test every 5), prior and alignment
+    (`align`: align_scene's settings; configs/recommended.yaml's are RECIPE_ALIGN)."""
     from reliable_depth.alignment import align_scene
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
     from reliable_depth.data.kitti import SplitSpec, prepare_kitti
@@ -75,7 +78,7 @@ def build_scene(scene: Path, downscale: int) -> Path:
         max_points=60_000,
     )  # fmt: skip
     run_prior(scene, PyDNetBackend())
-    align_scene(scene)
+    align_scene(scene, **align)
     return scene
 
 
@@ -100,19 +103,21 @@ def _overrides(full_res: bool) -> dict:
     return overrides
 
 
-def _old_settings(scene: Path, init: str, iters: int, seed: int, full_res: bool):
+def _old_settings(scene: Path, init: str, iters: int, seed: int, full_res: bool, loss: str = "inverse-l1"):
     """The recipe's training in the old tree's API (b81a42b: `reliable_depth.pipeline.TrainSettings`)."""
     from reliable_depth.pipeline import TrainSettings
 
     kind, n = INITS[init]
     return TrainSettings(
         method="splatfacto-masked", scene=scene, iters=iters, depth_lambda=0.1, mask_name=None, seed=seed,
-        init=kind, random_points=n, model={"depth_loss": "inverse-l1"}, overrides=_overrides(full_res),
+        init=kind, random_points=n, model={"depth_loss": loss}, overrides=_overrides(full_res),
         device="cpu", save_every=10**9,
     )  # fmt: skip
 
 
-def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True):
+def training_config(
+    scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True, loss: str = "inverse-l1"
+):
     """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or the
     old tree's `reliable_depth.pipeline`)."""
     try:
@@ -121,20 +126,22 @@ def training_config(scene: Path, init: str, iters: int, out: Path, seed: int = 0
     except ImportError:
         from reliable_depth.pipeline import trainer_config
 
-        return trainer_config(_old_settings(scene, init, iters, seed, full_res), out)
+        return trainer_config(_old_settings(scene, init, iters, seed, full_res, loss), out)
     kind, n = INITS[init]
     train = TrainConfig(
         iters=iters, seed=seed, init=kind, random_points=n, overrides=_overrides(full_res), device="cpu",
         save_every=10**9,
     )  # fmt: skip
-    model = model_options(train.method, {"depth_loss": "inverse-l1"})
+    model = model_options(train.method, {"depth_loss": loss})
     return trainer_config(train, scene, out, "cpu", 0.1, model, None, "depth_prior")
 
 
-def make_trainer(scene: Path, init: str, out: Path, seed: int = 0, full_res: bool = True, iters: int = 1000):
+def make_trainer(
+    scene: Path, init: str, out: Path, seed: int = 0, full_res: bool = True, iters: int = 1000, loss: str = "inverse-l1"
+):
     from nerfstudio.scripts.train import _set_random_seed
 
-    config = training_config(scene, init, iters, out, seed, full_res)
+    config = training_config(scene, init, iters, out, seed, full_res, loss)
     config.steps_per_save = 10**9
     _set_random_seed(seed)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -188,16 +195,20 @@ def _timed(fn, repeats: int) -> dict:
 
 
 def worker_profile(job: dict) -> dict:
+    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run")
+    for i in range(job["warmup"]):
+        run_iteration(trainer, FIRST_STEP + i)
+    return profile_parts(trainer, FIRST_STEP + job["warmup"], job["repeats"])
+
+
+def profile_parts(trainer, step: int, repeats: int) -> dict:
+    """Each part of a step timed alone on the inputs of step `step` of this trainer (it steps the optimizer, so the
+    training's state moves on: call it after the steps that count)."""
     import torch
 
     import reliable_depth.rasterizer as R
 
-    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run")
     pipeline, model = trainer.pipeline, trainer.pipeline.model
-    step = FIRST_STEP + job["warmup"]
-    for i in range(job["warmup"]):
-        run_iteration(trainer, FIRST_STEP + i)
-    repeats = job["repeats"]
     whole = _timed(lambda: run_iteration(trainer, step), repeats)
 
     camera, batch = pipeline.datamanager.next_train(step)
@@ -345,6 +356,65 @@ def worker_trajectory(job: dict) -> dict:
     }
 
 
+def _say(message: dict) -> None:
+    """A line to the lockstep driver (`long` phase); other output on stdout is not prefixed."""
+    print("@@" + json.dumps(message), flush=True)
+
+
+def python_profile(trainer, first: int, steps: int, top: int = 30) -> list:
+    """cProfile of `steps` training steps: the functions with the most own time (what the Python around the
+    kernels costs)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for step in range(first, first + steps):
+        run_iteration(trainer, step)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:top]
+    return [
+        {"function": f"{Path(f).name}:{line}:{name}", "calls": nc, "own_s": tt / steps, "cumulative_s": ct / steps}
+        for (f, line, name), (_, nc, tt, ct, _) in rows
+    ]
+
+
+def worker_long(job: dict) -> dict:
+    """One training of the recipe (configs/recommended.yaml: L1 depth term, lambda 0.1, global; Splatfacto's
+    resolution schedule and densification scaled to `iters`), stepped as `Trainer.train` does, in chunks the driver
+    asks for on stdin (so two sides can take turns); then, if asked, its test PSNR and a profile of the end state."""
+    trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run", job["seed"], False, job["iters"],
+                           job["loss"])  # fmt: skip
+    model = trainer.pipeline.model
+    rec = {"seconds_all": [], "downscale": [], "gaussians": [], "rss_mib": []}
+    step = 0
+    _say({"ready": True})
+    for line in sys.stdin:
+        n = int(line)
+        if n <= 0:
+            break
+        for _ in range(n):
+            t = time.perf_counter()
+            run_iteration(trainer, step)
+            rec["seconds_all"].append(time.perf_counter() - t)
+            rec["downscale"].append(int(model._get_downscale_factor()))
+            rec["gaussians"].append(int(model.num_points))
+            step += 1
+        rec["rss_mib"].append([step, rss_mib()])
+        _say({"step": step, "gaussians": rec["gaussians"][-1], "chunk_s": round(sum(rec["seconds_all"][-n:]), 2)})
+    rec.update(steps=step, seconds_total=sum(rec["seconds_all"]))
+    rec["peak_rss_mib_training"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if job.get("eval"):
+        t = time.perf_counter()
+        metrics = trainer.pipeline.get_average_eval_image_metrics(get_std=True)
+        rec.update(psnr=metrics["psnr"], ssim=metrics["ssim"], eval_seconds=time.perf_counter() - t)
+    if job.get("profile"):
+        rec["profile"] = profile_parts(trainer, step, job["repeats"])
+        rec["python_profile"] = python_profile(trainer, step + 1, 20)
+    return rec
+
+
 def _quiet(*_args) -> None:
     pass
 
@@ -380,7 +450,7 @@ def worker(job: dict) -> dict:
 
     start = os.getloadavg()
     fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train,
-          "trajectory": worker_trajectory}  # fmt: skip
+          "trajectory": worker_trajectory, "long": worker_long}  # fmt: skip
     fn = fn[job["phase"]]
     rec = fn(job)
     rec.update(
@@ -395,15 +465,61 @@ def worker(job: dict) -> dict:
 
 
 def old_tree(commit: str, where: Path) -> Path:
-    """`git archive` of the commit from the main checkout (the one holding this worktree's objects)."""
+    """A detached `git worktree` of the commit (reused when it is there): the old side's checkout."""
     dest = where / f"old_{commit}"
     if not (dest / "reliable_depth").is_dir():
-        dest.mkdir(parents=True, exist_ok=True)
-        archive = where / f"{commit}.tar"
-        subprocess.run(["git", "-C", str(REPO), "archive", "-o", str(archive), commit], check=True)
-        with tarfile.open(archive) as tar:
-            tar.extractall(dest)
+        where.mkdir(parents=True, exist_ok=True)
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", str(dest), commit], check=True)
     return dest
+
+
+def _worker_env(tree: Path) -> dict:
+    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
+
+
+def _await(proc) -> dict:
+    """The next message of a lockstep worker (its other stdout lines are skipped)."""
+    for line in proc.stdout:
+        if line.startswith("@@"):
+            return json.loads(line[2:])
+    raise RuntimeError(f"lockstep worker ended (exit {proc.wait()}); see its log")
+
+
+def lockstep(jobs: dict, trees: dict, limits: dict, chunk: int, work: Path) -> dict:
+    """Run the sides' `long` workers taking turns: `chunk` steps of one while the other waits (blocked on a read, no
+    CPU), who goes first alternating each turn, each side until its step limit; the machine's drift is shared.
+    Returns each side's record."""
+    procs, logs = {}, {}
+    for side, job in jobs.items():
+        tmp = Path(tempfile.mkdtemp(dir=work))
+        logs[side] = open(tmp / "worker.log", "w")  # noqa: SIM115 - closed below
+        procs[side] = subprocess.Popen(
+            [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(dict(job, tmp=str(tmp)))],
+            env=_worker_env(trees[side]), cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=logs[side], text=True,
+        )  # fmt: skip
+    for proc in procs.values():
+        _await(proc)
+    done, turn = dict.fromkeys(jobs, 0), 0
+    while any(done[s] < limits[s] for s in jobs):
+        said = {}
+        for side in list(jobs) if turn % 2 == 0 else list(jobs)[::-1]:
+            n = min(chunk, limits[side] - done[side])
+            if n > 0:
+                procs[side].stdin.write(f"{n}\n")
+                procs[side].stdin.flush()
+                said[side] = _await(procs[side])
+                done[side] = said[side]["step"]
+        turn += 1
+        print(json.dumps({"lockstep": said, "load": os.getloadavg()}), flush=True)
+    records = {}
+    for side, proc in procs.items():  # one at a time: each end-of-run evaluation and profile runs alone
+        out, _ = proc.communicate("0\n")
+        logs[side].close()
+        if proc.returncode != 0:
+            raise RuntimeError(f"long worker {side} failed (exit {proc.returncode}); log {logs[side].name}")
+        records[side] = json.loads(out.strip().splitlines()[-1])
+    return records
 
 
 def spawn(job: dict, tree: Path) -> dict:
@@ -540,6 +656,41 @@ def tables(out: Path) -> str:
     return "\n".join(lines)
 
 
+def run_long(args, trees: dict, sides: list) -> None:
+    """The `long` phase: per seed, the sides' trainings in lockstep (old: its first --old-steps steps, new: all
+    --iters, with its test PSNR); each side's end state profiled (--no-profile: not)."""
+    scene = build_scene(args.work / "scene_recipe_ds1", 1, **RECIPE_ALIGN)
+    limits = {"old": min(args.old_steps, args.iters), "new": args.iters}
+    records = []
+    for seed in map(int, args.seeds.split(",")):
+        jobs = {
+            side: {
+                "phase": "long",
+                "side": side,
+                "size": "621x187",
+                "init": "random10k",
+                "scene": str(scene),
+                "iters": args.iters,
+                "seed": seed,
+                "loss": RECIPE_LOSS,
+                "repeats": 5,
+                "eval": limits[side] == args.iters,
+                "profile": not args.no_profile,
+            }  # fmt: skip
+            for side in sides
+        }
+        for side, rec in lockstep(jobs, trees, {s: limits[s] for s in sides}, args.chunk, args.work).items():
+            records.append({"side": side, "seed": seed, "commit": _commit(trees[side]), **rec})
+            save(args.out / "cpu_step_long.json", {"machine": machine(), "old_commit": args.old, "records": records})
+
+
+def _commit(tree: Path) -> str:
+    head = subprocess.run(["git", "-C", str(tree), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "-C", str(tree), "status", "--porcelain", "--untracked-files=no"],
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    return head + (" + uncommitted changes" if dirty else "")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results")
@@ -554,6 +705,9 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=1000)
     ap.add_argument("--seeds", default="0", help="train phase: one old/new pair of trainings per seed, e.g. 0,1,2")
     ap.add_argument("--nudge", type=float, default=1e-6, help="sensitivity phase: metres the first camera moves")
+    ap.add_argument("--old-steps", type=int, default=3000, help="long phase: the old side's steps (a prefix)")
+    ap.add_argument("--chunk", type=int, default=100, help="long phase: steps per turn of a side")
+    ap.add_argument("--no-profile", action="store_true", help="long phase: no profile of the end state")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
     ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -572,6 +726,9 @@ def main(argv=None) -> int:
     sides = [s for s in args.sides.split(",") if s in trees]
     scenes = {size: build_scene(args.work / f"scene_ds{ds}", ds) for size, ds in SIZES.items()}
     for phase in args.phases.split(","):
+        if phase == "long":
+            run_long(args, trees, sides)
+            continue
         records = []
         cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]
         run_sides, scene_of = sides, {s: scenes for s in sides}

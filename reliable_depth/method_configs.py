@@ -17,6 +17,10 @@ and `sweep` commands default to (`--train.init random`). The study's recommended
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.engine.optimizers import AdamOptimizerConfig
 from nerfstudio.engine.schedulers import ExponentialDecaySchedulerConfig
@@ -34,6 +38,27 @@ one_line_data_errors()  # nerfstudio imports this module when ns-train / ns-eval
 
 SPLATFACTO_ITERATIONS = 30000
 MIPNERF360_ITERATIONS = 50000
+
+
+@dataclass
+class CpuFusedAdamOptimizerConfig(AdamOptimizerConfig):
+    """nerfstudio's Adam, fused (one pass over each tensor) when its parameters are on the CPU.
+
+    torch's default CPU Adam runs one tensor op after another (about 10 passes over each parameter): at 100k
+    Gaussians 3.5x slower than the fused kernel. Fused is elementwise, so deterministic and thread-count
+    independent, and its state dict is the same; it rounds differently from the unfused Adam (about 1 ulp). On a GPU
+    torch's own default runs, as before."""
+
+    fused: Optional[bool] = None
+    """None: fused where every parameter is a floating-point CPU tensor, else torch's default."""
+
+    def setup(self, params) -> torch.optim.Optimizer:
+        params = list(params)
+        kwargs = {k: v for k, v in vars(self).items() if k not in ("_target", "max_norm", "fused")}
+        fused = self.fused
+        if fused is None and params and all(p.device.type == "cpu" and p.is_floating_point() for p in params):
+            fused = True
+        return self._target(params, fused=fused, **kwargs)
 
 
 def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> TrainerConfig:
@@ -68,22 +93,22 @@ def splatfacto_masked_config(iterations: int = SPLATFACTO_ITERATIONS) -> Trainer
         ),
         optimizers={
             "means": {
-                "optimizer": AdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
+                "optimizer": CpuFusedAdamOptimizerConfig(lr=1.6e-4, eps=1e-15),
                 "scheduler": ExponentialDecaySchedulerConfig(lr_final=1.6e-6, max_steps=iterations),
             },
-            "features_dc": {"optimizer": AdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
-            "features_rest": {"optimizer": AdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
-            "opacities": {"optimizer": AdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
-            "scales": {"optimizer": AdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
-            "quats": {"optimizer": AdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
+            "features_dc": {"optimizer": CpuFusedAdamOptimizerConfig(lr=0.0025, eps=1e-15), "scheduler": None},
+            "features_rest": {"optimizer": CpuFusedAdamOptimizerConfig(lr=0.0025 / 20, eps=1e-15), "scheduler": None},
+            "opacities": {"optimizer": CpuFusedAdamOptimizerConfig(lr=0.05, eps=1e-15), "scheduler": None},
+            "scales": {"optimizer": CpuFusedAdamOptimizerConfig(lr=0.005, eps=1e-15), "scheduler": None},
+            "quats": {"optimizer": CpuFusedAdamOptimizerConfig(lr=0.001, eps=1e-15), "scheduler": None},
             "camera_opt": {
-                "optimizer": AdamOptimizerConfig(lr=1e-4, eps=1e-15),
+                "optimizer": CpuFusedAdamOptimizerConfig(lr=1e-4, eps=1e-15),
                 "scheduler": ExponentialDecaySchedulerConfig(
                     lr_final=5e-7, max_steps=iterations, warmup_steps=steps(1000), lr_pre_warmup=0
                 ),
             },
             "bilateral_grid": {
-                "optimizer": AdamOptimizerConfig(lr=2e-3, eps=1e-15),
+                "optimizer": CpuFusedAdamOptimizerConfig(lr=2e-3, eps=1e-15),
                 "scheduler": ExponentialDecaySchedulerConfig(
                     lr_final=1e-4, max_steps=iterations, warmup_steps=steps(1000), lr_pre_warmup=0
                 ),

@@ -397,20 +397,23 @@ class _CppComposite(torch.autograd.Function):
         order = _busiest_first(tile_counts)
         dtype = means2d.dtype
         inputs = [t.detach().to(dtype).contiguous() for t in (means2d, conics, colors, opacities, extents)]
-        out_colors, T_final, last_ids = module.forward(
+        out_colors, T_final, last_ids, reach = module.forward(
             *inputs, offsets.contiguous(), gauss_ids.contiguous(), order, width, height, tile_size
         )
-        ctx.save_for_backward(*inputs, offsets, gauss_ids, order, T_final, last_ids)
+        ctx.save_for_backward(*inputs, offsets, gauss_ids, order, T_final, last_ids, reach)
         ctx.geometry = (width, height, tile_size, absgrad_out, module)
         return out_colors, (1.0 - T_final)[..., None]
 
     @staticmethod
     def backward(ctx, v_colors, v_alpha):
-        means2d, conics, colors, opacities, extents, offsets, gauss_ids, order, T_final, last_ids = ctx.saved_tensors
+        means2d, conics, colors, opacities, extents, offsets, gauss_ids, order, T_final, last_ids, reach = (
+            ctx.saved_tensors
+        )
         width, height, tile_size, absgrad_out, module = ctx.geometry
         per_isect = module.backward(
             means2d, conics, colors, opacities, extents, offsets, gauss_ids, order, width, height, tile_size,
-            T_final, last_ids, v_colors.to(colors.dtype).contiguous(), v_alpha[..., 0].to(colors.dtype).contiguous(),
+            T_final, last_ids, reach, v_colors.to(colors.dtype).contiguous(),
+            v_alpha[..., 0].to(colors.dtype).contiguous(),
         )  # fmt: skip
         v_xy, v_conic, v_col, v_op = _accumulate(per_isect, gauss_ids, len(means2d), colors.shape[1], absgrad_out)
         return v_xy, v_conic, v_col, v_op, None, None, None

@@ -240,8 +240,8 @@ def test_compositing_cut_changes_no_output_or_gradient(module, dtype):
     runs = []
     for cull, ext in ((True, pixel_extents(conics, opac, radii)), (False, torch.full_like(means2d, 1e9))):
         args = (means2d, conics, colors, opac, ext.contiguous(), offsets, ids, order, W, H, ts)
-        out_c, out_T, last = module.forward(*args, cull=cull)
-        runs.append((out_c, out_T, last, module.backward(*args, out_T, last, v_c, v_a, cull=cull)))
+        out_c, out_T, last, reach = module.forward(*args, cull=cull)  # the reach masks differ: cut vs uncut
+        runs.append((out_c, out_T, last, module.backward(*args, out_T, last, reach, v_c, v_a, cull=cull)))
     assert (runs[0][1] < 1).float().mean() > 0.9 and runs[0][3].abs().sum() > 0  # the scene is covered
     for cut, full in zip(*runs):
         assert torch.equal(cut, full)

@@ -87,8 +87,8 @@ class CompositeKernel:
         self.lib = ctypes.CDLL(str(path))
         p, i, d = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
         signatures = {
-            "rd_composite_forward": [p] * 8 + [i] * 6 + [p] * 3 + [i],
-            "rd_composite_backward": [p] * 8 + [i] * 6 + [p] * 5 + [i],
+            "rd_composite_forward": [p] * 8 + [i] * 6 + [p] * 4 + [i],
+            "rd_composite_backward": [p] * 8 + [i] * 6 + [p] * 6 + [i],
             "rd_project_forward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 5,
             "rd_project_backward": [p] * 5 + [i] * 4 + [d] * 3 + [i] + [p] * 7,
             "rd_sh_forward": [i] * 4 + [p, i, p, p, i, p],
@@ -122,13 +122,14 @@ class CompositeKernel:
     def forward(
         self, means2d, conics, colors, opacities, extents, offsets, ids, order, width, height, tile_size, cull=True
     ):
-        """Colours [H, W, D], final transmittance [H, W] and one past the last contributing intersection [H, W].
-        `cull=False` (tests) leaves out the opacity-aware ellipse cut: every pixel within the extents goes to the
-        rules."""
+        """Colours [H, W, D], final transmittance [H, W], one past the last contributing intersection [H, W] and
+        the reach masks [M, 2] (int32 bits, for `backward`). `cull=False` (tests) leaves out the opacity-aware ellipse
+        cut: every pixel within the extents goes to the rules."""
         D = colors.shape[1]
         out_colors = colors.new_zeros(height, width, D)
         out_T = colors.new_ones(height, width)
         last = torch.zeros(height, width, dtype=torch.int64)
+        reach = torch.zeros(len(ids), 2, dtype=torch.int32)
         fn = getattr(self.lib, f"rd_composite_forward_{self._suffix(colors.dtype)}")
         ptrs = self._ptrs(means2d, conics, colors, opacities, extents, offsets, ids, order)
         fn(
@@ -139,21 +140,22 @@ class CompositeKernel:
             height,
             tile_size,
             torch.get_num_threads(),
-            *self._ptrs(out_colors, out_T, last),
+            *self._ptrs(out_colors, out_T, last, reach),
             int(cull),
         )
-        return out_colors, out_T, last
+        return out_colors, out_T, last, reach
 
     def backward(
         self, means2d, conics, colors, opacities, extents, offsets, ids, order, width, height, tile_size,
-        T_final, last, v_colors, v_alphas, cull=True,
+        T_final, last, reach, v_colors, v_alphas, cull=True,
     ) -> Tensor:  # fmt: skip
-        """Per-intersection gradients [M, 8 + D]: xy (2), conic (3), colour (D), opacity (1), |xy| (2)."""
+        """Per-intersection gradients [M, 8 + D]: xy (2), conic (3), colour (D), opacity (1), |xy| (2); `reach`:
+        the forward's masks of the same inputs."""
         D = colors.shape[1]
         v_isect = colors.new_zeros(len(ids), 8 + D)
         fn = getattr(self.lib, f"rd_composite_backward_{self._suffix(colors.dtype)}")
         ptrs = self._ptrs(means2d, conics, colors, opacities, extents, offsets, ids, order)
-        tail = self._ptrs(T_final, last, v_colors, v_alphas, v_isect)
+        tail = self._ptrs(T_final, last, v_colors, v_alphas, reach, v_isect)
         fn(*ptrs, len(order), D, width, height, tile_size, torch.get_num_threads(), *tail, int(cull))
         return v_isect
 

@@ -8,7 +8,9 @@
 // counter (the caller orders them busiest first), and for each Gaussian visit only the pixels inside its footprint
 // rectangle (float32 with AVX2: its opacity-aware ellipse): outside it alpha < 1/255, which the rules skip anyway;
 // cull = 0 (tests) sends every pixel within the extents to the rules. Backgrounds are applied by the caller.
-// Gradients are written per intersection (no races); the caller sums them per Gaussian.
+// Gradients are written per intersection (no races); the caller sums them per Gaussian. The AVX2 forward also
+// writes each intersection's reach masks (which vectors of pixels its ellipse reaches), which its backward reads
+// instead of computing them again; the scalar kernels leave that buffer alone.
 //
 // A plain C ABI over raw pointers (no torch headers): it compiles in seconds and is loaded with ctypes, which
 // releases the GIL during the call. Layouts: means2d [N, 2], conics [N, 3], colors [N, D], opacities [N],
@@ -85,13 +87,13 @@ inline void row_sigma(S mx, S dy, S a, S b, S c, const S* px, int64_t n, S* sig,
 template <typename S>
 void forward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                   const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height,
-                  int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol, int64_t cull) {
+                  int64_t tile_size, int64_t n_threads, S* oc, S* oT, int64_t* ol, uint32_t* reach, int64_t cull) {
   S (*const skip)(S) = cull ? skip_above<S> : no_skip<S>;
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
     if (rd_avx2::covers(D, tile_size))
       return rd_avx2::forward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
-                                    n_threads, oc, oT, ol, pixel_rect<float>, skip);
+                                    n_threads, oc, oT, ol, reach, pixel_rect<float>, skip);
   }
 #endif
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
@@ -163,13 +165,13 @@ template <typename S>
 void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs,
                    const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width,
                    int64_t height, int64_t tile_size, int64_t n_threads, const S* Tf, const int64_t* ll, const S* vc,
-                   const S* va, S* out, int64_t cull) {
+                   const S* va, const uint32_t* reach, S* out, int64_t cull) {
   S (*const skip)(S) = cull ? skip_above<S> : no_skip<S>;
 #ifdef RD_AVX2
   if constexpr (std::is_same_v<S, float>) {
     if (rd_avx2::covers(D, tile_size))
       return rd_avx2::backward<Rect>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size,
-                                     n_threads, Tf, ll, vc, va, out, pixel_rect<float>, skip);
+                                     n_threads, Tf, ll, vc, va, reach, out, pixel_rect<float>, skip);
   }
 #endif
   const int64_t K = 8 + D;  // per intersection: 2 xy + 3 conic + D colour + 1 opacity + 2 |xy|
@@ -263,17 +265,17 @@ void backward_impl(const S* xy, const S* con, const S* col, const S* op, const S
   extern "C" void rd_composite_forward_##SUFFIX(                                                                \
       const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs, const int64_t* ids, \
       const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height, int64_t tile_size,        \
-      int64_t n_threads, S* out_colors, S* out_T, int64_t* last_ids, int64_t cull) {                            \
+      int64_t n_threads, S* out_colors, S* out_T, int64_t* last_ids, uint32_t* reach, int64_t cull) {           \
     forward_impl<S>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size, n_threads,   \
-                    out_colors, out_T, last_ids, cull);                                                         \
+                    out_colors, out_T, last_ids, reach, cull);                                                  \
   }                                                                                                             \
   extern "C" void rd_composite_backward_##SUFFIX(                                                               \
       const S* xy, const S* con, const S* col, const S* op, const S* ext, const int64_t* offs, const int64_t* ids, \
       const int64_t* order, int64_t n_order, int64_t D, int64_t width, int64_t height, int64_t tile_size,        \
       int64_t n_threads, const S* T_final, const int64_t* last_ids, const S* v_colors, const S* v_alphas,        \
-      S* v_isect, int64_t cull) {                                                                               \
+      const uint32_t* reach, S* v_isect, int64_t cull) {                                                        \
     backward_impl<S>(xy, con, col, op, ext, offs, ids, order, n_order, D, width, height, tile_size, n_threads,  \
-                     T_final, last_ids, v_colors, v_alphas, v_isect, cull);                                     \
+                     T_final, last_ids, v_colors, v_alphas, reach, v_isect, cull);                              \
   }
 
 RD_EXPORT(float, f32)

@@ -153,31 +153,30 @@ inline void row_terms(const Gauss& g, const float* py, float* hcdy, float* bdy, 
 template <int D, typename Rect, typename RectFn, typename SkipFn>
 void forward_d(const float* xy, const float* con, const float* col, const float* op, const float* ext,
                const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t width,
-               int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
-               SkipFn skip_above) {
+               int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, uint32_t* reach,
+               RectFn rect_of, SkipFn skip_above) {
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   // Per Gaussian of a tile: mx, a / 2, o, its index + 1 (int32 bits), colour, c dy^2 / 2 and b dy per row.
   constexpr int64_t P = 4 + D + 2 * kMaxTile;
   rd::parallel_for(n_order, n_threads, [&](int64_t j) {
     thread_local std::vector<float> par;
-    // Per vector column v: the tile's Gaussians that reach it (depth order) and the rows they reach there, which are
-    // one interval (the ellipse cut by a vertical strip is convex; an interval covering the masks' bits in any case).
+    // Per vector of pixels (row ly, column v: list k = 16 v + ly), the tile's Gaussians that reach it, in depth order:
+    // a vector visits only those, never skipping past the ones that reach other rows (small Gaussians reach few).
     thread_local std::vector<int32_t> lists;
     const int64_t tile = order[j];
     const int64_t ox = (tile % tiles_x) * tile_size, oy = (tile / tiles_x) * tile_size;
     const int64_t tw = std::min(tile_size, width - ox), th = std::min(tile_size, height - oy);
     const int64_t nv = (tw + 7) / 8, start = offs[tile], n = offs[tile + 1] - start;
     par.resize(P * n);
-    lists.resize(2 * 4 * n);
     float* const pr = par.data();
-    int32_t* const ls = lists.data();
-    int64_t counts[2] = {0, 0};
+    uint32_t* const ms = reach + 2 * start;  // the reach masks, kept for the backward
+    int64_t heads[2 * kMaxTile + 1] = {0};
     alignas(32) float py[kMaxTile];
     for (int64_t ly = 0; ly < kMaxTile; ++ly) py[ly] = (float)(oy + ly + 0.5);
     for (int64_t i = 0; i < n; ++i) {
       const int64_t gid = ids[start + i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
-      uint32_t m[2];
+      uint32_t* m = ms + 2 * i;
       reach_masks(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, m);
       if (!(m[0] | m[1])) continue;
       float* p = pr + P * i;
@@ -186,13 +185,19 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
       std::memcpy(p + 3, &next, sizeof(next));
       for (int k = 0; k < D; ++k) p[4 + k] = col[gid * D + k];
       row_terms(g, py, p + 4 + D, p + 4 + D + kMaxTile, nullptr);
-      for (int v = 0; v < 2; ++v) {
-        if (!m[v]) continue;
-        int32_t* e = ls + 4 * (v * n + counts[v]++);
-        e[0] = (int32_t)i;
-        e[1] = __builtin_ctz(m[v]);
-        e[2] = 31 - __builtin_clz(m[v]);
-      }
+      for (int v = 0; v < 2; ++v)
+        for (uint32_t bits = m[v]; bits; bits &= bits - 1) ++heads[1 + kMaxTile * v + __builtin_ctz(bits)];
+    }
+    for (int64_t k = 0; k < 2 * kMaxTile; ++k) heads[k + 1] += heads[k];
+    lists.resize(heads[2 * kMaxTile]);
+    int32_t* const ls = lists.data();
+    {
+      int64_t fill[2 * kMaxTile];
+      std::copy(heads, heads + 2 * kMaxTile, fill);
+      for (int64_t i = 0; i < n; ++i)
+        for (int v = 0; v < 2; ++v)
+          for (uint32_t bits = ms[2 * i + v]; bits; bits &= bits - 1)
+            ls[fill[kMaxTile * v + __builtin_ctz(bits)]++] = (int32_t)i;
     }
     const __m256 eps = _mm256_set1_ps((float)1e-4), one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
     for (int64_t ly = 0; ly < th; ++ly) {
@@ -205,14 +210,10 @@ void forward_d(const float* xy, const float* con, const float* col, const float*
         __m256 acc[D];
         for (int k = 0; k < D; ++k) acc[k] = zero;
         __m256 last = zero;  // int32 bits
-        const int32_t* list = ls + 4 * v * n;
-        const int64_t count = counts[v];
+        const int64_t k_list = kMaxTile * v + ly;
         // No branch on the lanes' decisions (only on a stop, rare): the next Gaussians' exp overlap this one's.
-        for (int64_t t = 0; t < count; ++t) {
-          const int32_t* e = list + 4 * t;
-          if (ly < e[1] || ly > e[2]) continue;
-          const int32_t i = e[0];
-          const float* p = pr + P * i;
+        for (int64_t t = heads[k_list]; t < heads[k_list + 1]; ++t) {
+          const float* p = pr + P * ls[t];
           __m256 dx, s, vis, alpha;
           sigma_vis(_mm256_broadcast_ss(p), _mm256_broadcast_ss(p + 1), px, _mm256_broadcast_ss(p + 4 + D + ly),
                     _mm256_broadcast_ss(p + 4 + D + kMaxTile + ly), dx, s, vis);
@@ -250,7 +251,7 @@ template <int D, typename Rect, typename RectFn, typename SkipFn>
 void backward_d(const float* xy, const float* con, const float* col, const float* op, const float* ext,
                 const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t width,
                 int64_t height, int64_t tile_size, int64_t n_threads, const float* Tf, const int64_t* ll,
-                const float* vc, const float* va, float* out, RectFn rect_of, SkipFn skip_above) {
+                const float* vc, const float* va, const uint32_t* reach, float* out, SkipFn skip_above) {
   constexpr int64_t K = 8 + D, S = kMaxTile * kMaxTile;  // planar state: pixel (ly, lx) at ly * kMaxTile + lx
   const int64_t tiles_x = (width + tile_size - 1) / tile_size;
   rd::parallel_for(n_order, n_threads, [&](int64_t j) {
@@ -284,8 +285,7 @@ void backward_d(const float* xy, const float* con, const float* col, const float
     for (int64_t i = max_last - 1; i >= start; --i) {
       const int64_t gid = ids[i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
-      uint32_t m[2];
-      reach_masks(g, rect_of(g.mx, g.my, ext[2 * gid], ext[2 * gid + 1], ox, oy, tw, th), ox, oy, m);
+      const uint32_t* const m = reach + 2 * i;  // the forward's
       const __m256i rel = _mm256_set1_epi32((int32_t)(i - start));
       __m256 cg[D], lcol[D];
       for (int k = 0; k < D; ++k) {
@@ -374,19 +374,19 @@ inline bool covers(int64_t D, int64_t tile_size) { return D >= 1 && D <= kMaxD &
 template <typename Rect, typename RectFn, typename SkipFn>
 void forward(const float* xy, const float* con, const float* col, const float* op, const float* ext,
              const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D, int64_t width,
-             int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, RectFn rect_of,
-             SkipFn skip_above) {
+             int64_t height, int64_t tile_size, int64_t n_threads, float* oc, float* oT, int64_t* ol, uint32_t* reach,
+             RectFn rect_of, SkipFn skip_above) {
   RD_AVX2_BY_D(forward_d, xy, con, col, op, ext, offs, ids, order, n_order, width, height, tile_size, n_threads, oc, oT,
-               ol, rect_of, skip_above)
+               ol, reach, rect_of, skip_above)
 }
 
 template <typename Rect, typename RectFn, typename SkipFn>
 void backward(const float* xy, const float* con, const float* col, const float* op, const float* ext,
               const int64_t* offs, const int64_t* ids, const int64_t* order, int64_t n_order, int64_t D,
               int64_t width, int64_t height, int64_t tile_size, int64_t n_threads, const float* Tf, const int64_t* ll,
-              const float* vc, const float* va, float* out, RectFn rect_of, SkipFn skip_above) {
+              const float* vc, const float* va, const uint32_t* reach, float* out, RectFn, SkipFn skip_above) {
   RD_AVX2_BY_D(backward_d, xy, con, col, op, ext, offs, ids, order, n_order, width, height, tile_size, n_threads, Tf, ll,
-               vc, va, out, rect_of, skip_above)
+               vc, va, reach, out, skip_above)
 }
 
 }  // namespace rd_avx2
