@@ -1,5 +1,6 @@
 """The study's machinery (experiments/study/, configs/study/answer.yaml): paired t-intervals, the arms and seeds of each
-stage, resumability, the prior record of every result, the selection rules, and `show` on the committed records."""
+stage, resumability, the prior record of every result, the selection rules, `show` on the committed records, and the
+folds and iters axes."""
 
 from __future__ import annotations
 
@@ -425,3 +426,166 @@ def test_a_row_says_its_real_tau_and_pairs_with_its_own_global_run(tmp_path):
     assert "l1 tau 0.18 - l1 high (psnr)" not in c  # the ablation ran at tau 0.14
     assert set(entry["goal"]) == {"l1 tau 0.18", "l1 tau 0.14"}
     assert entry["goal"]["l1 tau 0.14"]["own_global"] == "l1 global"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Issue 31's axes: folds (fold k: every 5th sparse frame from k is a test view) and iters (training lengths), arms fixed
+# in the YAML; contrasts paired by (fold, seed); a fold's test views never reach its trainings, mask or selection.
+
+FOLDS_STUDY = """
+name: folds_test
+iters: {iters}
+folds: {folds}
+resolution: quarter
+priors:
+  pydnet-kitti: {{prior: {{backend: pydnet}}, align: {{space: disparity, fit: robust}}}}
+stages:
+  report:
+    views: test
+    seeds: {seeds}
+    parts:
+      - variants:
+          - {{name: mse, model: {{depth_loss: mse}}, lambdas: [0.1]}}
+          - {{name: l1, model: {{depth_loss: l1}}, lambdas: [0.1]}}
+        taus: {taus}
+inits: [random]
+train: {{save_every: 1000, random_points: {points}}}
+executor: local-gpus
+jobs_per_gpu: 1
+"""
+FORM_EFFECT = {("mse", 1.0): 0.2, ("mse", 0.18): 0.5, ("l1", 1.0): 0.1, ("l1", 0.18): 0.4}
+
+
+def _config(tmp_path: Path, iters="[4, 6]", folds="[0, 3]", seeds="[0, 1]", taus="[1.0, 0.18]", points=2000) -> Path:
+    path = tmp_path / "folds.yaml"
+    path.write_text(FOLDS_STUDY.format(iters=iters, folds=folds, seeds=seeds, taus=taus, points=points))
+    return path
+
+
+def test_a_fold_is_the_sparse_frames_with_every_fifth_from_k_held_out(scene, tmp_path):
+    meta = read_json(scene / "transforms.json")
+    frames = sorted(meta["train_filenames"] + meta["test_filenames"])
+    held = set()
+    for k in range(5):
+        fold = scenes.fold_scene(scene, k, tmp_path / f"fold{k}")
+        split = read_json(fold / "transforms.json")
+        assert split["test_filenames"] == frames[k::5] and not set(split["test_filenames"]) & set(
+            split["train_filenames"]
+        )
+        assert sorted(split["train_filenames"] + split["test_filenames"]) == frames
+        # its selection's views: the validation copy holds out 2 of the fold's own training views
+        val = read_json(scenes.validation_scene(fold, tmp_path / f"fold{k}_val") / "transforms.json")
+        assert set(val["train_filenames"]) | set(val["test_filenames"]) <= set(split["train_filenames"])
+        held |= set(split["test_filenames"])
+    assert held == set(frames)  # every sparse frame a test view once
+    assert read_json(scenes.fold_scene(scene, 4, tmp_path / "own") / "transforms.json")["test_filenames"] == sorted(
+        meta["test_filenames"]
+    )  # fold 4 is the prepared split (every 5th kept frame, 1-based)
+    with pytest.raises(SystemExit, match="fold 5"):
+        scenes.fold_scene(scene, 5, tmp_path / "bad")
+
+
+def test_a_fold_copy_is_the_scene_prepare_kitti_makes_with_its_test_offset(scene, tmp_path):
+    """The fold hook's copy of the prepared scene and `prepare-kitti --test-offset K` agree to the byte (every file,
+    transforms.json with its recorded split included): the study's folds are that command's scenes."""
+    from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
+    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+
+    made = read_json(scene / "transforms.json")["reliable_depth"]
+    for k in (0, 2):
+        split = SplitSpec(**{**made["split"], "test_offset": k})
+        prepared = tmp_path / f"prepared{k}"
+        prepare_kitti(
+            BUNDLED_ROOT, BUNDLED_SEQUENCE, prepared, split, made["downscale"], max_points=made["num_seed_points"]
+        )
+        copy = scenes.fold_scene(scene, k, tmp_path / f"copy{k}")
+        files = sorted(p.relative_to(prepared) for p in prepared.rglob("*") if p.is_file())
+        assert files == sorted(p.relative_to(copy) for p in copy.rglob("*") if p.is_file()) and files
+        assert all((prepared / f).read_bytes() == (copy / f).read_bytes() for f in files)
+
+
+def _run_local(seen):
+    """Results with a known effect per (form, tau) over the same (length, fold, seed)'s RGB-only model."""
+
+    def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
+        data = Path(cfg.scenes[0].data)
+        seen.append((data, cfg.train.iters, len(baselines), len(supervised)))
+        fold = int(data.name.split("fold")[1]) if "fold" in data.name else None
+        for job in baselines + supervised:
+            effect = FORM_EFFECT[(job.variant, job.tau)] if job.variant else 0.0
+            psnr = 15.0 + 0.1 * job.seed + 0.3 * (fold or 0) + effect + 0.01 * cfg.train.iters
+            write_result(job, {"psnr": psnr, "ssim": 0.5, "depth_abs_rel": 0.4 - effect / 10}, iters=cfg.train.iters)
+            on_done(job, True)
+        return {"wall_seconds": 0.0}
+
+    return run_local
+
+
+def test_folds_and_lengths_are_axes_of_the_run_the_records_and_the_report(scene, tmp_path, monkeypatch):
+    from reliable_depth import sweep
+
+    seen = []
+    monkeypatch.setattr(sweep, "run_local", _run_local(seen))
+    monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net", "fit": "robust"})
+    cfg, out, work = _config(tmp_path), tmp_path / "out", tmp_path / "work"
+    shutil.copytree(scene, work / "scene_quarter")
+    argv = ["run", "--study", str(cfg), "--stages", "report", "--work", str(work), "--out", str(out)]
+    cli.main([*argv, "--results", str(out), "--device", "cpu"])
+    # one arm per (length, fold): its own fold scene, its own RGB-only model per seed, 4 supervised runs per seed
+    assert sorted((d.name, n, b, s) for d, n, b, s in seen) == [
+        (f"scene_quarter_fold{k}", n, 2, 8) for k in (0, 3) for n in (4, 6)
+    ]
+    for data, *_ in seen:
+        k = int(data.name.split("fold")[1])
+        split = read_json(data / "transforms.json")
+        assert split["test_filenames"] == sorted(split["test_filenames"] + split["train_filenames"])[k::5]
+    jobs = read_json(out / "study_report.json")["jobs"]
+    assert len(jobs) == 2 * 2 * 2 * 5
+    assert {(r["fold"], r["iters"]) for r in jobs.values()} == {(k, n) for k in (0, 3) for n in (4, 6)}
+    assert all(r["card"] and r["commit"] != "" and r["arm"]["prior"] == "pydnet-kitti" for r in jobs.values())
+    rep = report.answer_report(spec.load_answer(cfg), out)
+    assert list(rep) == ["pydnet-kitti, 4 iterations", "pydnet-kitti, 6 iterations"]
+    for entry in rep.values():
+        assert list(entry["rows"]) == ["RGB-only", "l1 global", "l1 tau 0.18", "mse global", "mse tau 0.18"]
+        p = entry["contrasts"]["mse tau 0.18 - mse global (psnr)"]
+        assert p["n"] == 4 and p["seeds"] == [(0, 0), (0, 1), (3, 0), (3, 1)]  # paired by (fold, seed)
+        assert p["mean"] == pytest.approx(0.3, abs=1e-9) and p["std"] == pytest.approx(0.0, abs=1e-9)
+        assert entry["contrasts"]["l1 tau 0.18 - RGB-only (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+    assert "arms are fixed" in read_json(out / "study_report.json")["calls"][0]["selection"]["how"]["recipe"]
+    calls = len(seen)
+    cli.main([*argv, "--results", str(out), "--device", "cpu"])
+    assert len(seen) == calls  # every job finished: nothing runs again
+
+
+def test_plan_counts_every_length_and_fold(tmp_path, capsys):
+    cli.main(["plan", "--study", str(_config(tmp_path)), "--jobs-per-gpu", "4"])
+    lines = capsys.readouterr().out.splitlines()
+    # 2 lengths x 2 folds x 2 seeds: 8 RGB-only models, 32 supervised runs
+    assert lines[0] == "report: 32 supervised + 8-8 RGB-only trainings (4, 6 iterations), about 10 rounds of 4 at once"
+    assert lines[-1] == "total: about 40 trainings"
+
+
+def test_a_folds_test_views_never_reach_its_trainings_or_its_mask(scene, tmp_path):
+    """A real (tiny) run of fold 1: the RGB-only and the supervised model train on the fold's scene, whose training
+    split leaves the fold's test views out, and the mask has exactly the fold's training views."""
+    cfg, out, work = (
+        _config(tmp_path, iters="[4]", folds="[1]", seeds="[0]", taus="[0.5]", points=300),
+        tmp_path / "o",
+        tmp_path / "w",
+    )
+    shutil.copytree(scene, work / "scene_quarter")
+    argv = ["run", "--study", str(cfg), "--stages", "report", "--work", str(work), "--out", str(out)]
+    cli.main([*argv, "--results", str(out), "--device", "cpu", "--jobs-per-gpu", "1"])
+    jobs = read_json(out / "study_report.json")["jobs"]
+    fold = work / "scene_quarter_fold1"
+    split = read_json(fold / "transforms.json")
+    test = {Path(f).stem for f in split["test_filenames"]}
+    assert len(jobs) == 3 and {r["fold"] for r in jobs.values()} == {1}
+    for key, r in jobs.items():
+        result = out.parent / "w" / key.split("/", 1)[0]  # the arm's sweep folder
+        assert result.is_dir() and r["prior"]["prior_model"]  # the provenance read from the run's own records
+        folder = next(result.rglob("result.json")).parent
+        assert (folder / r["scene_path"]).resolve() == fold.resolve()  # trained and evaluated on the fold's scene
+        if r["mask_name"]:
+            mask = {p.stem for p in (fold / "masks" / r["mask_name"]).glob("*.png")}
+            assert mask == {Path(f).stem for f in split["train_filenames"]} and not mask & test

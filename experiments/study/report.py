@@ -121,7 +121,7 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
     groups: Dict[tuple, Dict[Row, Dict]] = {}
     for r in jobs.values():
         rows = groups.setdefault((r.arm["prior"], r.result.iters), {})
-        rows.setdefault(row_of(r, study["paper"]["name"]), {})[r.unit] = r
+        rows.setdefault(row_of(r, study.get("paper", {}).get("name")), {})[r.unit] = r
     several = len({n for _, n in groups}) > 1
     report: Dict = {}
     for (prior, iters), rows in groups.items():

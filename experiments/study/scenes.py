@@ -45,16 +45,20 @@ def validation_scene(scene: Path, out: Path) -> Path:
     return _copy_scene(scene, out, split)
 
 
-def fold_scene(scene: Path, fold: int, out: Path, test_every: int = SPARSE["test_every"]) -> Path:
+def fold_scene(scene: Path, fold: int, out: Path) -> Path:
     """Fold `fold` of a prepared scene: of its sparse frames (train and test, in frame order) every `test_every`-th
-    starting at `fold` is a test view, the rest train; what `prepare-kitti --test-offset FOLD` will prepare directly.
-    The true split of `scene` is re-cut, so fold 4 of a --test-every 5 scene is the scene's own split."""
+    starting at `fold` is a test view, the rest train. The same scene as `prepare-kitti --test-offset FOLD` (its
+    transforms.json to the byte: the split recorded with its offset), made from the prepared one by a copy."""
     meta = read_json(scene / "transforms.json")
-    frames = sorted(set(meta["train_filenames"]) | set(meta["test_filenames"]))
+    record = meta.get("reliable_depth", {})
+    test_every = record.get("split", {}).get("test_every", SPARSE["test_every"])
     if not 0 <= fold < test_every:
         raise SystemExit(f"fold {fold}: a fold is a test offset in 0 .. {test_every - 1}")
+    frames = sorted(set(meta["train_filenames"]) | set(meta["test_filenames"]))
     test = frames[fold::test_every]
     split = {"train_filenames": [f for f in frames if f not in test], "val_filenames": test, "test_filenames": test}
+    if "split" in record:
+        split["reliable_depth"] = {**record, "split": {**record["split"], "test_offset": fold}}
     return _copy_scene(scene, out, split)
 
 

@@ -116,6 +116,8 @@ def stage_options(study: Dict, stage: str, prior: str) -> List[Optional[str]]:
 
 def own_fit_first(study: Dict, prior: str) -> List[Optional[str]]:
     """The alignments the selection compares: the prior's own fit (None), then val-align's other options."""
+    if "val-align" not in study["stages"]:
+        return [None]
     return [None] + [o for o in stage_options(study, "val-align", prior) if o is not None]
 
 
@@ -144,6 +146,9 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
     screen's selection (lambdas, a fallback recipe) from `source`. `how` says how each choice was made."""
     sel: Dict = {"lambda": base.get("lambda", {}), "recipe": {}, "align_option": {}, "tau": {}, "how": {}}
     sel["how"]["lambda"] = f"screen ({source}): per form the lambda with the higher validation PSNR, seed 0"
+    if not {"val-forms", "val-align"} <= set(study["stages"]):  # e.g. issue 31's study: every arm in its YAML
+        sel["how"]["recipe"] = "no val-forms and val-align stages: the arms are fixed in the config, none is chosen"
+        return sel
     forms_jobs = stage_records("val-forms", results)
     both = records_of(["val-forms", "val-align"], results)
     for prior in study["priors"]:
