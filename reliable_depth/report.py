@@ -137,10 +137,41 @@ def _pct(v):
     return None if v is None or not math.isfinite(v) else 100.0 * v
 
 
+MASK_TABLES = (
+    # (title, stem, columns: (key, header, digits; None: as is), p-value columns printed as 3.6e-51 when tiny)
+    (
+        "Mask validation (aligned prior vs LiDAR inside / outside the mask)",
+        "mask_validation",
+        (("tau", "tau", 2), ("mae_io", "MAE in / out (m)", None), ("absrel_io", "AbsRel in / out", None),
+         ("ratio", "ratio", 2)),
+    ),
+    (
+        "Mask significance",
+        "mask_significance",
+        (("tau", "tau", 2), ("mask_pct", "mask %", 1), ("n_inside", "n inside", None),
+         ("n_outside", "n outside", None), ("cohens_d", "Cohen's d", 2), ("mann_whitney_p", "Mann-Whitney p", 3),
+         ("welch_p", "Welch p", 3), ("wilcoxon_p", "Wilcoxon p (frame)", 3), ("paired_t_p", "paired t p (frame)", 3)),
+    ),
+    (
+        "Mask validity (RMSE inside vs outside)",
+        "mask_validity",
+        (("tau", "tau", 2), ("rmse_in", "inside RMSE (m)", 2), ("rmse_out", "outside RMSE (m)", 2)),
+    ),
+    (
+        "Photometric mask vs static DIM proxy at matched pixel fraction",
+        "dim_comparison",
+        (("mask", "mask", None), ("threshold", "threshold", None), ("frac_pct", "frac. %", 1),
+         ("mae_io", "MAE in / out (m)", None), ("ratio", "ratio", 2), ("paired_t_p", "p (frame)", 3)),
+    ),
+)  # fmt: skip
+"""The paper's four mask tables: the first three over the taus, the last over the DIM comparison."""
+P_VALUES = ("mann_whitney_p", "welch_p", "wilcoxon_p", "paired_t_p")
+
+
 def mask_validation_tables(result: Dict, output: Path) -> str:
     """The paper's mask-validation, mask-significance, mask-validity and DIM-comparison tables."""
     output = Path(output)
-    rows = [
+    taus = [
         dict(
             r,
             mae_io=f"{fmt(r['mae_in'], 2)} / {fmt(r['mae_out'], 2)}",
@@ -149,80 +180,25 @@ def mask_validation_tables(result: Dict, output: Path) -> str:
         )
         for r in result["taus"]
     ]
-    parts = [f"Split: {result['split']} ({result['frames']} frames), mask set {result['mask']}\n"]
-    parts.append("Mask validation (aligned prior vs LiDAR inside / outside the mask)\n")
-    parts.append(
-        write_table(
-            rows,
-            ["tau", "mae_io", "absrel_io", "ratio"],
-            output / "mask_validation",
-            headers=["tau", "MAE in / out (m)", "AbsRel in / out", "ratio"],
-            digits={"tau": 2, "ratio": 2},
-        )
-    )
-    parts.append("\nMask significance\n")
-    parts.append(
-        write_table(
-            rows,
-            [
-                "tau",
-                "mask_pct",
-                "n_inside",
-                "n_outside",
-                "cohens_d",
-                "mann_whitney_p",
-                "welch_p",
-                "wilcoxon_p",
-                "paired_t_p",
-            ],
-            output / "mask_significance",
-            headers=[
-                "tau",
-                "mask %",
-                "n inside",
-                "n outside",
-                "Cohen's d",
-                "Mann-Whitney p",
-                "Welch p",
-                "Wilcoxon p (frame)",
-                "paired t p (frame)",
-            ],
-            digits={
-                "tau": 2,
-                "mask_pct": 1,
-                "cohens_d": 2,
-                "mann_whitney_p": 3,
-                "welch_p": 3,
-                "wilcoxon_p": 3,
-                "paired_t_p": 3,
-            },
-            sci=("mann_whitney_p", "welch_p", "wilcoxon_p", "paired_t_p"),
-        )
-    )
-    parts.append("\nMask validity (RMSE inside vs outside)\n")
-    parts.append(
-        write_table(
-            rows,
-            ["tau", "rmse_in", "rmse_out"],
-            output / "mask_validity",
-            headers=["tau", "inside RMSE (m)", "outside RMSE (m)"],
-            digits={"tau": 2, "rmse_in": 2, "rmse_out": 2},
-        )
-    )
-    cmp_rows = [
+    dim = [
         dict(r, frac_pct=_pct(r["fraction"]), mae_io=f"{fmt(r['mae_in'], 2)} / {fmt(r['mae_out'], 2)}")
         for r in result["dim_comparison"]
     ]
-    parts.append("\nPhotometric mask vs static DIM proxy at matched pixel fraction\n")
-    parts.append(
-        write_table(
-            cmp_rows,
-            ["mask", "threshold", "frac_pct", "mae_io", "ratio", "paired_t_p"],
-            output / "dim_comparison",
-            headers=["mask", "threshold", "frac. %", "MAE in / out (m)", "ratio", "p (frame)"],
-            digits={"frac_pct": 1, "ratio": 2, "paired_t_p": 3},
+    parts = [f"Split: {result['split']} ({result['frames']} frames), mask set {result['mask']}\n"]
+    for i, (title, stem, columns) in enumerate(MASK_TABLES):
+        keys = [c[0] for c in columns]
+        digits = {key: d for key, _, d in columns if d is not None}
+        parts.append(("\n" if i else "") + f"{title}\n")
+        parts.append(
+            write_table(
+                dim if stem == "dim_comparison" else taus,
+                keys,
+                output / stem,
+                headers=[c[1] for c in columns],
+                digits=digits,
+                sci=tuple(k for k in keys if k in P_VALUES and stem == "mask_significance"),
+            )
         )
-    )
     return "".join(parts)
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -117,3 +118,43 @@ def test_show_prints_every_committed_record_of_each_stage(capsys):
     selected = json.loads(text[text.index("\n{") :])
     assert selected == json.loads(json.dumps(selection.depth_selection(COMMITTED, spec.load_depth(CONFIG))))
     assert selected["complete"] and selected["recipe"]["variant"] in selected["lambda"]
+
+
+def test_the_run_loop_serves_the_depth_study_too(scene, tmp_path, monkeypatch):
+    """`run` of configs/study_depth.yaml (smoke: 2 forms) through the one run loop: the screen on the validation copy,
+    its records keyed by sweep label with the machine, commit and length; the selection it feeds to the next stage;
+    a second call runs nothing."""
+    from reliable_depth import sweep
+
+    def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
+        calls.append((Path(cfg.scenes[0].data).name, len(baselines), len(supervised)))
+        for job in baselines + supervised:
+            folder = Path(job.run or job.baseline)
+            folder.mkdir(parents=True, exist_ok=True)
+            result = RunResult(job.scene, job.scene_path, job.method, job.seed, job.init, job.tau, job.lam or 0.0,
+                               job.mask_kind, None, cfg.train.iters, {"psnr": 15 + (job.lam or 0), "depth_abs_rel": 0.4},
+                               variant=job.variant, tau_setting="auto" if job.tau == "auto" else None)  # fmt: skip
+            if job.tau == "auto":
+                result.tau = 0.2
+            write_json(folder / "result.json", result.record(folder / "result.json"))
+            on_done(job, True)
+        return {"wall_seconds": 0.0, "job_seconds": {j.label(): 1.0 for j in baselines + supervised}}
+
+    calls = []
+    monkeypatch.setattr(sweep, "run_local", run_local)
+    monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net"})
+    work, out = tmp_path / "work", tmp_path / "out"
+    shutil.copytree(scene, work / "scene_quarter")
+    argv = ["run", "--resolution", "quarter", "--smoke", "--iters", "4", "--work", str(work), "--out", str(out)]
+    cli.main([*argv, "--results", str(tmp_path / "none"), "--stages", "screen", "validate"])
+    # screen: 2 forms x 2 lambdas x 2 taus; validate: the recipe at 0.18 (the screen's training, found by the protocol's
+    # keys in the shared folder) and auto
+    assert calls == [("scene_quarter_val", 1, 8), ("scene_quarter_val", 1, 2)]
+    screen = json.loads((out / "study_screen.json").read_text())
+    assert screen["iters"] == 4 and screen["resolution"] == "quarter"
+    job = next(r for k, r in screen["jobs"].items() if k.startswith("scene_quarter_val/") and r["variant"])
+    assert job["card"] and job["iters"] == 4 and job["job_wall_seconds"] == 1.0 and "commit" in job
+    sel = selection.depth_selection([out], spec.load_depth(CONFIG))
+    assert sel["lambda"] == {"mse": 0.1, "l1": 0.1} and sel["recipe"]["tau"] in (1.0, 0.18, "auto")
+    cli.main([*argv, "--results", str(tmp_path / "none"), "--stages", "screen", "validate"])
+    assert len(calls) == 2

@@ -18,8 +18,9 @@ from reliable_depth.figures import pyplot, save_figure
 def depth_figure(study: Dict, stage: str, results: Path, out: Path) -> None:
     """PSNR and AbsRel per loss form (its selected lambda) for RGB-only, global (tau 1) and masked runs of a stage."""
     plt = pyplot()
-    jobs = [r.result for r in stage_records(stage, results).values()]
-    machine = next(iter(stage_records(stage, results).values())).machine if jobs else ""
+    recs = list(stage_records(stage, results).values())
+    jobs = [r.result for r in recs]
+    machine = recs[0].machine if recs else ""
     sel = depth_selection(results, study)
     forms = [v["name"] for v in study["stages"]["screen"]["variants"]]
     rgb = [r for r in jobs if r.variant is None]
