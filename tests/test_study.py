@@ -153,11 +153,14 @@ def test_packed_wild_maps_stand_in_for_weights_that_are_not_here(tmp_path):
     assert sweeps.prior_on_this_machine(prior, tmp_path) == {"backend": "precomputed", "name": "pydnet_wild"}
 
 
-def _fake_run_local(calls):
+def _fake_run_local(calls, metrics=lambda cfg, job: {"psnr": 15.0 + job.seed, "depth_abs_rel": 0.4}):
+    """sweep.run_local writing each job's result.json (`metrics(cfg, job)`) at once; `calls` gets (cfg, number of
+    baselines, number of supervised jobs) per call."""
+
     def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
-        calls.append((len(baselines), len(supervised)))
+        calls.append((cfg, len(baselines), len(supervised)))
         for job in baselines + supervised:
-            write_result(job, {"psnr": 15.0 + job.seed, "depth_abs_rel": 0.4})
+            write_result(job, metrics(cfg, job), iters=cfg.train.iters)
             on_done(job, True)
         return {"wall_seconds": 0.0}
 
@@ -177,9 +180,14 @@ def test_a_stage_skips_finished_jobs_and_max_groups_limits_a_call(scene, tmp_pat
     argv += ["--work", str(work), "--selection-from", str(cpu), "--results", str(tmp_path / "none")]
     cli.main([*argv, "--out", str(tmp_path / "o1"), "--max-groups", "1"])
     # one (arm, seed) group: its baseline with the paper's 2 rows, then (a no-op rerun of it) with the recipe's 5
-    assert calls == [(1, 2), (1, 5)]
+    assert [c[1:] for c in calls] == [(1, 2), (1, 5)]
     cli.main([*argv, "--out", str(tmp_path / "o1")])
-    assert calls[2:] == [(1, 2), (1, 5), (2, 4), (2, 10)]  # the rest: seed 1 of one prior, both seeds of the other
+    assert [c[1:] for c in calls[2:]] == [
+        (1, 2),
+        (1, 5),
+        (2, 4),
+        (2, 10),
+    ]  # the rest: seed 1 of one prior, both seeds of the other
     record = read_json(tmp_path / "o1" / "study_report.json")
     assert len(record["jobs"]) == 2 * 2 * 8
     cli.main([*argv, "--out", str(tmp_path / "o1")])
@@ -229,25 +237,22 @@ EFFECT = {("paper-mse", 1.0): -0.2, ("paper-mse", 0.18): -0.1, ("high", 0.18): -
 RECIPE = {1.0: 0.4, 0.18: 0.8, "auto": 0.6}
 
 
-def _row_run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
+def _row_metrics(cfg, job):
     """Results with a known effect per row (over the same seed's RGB-only) and a small per-seed wobble."""
-    for job in baselines + supervised:
-        if job.variant is None:
-            effect, abs_rel = 0.0, 0.5
-        elif job.variant == "paper-mse" or job.mask_kind in ("high", "random"):
-            effect, abs_rel = EFFECT[(job.variant if job.variant == "paper-mse" else job.mask_kind, job.tau)], 0.4
-        else:
-            effect, abs_rel = RECIPE[job.tau], {1.0: 0.40, 0.18: 0.39, "auto": 0.42}[job.tau]
-        wobble = 0.001 * (-1) ** job.seed * (1 + len(str(job.tau)))
-        write_result(job, {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel})
-        on_done(job, True)
-    return {"wall_seconds": 0.0}
+    if job.variant is None:
+        effect, abs_rel = 0.0, 0.5
+    elif job.variant == "paper-mse" or job.mask_kind in ("high", "random"):
+        effect, abs_rel = EFFECT[(job.variant if job.variant == "paper-mse" else job.mask_kind, job.tau)], 0.4
+    else:
+        effect, abs_rel = RECIPE[job.tau], {1.0: 0.40, 0.18: 0.39, "auto": 0.42}[job.tau]
+    wobble = 0.001 * (-1) ** job.seed * (1 + len(str(job.tau)))
+    return {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel}
 
 
 def test_the_report_pairs_rows_by_seed_and_states_the_goal(scene, tmp_path, monkeypatch, capsys):
     from reliable_depth import sweep
 
-    monkeypatch.setattr(sweep, "run_local", _row_run_local)
+    monkeypatch.setattr(sweep, "run_local", _fake_run_local([], _row_metrics))
     monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net", "fit": "robust"})
     work = tmp_path / "work"
     shutil.copytree(scene, work / "scene_quarter")
@@ -504,38 +509,30 @@ def test_a_fold_copy_is_the_scene_prepare_kitti_makes_with_its_test_offset(scene
         assert all((prepared / f).read_bytes() == (copy / f).read_bytes() for f in files)
 
 
-def _run_local(seen):
-    """Results with a known effect per (form, tau) over the same (length, fold, seed)'s RGB-only model."""
-
-    def run_local(cfg, baselines, supervised, deadline=None, on_done=None, log=print):
-        data = Path(cfg.scenes[0].data)
-        seen.append((data, cfg.train.iters, len(baselines), len(supervised)))
-        fold = int(data.name.split("fold")[1]) if "fold" in data.name else None
-        for job in baselines + supervised:
-            effect = FORM_EFFECT[(job.variant, job.tau)] if job.variant else 0.0
-            psnr = 15.0 + 0.1 * job.seed + 0.3 * (fold or 0) + effect + 0.01 * cfg.train.iters
-            write_result(job, {"psnr": psnr, "ssim": 0.5, "depth_abs_rel": 0.4 - effect / 10}, iters=cfg.train.iters)
-            on_done(job, True)
-        return {"wall_seconds": 0.0}
-
-    return run_local
+def _fold_metrics(cfg, job):
+    """A known effect per (form, tau) over the same (length, fold, seed)'s RGB-only model."""
+    fold = int(Path(job.scene_path).name.split("fold")[1])
+    effect = FORM_EFFECT[(job.variant, job.tau)] if job.variant else 0.0
+    psnr = 15.0 + 0.1 * job.seed + 0.3 * fold + effect + 0.01 * cfg.train.iters
+    return {"psnr": psnr, "ssim": 0.5, "depth_abs_rel": 0.4 - effect / 10}
 
 
 def test_folds_and_lengths_are_axes_of_the_run_the_records_and_the_report(scene, tmp_path, monkeypatch):
     from reliable_depth import sweep
 
     seen = []
-    monkeypatch.setattr(sweep, "run_local", _run_local(seen))
+    monkeypatch.setattr(sweep, "run_local", _fake_run_local(seen, _fold_metrics))
     monkeypatch.setattr(records, "prior_provenance", lambda baseline: {"prior_model": "net", "fit": "robust"})
     cfg, out, work = _config(tmp_path), tmp_path / "out", tmp_path / "work"
     shutil.copytree(scene, work / "scene_quarter")
     argv = ["run", "--study", str(cfg), "--stages", "report", "--work", str(work), "--out", str(out)]
     cli.main([*argv, "--results", str(out), "--device", "cpu"])
     # one arm per (length, fold): its own fold scene, its own RGB-only model per seed, 4 supervised runs per seed
-    assert sorted((d.name, n, b, s) for d, n, b, s in seen) == [
+    assert sorted((Path(c.scenes[0].data).name, c.train.iters, b, s) for c, b, s in seen) == [
         (f"scene_quarter_fold{k}", n, 2, 8) for k in (0, 3) for n in (4, 6)
     ]
-    for data, *_ in seen:
+    for c, *_ in seen:
+        data = Path(c.scenes[0].data)
         k = int(data.name.split("fold")[1])
         split = read_json(data / "transforms.json")
         assert split["test_filenames"] == sorted(split["test_filenames"] + split["train_filenames"])[k::5]
