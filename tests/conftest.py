@@ -10,10 +10,71 @@ import pytest
 # get_viewmat is torch.compile'd in Splatfacto; compiling it costs seconds per process on a CPU.
 os.environ.setdefault("TORCHDYNAMO_DISABLE", "1")
 
+# `make test` runs the suite on every core with pytest-xdist (one worker per core). Each worker then gets its share of
+# the cores as torch / OpenMP threads, and so do the trainings it starts in subprocesses (they inherit the
+# environment): two workers with two threads each would oversubscribe two cores. Set before torch is imported; an
+# explicit OMP_NUM_THREADS is kept.
+XDIST_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+if XDIST_WORKERS > 1:
+    _cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    _threads = str(max(1, _cores // XDIST_WORKERS))
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, _threads)
+
 from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE  # noqa: E402
 from reliable_depth.data.kitti import SplitSpec, prepare_kitti  # noqa: E402
 
 DEMO_SPLIT = SplitSpec(subsample=2, test_every=5)
+
+
+def pytest_configure(config):
+    """Under xdist: torch's intra-op threads as set above (torch may have been imported before this file), and the
+    compiled raster kernel built once in the controller before the workers start, so that they load it from the cache
+    instead of each compiling it (the build itself is race-free: a private name, then a rename)."""
+    if XDIST_WORKERS > 1:
+        import torch
+
+        torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    if getattr(config, "workerinput", None) is None and (getattr(config.option, "numprocesses", None) or 0) > 0:
+        from reliable_depth._raster_kernels import load_composite_kernel
+
+        load_composite_kernel()  # None (and the reason in LOAD_ERROR) without a compiler: the workers see the same
+
+
+# The slowest tests (durations of a serial run), queued first under xdist so that none of them starts last and runs
+# alone on one core at the end; a module named here moves as a whole. A renamed test only loses its place.
+SLOW_FIRST = (
+    "tests/test_readme_tour.py::test_the_readme_tour_runs_as_written",
+    "tests/test_sweep_report.py::test_sweep_with_submitit_local_executor_reuses_the_baseline",
+    "tests/test_stage_graph.py::test_a_resumed_training_stays_evaluable",
+    "tests/test_mipnerf360.py::test_training_loss_falls_with_distortion_and_depth_terms",
+    "tests/test_sweep_report.py::test_local_executor_runs_jobs_side_by_side_on_the_cpu",
+    "tests/test_bench_scripts.py::test_throughput_smoke",
+    "tests/test_splatfacto_masked.py::test_training_raises_train_view_psnr_and_logs_depth_loss",
+    "tests/test_cli.py",
+    "tests/test_pipeline.py::test_resume_after_kills_at_chosen_points",
+    "tests/test_stage_graph.py",
+    "tests/test_pipeline.py::test_changed_settings_rerun_only_what_depends_on_them",
+    "tests/test_tour.py::test_ns_train_on_nerfstudio_data",
+    "tests/test_masks.py",
+)
+
+
+def _slow_rank(nodeid: str) -> int:
+    return next((i for i, name in enumerate(SLOW_FIRST) if nodeid == name or nodeid.startswith(name + "::")), 999)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under `--dist loadgroup`, the tests of a module that share a module-scoped fixture (a trained model, a finished
+    pipeline) run on one worker, so that the fixture is built once; every other test goes to whichever worker is
+    free; the slowest are queued first. Without xdist the marker does nothing and the order is the files' order."""
+    if getattr(config, "workerinput", None) is not None:
+        items.sort(key=lambda item: _slow_rank(item.nodeid))  # stable: the files' order otherwise
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d[-1].scope in ("module", "class", "package") for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
 
 
 @pytest.fixture(scope="session")
