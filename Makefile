@@ -22,8 +22,13 @@ $(STAMP): pyproject.toml | $(PY)
 
 install: $(STAMP)
 
+# The suite on every core (pytest-xdist, at most 8 workers; TEST_WORKERS=0 runs it in one process). loadgroup keeps
+# the tests of a module that share a module-scoped fixture on one worker (tests/conftest.py marks them); the order is
+# the one conftest gives (the slowest tests first), not loadscope's reordering.
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); echo $$(( n > 8 ? 8 : n )))
+
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder tests
 
 demo: $(STAMP)
 	$(VENV)/bin/reliable-depth demo --output $(DEMO_OUT)
