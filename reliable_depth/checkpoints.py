@@ -169,10 +169,12 @@ def here(config, config_path: Path):
     return config
 
 
-def repair_run_config(config_path: Path, scene: Optional[Path] = None) -> bool:
+def repair_run_config(config_path: Path, scene: Optional[Path] = None, depth_dir: Optional[str] = None) -> bool:
     """Rewrite a run's config.yml when it names another folder than where it lies (a moved run folder: ns-eval and
-    ns-viewer read output_dir from it), another scene than `scene` (moved with it), or a load_step (the rotation
-    may have removed that step); True when it was rewritten."""
+    ns-viewer read output_dir from it), another scene than `scene` (moved with it), a load_step (the rotation
+    may have removed that step) or another aligned-prior folder than `depth_dir` (a training skipped because its
+    training views' maps are the same content in the current alignment's folder: its evaluation and ns-eval must read
+    the current test maps, and the superseded folder may be deleted); True when it was rewritten."""
     import yaml
 
     from reliable_depth.io import write_text
@@ -182,12 +184,16 @@ def repair_run_config(config_path: Path, scene: Optional[Path] = None) -> bool:
     dm = config.pipeline.datamanager
     moved = Path(config.get_base_dir()).resolve() != config_path.resolve().parent
     other_scene = scene is not None and dm.data is not None and Path(dm.data).resolve() != Path(scene).resolve()
-    if not (moved or other_scene or config.load_step is not None):
+    parser = dm.dataparser
+    other_depth = depth_dir is not None and getattr(parser, "depth_dir", None) not in (None, depth_dir)
+    if not (moved or other_scene or other_depth or config.load_step is not None):
         return False
     config = here(config, config_path)
     config.load_dir, config.load_step = None, None
     if other_scene:
         dm.data = Path(scene).resolve()
+    if other_depth:
+        parser.depth_dir = depth_dir
     write_text(config_path, yaml.dump(config))
     return True
 

@@ -312,6 +312,27 @@ class ColmapAnchors:
         print(f"{self.data / self.output}: {summary['mean']:.0f} anchors per image from {summary['model']}")
 
 
+@dataclass
+class Clean:
+    """Remove what runs set aside below a run or sweep folder: trainings of other settings (model.stale-<key>), torn
+    checkpoints (torn_checkpoints/) and temporary files of killed saves. Finished models and records stay."""
+
+    run: tyro.conf.Positional[Path]
+    """Run or sweep output folder."""
+
+    def main(self) -> None:
+        from reliable_depth.protocol.graph import locked
+        from reliable_depth.protocol.training import clean
+
+        if not self.run.is_dir():
+            raise DataError(f"{self.run}: run folder not found")
+        with locked(self.run):  # not while a run writes there
+            removed = clean(self.run)
+        for path in removed:
+            print(f"removed {path}")
+        print(f"{self.run}: {len(removed)} set-aside item(s) removed")
+
+
 Commands = Union[
     Annotated[PrepareKitti, tyro.conf.subcommand("prepare-kitti")],
     Annotated[ColmapAnchors, tyro.conf.subcommand("colmap-anchors")],
@@ -325,6 +346,7 @@ Commands = Union[
     Annotated[Sweep, tyro.conf.subcommand("sweep")],
     Annotated[Report, tyro.conf.subcommand("report")],
     Annotated[Demo, tyro.conf.subcommand("demo")],
+    Annotated[Clean, tyro.conf.subcommand("clean")],
 ]
 
 

@@ -13,6 +13,7 @@ import json
 import math
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Dict, Iterator, Optional, Tuple
 
@@ -91,6 +92,11 @@ def write_text(path: Path, text: str) -> None:
         tmp.write_text(text)
 
 
+def write_bytes(path: Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
 def write_json(path: Path, data: Any) -> None:
     """Atomic JSON; a NaN or inf anywhere is a DataError naming the file and the key path (nothing is written)."""
     text = json.dumps(_json_safe(data, Path(path)), indent=2, allow_nan=False) + "\n"
@@ -142,12 +148,24 @@ def sha1_file(path: Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-HASHES: Dict[str, Tuple[int, int, str]] = {}
-"""sha256 of files already read in this process, by resolved path, with the size and mtime_ns they had then."""
+HASHES: Dict[str, Tuple[int, int, int, int, str]] = {}
+"""sha256 of files already read in this process, by resolved path, with the `stat_key` they had then."""
+
+
+RACY_NS = 2_000_000_000
+"""A file changed less than this long ago is hashed again next time (as git's "racily clean" entries): the kernel
+stamps times at a coarse clock, so a second same-size write within one tick would keep every `stat_key` field."""
+
+
+def stat_key(st: os.stat_result) -> Tuple[int, int, int, int]:
+    """What must be unchanged for a hash taken earlier to stand: size, mtime, ctime and inode. mtime alone misses an
+    edit that keeps it (`cp -p`, `rsync -a`, `tar x`, `os.utime`, coarse timestamps); ctime cannot be set back by a
+    user (writing a file or its times sets it to now) and the inode changes when a file is replaced."""
+    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino)
 
 
 def file_hash(path: Path) -> str:
-    """sha256 of a file's bytes (what stage keys and records are made of); size + mtime_ns only decide whether a hash
+    """sha256 of a file's bytes (what stage keys and records are made of); `stat_key` only decides whether a hash
     taken earlier (`HASHES`) can be reused."""
     path = Path(path)
     try:
@@ -156,13 +174,14 @@ def file_hash(path: Path) -> str:
         raise DataError(f"{path}: file not found") from None
     where = str(path.resolve())
     cached = HASHES.get(where)
-    if cached is not None and tuple(cached[:2]) == (st.st_size, st.st_mtime_ns):
-        return cached[2]
+    if cached is not None and tuple(cached[:4]) == stat_key(st):
+        return cached[4]
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    HASHES[where] = (st.st_size, st.st_mtime_ns, h.hexdigest())
+    if time.time_ns() - st.st_ctime_ns > RACY_NS:
+        HASHES[where] = (*stat_key(st), h.hexdigest())
     return h.hexdigest()
 
 

@@ -416,6 +416,17 @@ def network_identity(
     raise DataError(f"--backend must be pydnet, depth-anything-v2 or precomputed, got {backend!r}")
 
 
+def same_network(scene: Path, name: str, identity: Dict) -> bool:
+    """SCENE/priors/NAME/prior.json names the network `identity` (from `network_identity`): its maps of unchanged
+    images can be kept."""
+    path = Path(scene) / PRIORS_DIR / name / "prior.json"
+    try:
+        record = read_json(path)
+    except DataError:
+        return False
+    return isinstance(record, dict) and all(record.get(k) == v for k, v in identity.items())
+
+
 def reusable_prior_key(scene: Path, name: str, identity: Dict) -> Optional[str]:
     """`prior_key` of SCENE/priors/NAME when it is a finished run of the network `identity` (from
     `network_identity`) over the scene's current images (and, for precomputed maps, the current source files);

@@ -1,6 +1,6 @@
 """The content-addressed stage graph (issue 21): each input kind edited in turn reruns exactly the stages that read
 it, and really rebuilds them; a resumed training stays evaluable; a moved run folder resumes; one process per
-output folder. One tiny pipeline (6 iterations) is built once and copied, scene and run, into each test."""
+output folder. One tiny pipeline (12 iterations) is built once and copied, scene and run, into each test."""
 
 from __future__ import annotations
 
@@ -26,6 +26,8 @@ STAGES = (
     "train_rgb",
     "eval_rgb",
     "result_rgb",
+    "render_train",
+    "render_test",
     "mask",
     "validate",
     "train_masked",
@@ -34,7 +36,9 @@ STAGES = (
 )
 
 
-def settings(scene, out, iters=6, save_every=4):
+def settings(scene, out, iters=12, save_every=4):
+    # 12 iterations draw each of the 12 training views once: an edit of a view no step draws leaves the model the
+    # same bytes (checkpoints are addressed by their content), and its readers rightly skipped.
     return PipelineConfig(
         data=scene,
         output=out,
@@ -200,7 +204,7 @@ def test_each_input_kind_reruns_exactly_its_readers(finished, copy, kind):
     edited, original = sha(path), sha(pristine(path, scene.parent, finished))
     assert edited != original
     ran, logs = rerun(scene, run)
-    if kind == "checkpoint":  # retrained from the step before: equal up to float rounding, not always bit-equal
+    if kind == "checkpoint":  # retrained from the step before (bit-equal since issue 32: then nothing downstream)
         assert sha(path) != edited
         expected = expected | ({"eval_masked", "result_masked"} if sha(path) != original else set())
     else:  # a derived file is really rebuilt into what its stage makes of unchanged inputs; an input's edit stays

@@ -180,15 +180,28 @@ class TrainConfig:
     """cuda or cpu (default: cuda when available)."""
     save_every: int = 2000
     """Checkpoint interval (a killed training resumes from its newest checkpoint)."""
+    keep_stale: int = 2
+    """Trainings of other settings kept beside a model folder (model.stale-<key>; the newest N, older ones deleted);
+    one whose settings come back resumes from its own checkpoints. `reliable-depth clean RUN` removes them all."""
     overrides: tyro.conf.Suppress[Dict[str, Any]] = field(default_factory=dict)
     """Dotted TrainerConfig paths set in both trainings, e.g. {"pipeline.model.num_downscales": 1} (sweeps)."""
 
-    def resolved_device(self) -> str:
-        if self.device:
-            return self.device
+    def resolved_device(self, where: str = "train") -> str:
+        """The device (cuda when available, else cpu); a cuda device this machine lacks is a DataError naming it, so
+        it stops the protocol before its first stage, not after the prior and the alignment."""
         import torch
 
-        return "cuda" if torch.cuda.is_available() else "cpu"
+        if not self.device:
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        if self.device.startswith("cuda"):
+            count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            index = int(self.device.split(":", 1)[1]) if ":" in self.device else 0
+            if index >= count:
+                seen = f"{count} visible" if count else "none visible"
+                raise DataError(
+                    f"{where}.device: {self.device} is not available on this machine (CUDA devices: {seen})"
+                )
+        return self.device
 
     def check(self, where: str = "train") -> None:
         if self.method not in METHODS:
@@ -197,10 +210,14 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise DataError(f"{where}.{name}: must be a positive integer, got {v!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise DataError(f"{where}.seed: must be a non-negative integer, got {self.seed!r}")
-        if self.device not in (None, "cpu", "cuda") and not str(self.device).startswith("cuda:"):
-            raise DataError(f"{where}.device: {self.device!r} is not cpu or cuda")
+        for name in ("seed", "keep_stale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise DataError(f"{where}.{name}: must be a non-negative integer, got {v!r}")
+        if self.device not in (None, "cpu", "cuda") and not (
+            str(self.device).startswith("cuda:") and str(self.device)[5:].isdigit()
+        ):
+            raise DataError(f"{where}.device: {self.device!r} is not cpu or cuda (or cuda:N)")
         if not (math.isfinite(self.random_scale) and self.random_scale > 0):
             raise DataError(f"{where}.random_scale: must be > 0, got {self.random_scale!r}")
         if self.init == "lidar" and self.method != "splatfacto-masked":
@@ -250,6 +267,19 @@ def model_options(method: str, options: Dict[str, Any], where: str = "supervisio
     return out
 
 
+def check_model_values(method: str, model: Dict[str, Any], lam: float, where: str = "supervision.model") -> None:
+    """The supervised model's depth settings checked as the model will check them at its setup (a trim of 2, a
+    patch-pearson on ray batches), so a bad value stops the protocol before its first stage."""
+    from reliable_depth.losses import check_depth_loss_options
+
+    config = model_config_class(method)(**model)
+    config.depth_lambda = lam
+    try:
+        check_depth_loss_options(config, ray_batches=method == "mipnerf360-masked")
+    except DataError as err:
+        raise DataError(f"{where}: {err}") from None
+
+
 def _parse_scalar(value: Any) -> Any:
     """Command-line strings to YAML scalars ("0.05" -> 0.05, "true" -> True); other values unchanged."""
     if not isinstance(value, str):
@@ -286,6 +316,7 @@ class PipelineConfig:
             getattr(self, name).check(name)
         self.prior.check_files("prior")
         model = model_options(self.train.method, self.supervision.model)
+        check_model_values(self.train.method, model, self.supervision.lam)
         if not (Path(self.data) / "transforms.json").exists():
             raise DataError(f"data: {self.data} is not a scene (no transforms.json); run prepare-kitti first")
         return Resolved(device=self.train.resolved_device(), model=model)

@@ -11,6 +11,7 @@ outputs come out the same leaves its dependents alone; one whose outputs differ 
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -28,7 +29,7 @@ from reliable_depth.io import DataError, file_hash, read_json, write_json
 
 Log = Callable[[str], None]
 HASH_CACHE = ".hash_cache.json"
-"""Per output folder: sha256 of files by (path, size, mtime_ns), so unchanged files are not read again."""
+"""Per output folder: sha256 of files by (path, size, mtime, ctime, inode), so unchanged files are not read again."""
 
 
 def canonical(obj: Any) -> str:
@@ -74,8 +75,9 @@ class Records:
             raise DataError(f"{self.path}: not a stage manifest (expected an object with 'stages'); remove it")
         cache = self.folder / HASH_CACHE
         try:
-            for where, (size, mtime, sha) in read_json(cache).items():
-                _HASHES.setdefault(where, (size, mtime, sha))
+            for where, entry in read_json(cache).items():
+                if isinstance(entry, list) and len(entry) == 5:  # an older cache's (size, mtime, sha): not trusted
+                    _HASHES.setdefault(where, tuple(entry))
         except (DataError, ValueError, TypeError, AttributeError):
             pass  # no cache or an unreadable one: files are hashed again
 
@@ -104,13 +106,17 @@ class Roots:
     scene: Path
 
     def label(self, path: Path) -> str:
-        path = Path(path).resolve()
-        for name in ("run", "scene"):
-            try:
-                return f"{name}:{path.relative_to(Path(getattr(self, name)).resolve())}"
-            except ValueError:
-                continue
-        raise ValueError(f"{path}: an output outside the run folder and the scene")
+        """run:REL or scene:REL. Spelled paths are tried before resolved ones: a folder of the scene that is a
+        symbolic link to elsewhere (priors/ on another disk) still labels its files as the scene's."""
+        for resolve in (False, True):
+            full = Path(path).resolve() if resolve else Path(os.path.abspath(path))
+            for name in ("run", "scene"):
+                root = Path(getattr(self, name))
+                try:
+                    return f"{name}:{full.relative_to(root.resolve() if resolve else os.path.abspath(root))}"
+                except ValueError:
+                    continue
+        raise DataError(f"{path}: an output outside the run folder ({self.run}) and the scene ({self.scene})")
 
     def path(self, label: str) -> Path:
         name, rel = label.split(":", 1)
@@ -171,7 +177,14 @@ def run_stage(
         )
     log(f"[run ] {stage} ({why})")
     t = time.perf_counter()
-    values, paths = build(Job(key, stale))
+    try:
+        values, paths = build(Job(key, stale))
+    except OSError as err:
+        if err.errno not in READ_ONLY:
+            raise
+        raise DataError(
+            f"{err.filename}: stage {stage} must run ({why}) but cannot write here ({err.strerror})"
+        ) from None
     seconds = time.perf_counter() - t
     files = {roots.label(f): file_hash(f) for f in files_below(paths)}
     new = {
@@ -213,10 +226,20 @@ _HELD: Dict[str, str] = {}
 """Folders this process holds (resolved path -> "shared" / "exclusive"): a folder below an exclusively held one is
 covered by that lock."""
 LOCK_FILE = ".lock"
+READ_ONLY = (errno.EROFS, errno.EACCES, errno.EPERM)
 
 
 def _covered(folder: Path) -> bool:
     return any(_HELD.get(str(p)) == "exclusive" for p in (folder, *folder.parents))
+
+
+def _open_lock(path: Path) -> Optional[int]:
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        if err.errno not in READ_ONLY:
+            raise
+        return None
 
 
 @contextmanager
@@ -230,7 +253,10 @@ def locked(folder: Path, shared: bool = False, wait: bool = False) -> Iterator[N
         return
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / LOCK_FILE
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_lock(path)
+    if fd is None:  # a read-only folder (a shared dataset mount): no process can write it, so none needs the lock
+        yield
+        return
     try:
         mode = fcntl.LOCK_SH if shared else fcntl.LOCK_EX
         try:

@@ -8,9 +8,11 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
+import numpy as np
+
 from reliable_depth import checkpoints
 from reliable_depth.data.scene import CLIPPED_DIR, Scene
-from reliable_depth.io import DataError, file_hash, json_number, read_json, write_json
+from reliable_depth.io import DataError, file_hash, json_number, read_json, write_bytes, write_json
 from reliable_depth.protocol.config import (
     AlignConfig,
     MaskConfig,
@@ -19,7 +21,7 @@ from reliable_depth.protocol.config import (
     ValidationConfig,
 )
 from reliable_depth.protocol.graph import Job, Log, Records, Roots, labelled, output, run_stage
-from reliable_depth.protocol.training import evaluate, train, trainer_config
+from reliable_depth.protocol.training import TIMING_FILE, evaluate, train, trainer_config
 
 
 @dataclass
@@ -58,7 +60,14 @@ class At:
 
 def prior_stage(at: At, cfg: PriorConfig, device: str) -> Dict:
     """Stage 1: raw maps of every image in SCENE/priors/NAME/, keyed by the network's identity and the images."""
-    from reliable_depth.prior import network_identity, prior_key, reusable_prior_key, run_prior, scene_images
+    from reliable_depth.prior import (
+        network_identity,
+        prior_key,
+        reusable_prior_key,
+        run_prior,
+        same_network,
+        scene_images,
+    )
 
     root, name = at.scene.root, cfg.folder_name()
     folder = at.scene.prior_dir(name)
@@ -76,10 +85,12 @@ def prior_stage(at: At, cfg: PriorConfig, device: str) -> Dict:
         else:
             for m in job.stale:  # recomputed below (run_prior computes the maps that are not there)
                 m.unlink(missing_ok=True)
-            reusable = reusable_prior_key(root, name, identity) is not None
-            if not reusable or not all(m.is_file() for m in maps):
+            if reusable_prior_key(root, name, identity) is None or not all(m.is_file() for m in maps):
+                # The same network's maps of unchanged images are kept (run_prior keys each map on its image's
+                # sha1); only another network's folder is overwritten.
+                other = (folder / "prior.json").exists() and not same_network(root, name, identity)
                 at.log(f"       prior: {cfg.backend} into {folder}")
-                run_prior(root, cfg.setup(device), name, overwrite=not reusable and (folder / "prior.json").exists())
+                run_prior(root, cfg.setup(device), name, overwrite=other)
         return {"name": name, "sense": read_json(folder / "prior.json")["sense"]}, maps
 
     return at.run("prior", build, settings=identity, reads=labelled(root, images, "scene:"))
@@ -101,6 +112,7 @@ def align_stage(at: At, cfg: AlignConfig, prior: Dict) -> Dict:
     reads = labelled(anchors, [anchors / f"{s}.npy" for s in stems], "anchors:")
 
     def build(job: Job):
+        check_sizes(scene, stems, anchors)
         folder_name = scene.aligned_dir_name(job.key[:12])
         o = cfg.run(scene.root, prior["name"], folder_name)["overall"]
         if not o["frames_ok"]:
@@ -112,6 +124,25 @@ def align_stage(at: At, cfg: AlignConfig, prior: Dict) -> Dict:
         return {**values, "depth_dir": folder_name}, files
 
     return at.run("align", build, settings=cfg, reads=reads, upstream=[prior])
+
+
+def check_sizes(scene: Scene, stems: List[str], anchors: Path) -> None:
+    """Each image is the size of its anchor map (a DataError naming the image otherwise: the alignment would only see
+    a prior map, made at the image's size, that does not match the anchors)."""
+    from PIL import Image
+
+    images = {p.stem: p for p in scene.all_images()}
+    for stem in stems:
+        if stem not in images:
+            continue
+        with Image.open(images[stem]) as image:
+            width, height = image.size
+        shape = np.load(anchors / f"{stem}.npy", mmap_mode="r").shape[:2]
+        if shape != (height, width):
+            raise DataError(
+                f"{images[stem]}: image is {width}x{height} but its anchor map {anchors / (stem + '.npy')} is "
+                f"{shape[1]}x{shape[0]} (replaced or re-prepared at another size?)"
+            )
 
 
 def train_stage(
@@ -133,7 +164,8 @@ def train_stage(
     if cfg.method == "splatfacto-masked" and cfg.init == "lidar":
         files += scene.seed_points()
     reads = {**labelled(scene.root, files, "scene:"), **at.images("train")}
-    settings = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name != "save_every"}  # saving: same model
+    # How often it saves and how many set-aside trainings it keeps: the same model.
+    settings = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("save_every", "keep_stale")}
     if lam is not None:
         settings.update(lam=lam, model=model or {})
         reads.update(at.depth(depth_dir, "train"))
@@ -143,16 +175,24 @@ def train_stage(
     config_depth_dir = config.pipeline.datamanager.dataparser.depth_dir  # what its evaluation loads
 
     def build(job: Job):
-        config_path = train(config, job.key, job.stale, at.log)
+        timing = Path(config.get_base_dir()) / TIMING_FILE
+        before = timing.read_bytes() if job.stale and timing.is_file() else None
+        config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale)
         ckpt = checkpoints.final(config_path, cfg.iters)
         if not ckpt.exists():
             raise RuntimeError(f"{ckpt}: training ended without its final checkpoint")
+        recorded = (at.records.get(stage) or {}).get("files", {})
+        if before is not None and recorded.get(Roots(at.records.folder, scene.root).label(ckpt)) == file_hash(ckpt):
+            # The retrain reproduced the recorded model: its record (result.json's speed) stays the one that made it.
+            write_bytes(timing, before)
         return {"config": at.rel(config_path), "checkpoint": at.rel(ckpt), "depth_dir": config_depth_dir}, [ckpt]
 
     record = at.run(stage, build, settings, reads)
-    if at.records.writable and checkpoints.repair_run_config(output(record, "config"), scene.root):
-        at.log(f"       {record['config']}: paths and load_step brought up to date (ns-eval / ns-viewer read them)")
-    return record
+    if at.records.writable and checkpoints.repair_run_config(output(record, "config"), scene.root, config_depth_dir):
+        at.log(f"       {record['config']}: paths, prior folder and load_step brought up to date (ns-eval reads them)")
+    # A skipped training's record names the alignment folder it was trained from; its maps of the training views are
+    # the current folder's by content (they are in the key), so it is the current folder that its evaluation reads.
+    return {**record, "depth_dir": config_depth_dir}
 
 
 def eval_stage(at: At, stage: str, trained: Dict, out_dir: Path) -> Dict:
@@ -184,6 +224,29 @@ def result_stage(at: At, stage: str, record: Dict, evaluation: Dict, path: Path)
     return at.run(stage, build, settings=record, upstream=[evaluation])
 
 
+def render_stage(at: At, rgb: Dict, split: str) -> None:
+    """The RGB-only model's renders of a split's views (SCENE/renders/<checkpoint sha>/<split>/<stem>.npz: per-pixel
+    photometric error and z-depth), which the masks, tau auto and the validation are cut from: an output recorded with
+    its hashes, so a damaged render is rendered again instead of becoming a mask. Renders are a function of the
+    checkpoint and the images, which their readers' keys already hold, so the readers run after this stage has made
+    them current and do not key on them."""
+    from reliable_depth.masks import render_views
+
+    ckpt = output(rgb, "checkpoint")
+
+    def build(job: Job):
+        for path in job.stale:  # render_views renders every view whose file is missing
+            path.unlink(missing_ok=True)
+        folder = at.scene.renders_dir(file_hash(ckpt)[:16])
+        files = at.scene.per_view(folder / split, split, ".npz")
+        if not all(f.is_file() for f in files):  # (a sweep's jobs find the baseline's renders: no model load)
+            folder = render_views(output(rgb, "config"), split)[0]
+        return {"folder": os.path.relpath(folder, at.scene.root)}, at.scene.per_view(folder / split, split, ".npz")
+
+    reads = {"checkpoint": ckpt, **at.images(split)}
+    at.run(f"render_{split}", build, reads=reads, upstream=[rgb])
+
+
 def mask_name(method: str, cfg: MaskConfig, key: str) -> str:
     seed = f"-seed{cfg.seed}" if cfg.kind == "random" else ""
     return f"{method}-{cfg.kind}-tau{float(cfg.tau):g}{seed}-{key[:10]}"
@@ -198,6 +261,7 @@ def mask_stage(at: At, stage: str, cfg: MaskConfig, method: str, rgb: Dict, dept
 
     scene = at.scene
     ckpt = output(rgb, "checkpoint")
+    render_stage(at, rgb, "train")
     reads = {"checkpoint": ckpt, **at.images("train")}
     if cfg.kind == "dim":
         reads.update(at.depth(depth_dir, "train"))
@@ -229,6 +293,7 @@ def auto_tau_stage(at: At, cfg: ValidationConfig, rgb: Dict, depth_dir: str) -> 
     if scene.ground_truth_dir() is None:
         raise DataError(f"{scene.root}: tau auto needs ground-truth depth ({scene.lidar_dir.name}/) for every image")
     ckpt = output(rgb, "checkpoint")
+    render_stage(at, rgb, "train")
     reads = {"checkpoint": ckpt, **at.images("train"), **at.depth(depth_dir, "train"), **at.ground_truth("train")}
     settings = {"grid": cfg.auto_grid, "min_coverage": cfg.auto_min_coverage}
 
@@ -280,6 +345,7 @@ def validate_stage(
     scene = at.scene
     has_gt = scene.ground_truth_dir() is not None
     ckpt = output(rgb, "checkpoint")
+    render_stage(at, rgb, cfg.split)
     reads = {"checkpoint": ckpt, **at.images(cfg.split)}
     if has_gt:
         reads.update({**at.depth(depth_dir, cfg.split), **at.ground_truth(cfg.split)})

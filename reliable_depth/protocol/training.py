@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
@@ -15,6 +16,7 @@ from reliable_depth.protocol.config import TrainConfig
 from reliable_depth.protocol.graph import Log
 
 TRAIN_KEY_FILE = "train_key.json"
+TIMING_FILE = "timing.json"
 
 
 def trainer_config(
@@ -101,22 +103,74 @@ def own_event_writers() -> Iterator[None]:
         writer.EVENT_STORAGE.clear()
 
 
-def _claim(out_dir: Path, key: str, log: Log) -> None:
-    """out_dir is this key's: a folder trained under another key is moved aside to out_dir.stale-<its key>."""
+STALE = ".stale-"
+"""A model folder trained under another key is set aside as <folder>.stale-<its key[:10]>."""
+
+
+def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2) -> None:
+    """out_dir is this key's: a folder trained under another key is set aside to out_dir.stale-<its key>; a folder
+    this key set aside earlier comes back (its training resumes instead of starting over); beyond the newest
+    `keep_stale` set-aside folders, the older ones are deleted."""
     key_file = out_dir / TRAIN_KEY_FILE
     if out_dir.exists() and any(out_dir.iterdir()):
-        old = read_json(key_file).get("key") if key_file.exists() else "unkeyed"
+        old = _folder_key(out_dir)
         if old != key:
-            stale = out_dir.with_name(f"{out_dir.name}.stale-{old[:10]}")
-            n = 1
-            while stale.exists():
-                stale, n = out_dir.with_name(f"{out_dir.name}.stale-{old[:10]}-{n}"), n + 1
+            stale = out_dir.with_name(f"{out_dir.name}{STALE}{old[:10]}")
+            if stale.exists():  # an older set-aside of the same key: this one went further
+                shutil.rmtree(stale)
             os.replace(out_dir, stale)
+            os.utime(stale)  # its time is when it was set aside: the newest set-aside are kept
             log(f"       {out_dir} held a training of another key ({old[:10]}); moved to {stale.name}")
+    mine = out_dir.with_name(f"{out_dir.name}{STALE}{key[:10]}")
+    if not (out_dir.exists() and any(out_dir.iterdir())) and mine.is_dir() and _folder_key(mine) == key:
+        if out_dir.exists():
+            out_dir.rmdir()
+        os.replace(mine, out_dir)
+        log(f"       {mine.name} is a training of this key: taken back, it resumes from its newest checkpoint")
+    _prune_stale(out_dir, keep_stale, log)
     write_json(key_file, {"key": key})
 
 
-def train(config, key: str, stale: List[Path] = (), log: Log = print) -> Path:
+def _folder_key(folder: Path) -> str:
+    path = folder / TRAIN_KEY_FILE
+    try:
+        return str(read_json(path).get("key", "unkeyed")) if path.exists() else "unkeyed"
+    except DataError:
+        return "unkeyed"
+
+
+def stale_folders(out_dir: Path) -> List[Path]:
+    """The set-aside trainings beside out_dir, newest first."""
+    found = [p for p in out_dir.parent.glob(f"{out_dir.name}{STALE}*") if p.is_dir()]
+    return sorted(found, key=lambda p: p.stat().st_mtime_ns, reverse=True)
+
+
+def _prune_stale(out_dir: Path, keep: int, log: Log) -> None:
+    for old in stale_folders(out_dir)[max(0, keep) :]:
+        shutil.rmtree(old)
+        log(f"       {old.name} removed (train.keep_stale {keep}: only the newest set-aside trainings are kept)")
+
+
+def clean(run: Path) -> List[Path]:
+    """What `reliable-depth clean RUN` removes below a run or sweep folder: set-aside trainings (*.stale-*), torn
+    checkpoints and temporary files of killed saves. Returns the removed paths."""
+    from reliable_depth.trainer import TMP_DIR
+
+    run = Path(run)
+    if not run.is_dir():
+        raise DataError(f"{run}: run folder not found")
+    found = [p for p in run.rglob(f"*{STALE}*") if p.is_dir() and STALE in p.name]
+    found += [p for p in run.rglob(checkpoints.TORN_DIR) if p.is_dir()]
+    found += [p for p in run.rglob(f"{TMP_DIR}/*.tmp") if p.is_file()]
+    removed = []
+    for path in sorted(set(found)):
+        if path.exists():  # not already gone with a folder above it
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+            removed.append(path)
+    return removed
+
+
+def train(config, key: str, stale: List[Path] = (), log: Log = print, keep_stale: int = 2) -> Path:
     """Train a TrainerConfig (from `trainer_config`), or resume the same key's run from its newest readable
     checkpoint; returns the run's config.yml.
 
@@ -131,7 +185,7 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print) -> Path:
 
     register_prebuilt_gsplat()
     out_dir = Path(config.output_dir) / config.experiment_name
-    _claim(out_dir, key, log)
+    _claim(out_dir, key, log, keep_stale)
     base = Path(config.get_base_dir())
     for path in stale:
         if path.is_file() and path.parent == base / checkpoints.MODELS_DIR:
@@ -163,7 +217,7 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print) -> Path:
 
     if torch.cuda.is_available() and config.machine.device_type == "cuda":
         seconds["peak_gpu_memory_bytes"] = int(torch.cuda.max_memory_allocated())
-    write_json(base / "timing.json", seconds)
+    write_json(base / TIMING_FILE, seconds)
     return base / "config.yml"
 
 
