@@ -190,6 +190,9 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print, keep_stale
     for path in stale:
         if path.is_file() and path.parent == base / checkpoints.MODELS_DIR:
             checkpoints.set_aside(path, "differs from the recorded checkpoint", log)
+    from reliable_depth.trainer import TMP_DIR, remove_orphans
+
+    remove_orphans(base / TMP_DIR)  # what a save killed in an earlier process left (its next save would too)
     found = checkpoints.resumable_steps(base, log)
     iters = config.max_num_iterations
     if found and found[-1] >= iters - 1:
