@@ -26,7 +26,7 @@ from benchmarks.common import spawn_worker
 REPO = Path(__file__).resolve().parents[1]
 
 
-def capture(path: Path, size: str, work: Path) -> None:
+def capture(path: Path, size: str, work: Path, init: str = "random10k") -> None:
     """Train the cpu_step recipe to its first timed step and save the compositing inputs of the next one."""
     import torch
 
@@ -36,7 +36,7 @@ def capture(path: Path, size: str, work: Path) -> None:
 
     scene = build_scene(work / f"scene_ds{SIZES[size]}", SIZES[size])
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = make_trainer(scene, "random10k", Path(tmp) / "run")
+        trainer = make_trainer(scene, init, Path(tmp) / "run")
         for i in range(5):
             run_iteration(trainer, FIRST_STEP + i)
         seen = {}
@@ -121,6 +121,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", default="/work/wt-base", help="the old side's tree (a checkout of the baseline commit)")
     ap.add_argument("--size", default="621x187")
+    ap.add_argument("--init", default="random10k", help="cpu_step's init: random10k, or lidar60k (small Gaussians)")
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
@@ -130,10 +131,11 @@ def main(argv=None) -> int:
     if args.worker:
         print(json.dumps(worker(json.loads(args.worker))))
         return 0
-    inputs = args.work / f"composite_inputs_{args.size}.pt"
+    suffix = "" if args.init == "random10k" else f"_{args.init}"
+    inputs = args.work / f"composite_inputs_{args.size}{suffix}.pt"
     if not inputs.exists():
         args.work.mkdir(parents=True, exist_ok=True)
-        capture(inputs, args.size, args.work)
+        capture(inputs, args.size, args.work, args.init)
     trees = {"old": Path(args.old), "new": REPO}
     records = []
     for r in range(args.rounds):

@@ -45,6 +45,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 from benchmarks.common import run_iteration, spawn_worker
 
@@ -387,7 +388,7 @@ def worker_long(job: dict) -> dict:
     trainer = make_trainer(Path(job["scene"]), job["init"], Path(job["tmp"]) / "run", job["seed"], False, job["iters"],
                            job["loss"])  # fmt: skip
     model = trainer.pipeline.model
-    rec = {"seconds_all": [], "downscale": [], "gaussians": [], "rss_mib": []}
+    rec = {"seconds_all": [], "cpu_seconds_all": [], "downscale": [], "gaussians": [], "rss_mib": []}
     step = 0
     _say({"ready": True})
     for line in sys.stdin:
@@ -395,15 +396,16 @@ def worker_long(job: dict) -> dict:
         if n <= 0:
             break
         for _ in range(n):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             run_iteration(trainer, step)
             rec["seconds_all"].append(time.perf_counter() - t)
+            rec["cpu_seconds_all"].append(time.process_time() - c)
             rec["downscale"].append(int(model._get_downscale_factor()))
             rec["gaussians"].append(int(model.num_points))
             step += 1
         rec["rss_mib"].append([step, rss_mib()])
         _say({"step": step, "gaussians": rec["gaussians"][-1], "chunk_s": round(sum(rec["seconds_all"][-n:]), 2)})
-    rec.update(steps=step, seconds_total=sum(rec["seconds_all"]))
+    rec.update(steps=step, seconds_total=sum(rec["seconds_all"]), cpu_seconds_total=sum(rec["cpu_seconds_all"]))
     rec["peak_rss_mib_training"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if job.get("eval"):
         t = time.perf_counter()
@@ -426,7 +428,8 @@ def worker_train(job: dict) -> dict:
     try:
         from reliable_depth.protocol.training import evaluate, train
 
-        config = train(training_config(scene, init, iters, out, seed, full_res=False), "cpu_step", log=_quiet)
+        loss = job.get("loss", "inverse-l1")
+        config = train(training_config(scene, init, iters, out, seed, False, loss), "cpu_step", log=_quiet)
     except ImportError:  # the old tree: train(TrainSettings, folder)
         from reliable_depth.pipeline import evaluate, train
 
@@ -450,6 +453,7 @@ def worker(job: dict) -> dict:
 
     start = os.getloadavg()
     fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train,
+          "jobs": worker_train,
           "trajectory": worker_trajectory, "long": worker_long}  # fmt: skip
     fn = fn[job["phase"]]
     rec = fn(job)
@@ -464,8 +468,8 @@ def worker(job: dict) -> dict:
 # ---------------------------------------------------------------------------------------------- driver side
 
 
-def old_tree(commit: str, where: Path) -> Path:
-    """A detached `git worktree` of the commit (reused when it is there): the old side's checkout."""
+def commit_tree(commit: str, where: Path) -> Path:
+    """A detached `git worktree` of the commit (reused when it is there): a side's checkout."""
     dest = where / f"old_{commit}"
     if not (dest / "reliable_depth").is_dir():
         where.mkdir(parents=True, exist_ok=True)
@@ -473,8 +477,15 @@ def old_tree(commit: str, where: Path) -> Path:
     return dest
 
 
-def _worker_env(tree: Path) -> dict:
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
+old_tree = commit_tree  # the name benchmarks.kernel_check imports
+
+
+def _worker_env(tree: Path, threads: Optional[int] = None) -> dict:
+    """The side's tree first on the path; with `threads`, OMP_NUM_THREADS (torch's and the kernels' threads)."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
+    if threads:
+        env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    return env
 
 
 def _await(proc) -> dict:
@@ -485,23 +496,24 @@ def _await(proc) -> dict:
     raise RuntimeError(f"lockstep worker ended (exit {proc.wait()}); see its log")
 
 
-def lockstep(jobs: dict, trees: dict, limits: dict, chunk: int, work: Path) -> dict:
+def lockstep(jobs: dict, trees: dict, limits: dict, chunk: int, work: Path, threads: Optional[int] = None,
+             deadline: Optional[float] = None) -> dict:  # fmt: skip
     """Run the sides' `long` workers taking turns: `chunk` steps of one while the other waits (blocked on a read, no
-    CPU), who goes first alternating each turn, each side until its step limit; the machine's drift is shared.
-    Returns each side's record."""
+    CPU), who goes first alternating each turn, each side until its step limit or, after `deadline` (time.time()),
+    the turn it is in; the machine's drift is shared. Returns each side's record."""
     procs, logs = {}, {}
     for side, job in jobs.items():
         tmp = Path(tempfile.mkdtemp(dir=work))
         logs[side] = open(tmp / "worker.log", "w")  # noqa: SIM115 - closed below
         procs[side] = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(dict(job, tmp=str(tmp)))],
-            env=_worker_env(trees[side]), cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            env=_worker_env(trees[side], threads), cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             stderr=logs[side], text=True,
         )  # fmt: skip
     for proc in procs.values():
         _await(proc)
     done, turn = dict.fromkeys(jobs, 0), 0
-    while any(done[s] < limits[s] for s in jobs):
+    while any(done[s] < limits[s] for s in jobs) and (deadline is None or time.time() < deadline):
         said = {}
         for side in list(jobs) if turn % 2 == 0 else list(jobs)[::-1]:
             n = min(chunk, limits[side] - done[side])
@@ -568,6 +580,70 @@ def _records(out: Path, phase: str) -> list:
 def _head(columns: list, align: str) -> list:
     """A Markdown table's header and rule; align: one character per column, l or r."""
     return ["| " + " | ".join(columns) + " |", "|" + "".join("---|" if a == "l" else "---:|" for a in align)]
+
+
+LONG_WINDOWS = ((0, 1000), (1000, 2000), (2000, 3000), (3000, 5000), (5000, 7500), (7500, 10000))
+"""Windows of the schedule at 10,000 steps: a quarter, then half resolution, full resolution while densifying
+(to 5000), then the fixed count."""
+
+
+def long_tables(recs: list) -> list:
+    """The `long` phase: seconds per step by window of the schedule, old and new (old: its prefix), the Gaussian count
+    at each window's end, and per record its totals."""
+    if not recs:
+        return []
+    side = {s: [r for r in recs if r["side"] == s] for s in ("old", "new")}
+    cols = ["steps", "old s / step", "new s / step", "speed-up", "Gaussians at the end (new)", "downscale (new)"]
+    lines = ["", *_head(cols, "lrrrrl")]
+    for a, b in LONG_WINDOWS:
+        med = {s: [x for r in side[s] for x in r["seconds_all"][a:b]] for s in side}
+        med = {s: statistics.median(v) if v else None for s, v in med.items()}
+        new = [r for r in side["new"] if len(r["seconds_all"]) >= b]
+        if med["new"] is None:
+            continue
+        old = f"{med['old']:.4f}" if med["old"] else ""
+        ratio = f"{med['old'] / med['new']:.1f}x" if med["old"] else ""
+        count = statistics.median(r["gaussians"][b - 1] for r in new) if new else ""
+        ds = sorted({d for r in side["new"] for d in r["downscale"][a:b]})
+        lines.append(f"| {a}-{b - 1} | {old} | {med['new']:.4f} | {ratio} | {count} | {ds} |")
+    cols = ["seed", "side", "steps", "seconds (steps)", "peak RSS (MiB)", "max Gaussians", "test PSNR", "load avg"]
+    lines += ["", *_head(cols, "rlrrrrrl")]
+    for r in recs:
+        psnr = f"{r['psnr']:.3f}" if r.get("psnr") is not None else ""
+        lines.append(
+            f"| {r['seed']} | {r['side']} | {r['steps']} | {r['seconds_total']:.1f} | "
+            f"{r['peak_rss_mib_training']:.0f} | {max(r['gaussians'])} | {psnr} | "
+            f"{r['load_average_before'][0]:.1f}-{r['load_average_after'][0]:.1f} |"
+        )
+    return lines + profile_table([r for r in recs if "profile" in r])
+
+
+def profile_table(recs: list) -> list:
+    """The end states' profiles (ms, median wall of each part timed alone), one column per record."""
+    if not recs:
+        return []
+    heads = [f"{r['side']} seed {r['seed']}, step {r['steps']}, {r['profile']['gaussians']} Gaussians" for r in recs]
+    lines = ["", *_head(["ms (median wall)", *heads], "l" + "r" * len(recs))]
+    for key, label in PROFILE_ROWS:
+        cells = [f"{1000 * r['profile'][key]['wall']:.1f}" if key in r["profile"] else "" for r in recs]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + ["| intersections | " + " | ".join(str(r["profile"]["intersections"]) for r in recs) + " |"]
+
+
+def jobs_table(recs: list) -> list:
+    """The `jobs` phase: trainings per hour by layout."""
+    if not recs:
+        return []
+    cols = ["jobs x threads", "iterations", "wall (s)", "trainings / h", "per training (s)", "test PSNR (seed)", "load"]
+    lines = ["", *_head(cols, "lrrrrll")]
+    for r in recs:
+        each = ", ".join(f"{x['seconds_total']:.0f}" for x in r["runs"])
+        psnr = ", ".join(f"{x['psnr']:.3f} ({x['seed']})" for x in r["runs"])
+        lines.append(
+            f"| {r['layout']} | {r['iters']} | {r['wall_seconds']:.0f} | {r['trainings_per_hour']:.1f} | {each} | "
+            f"{psnr} | {r['load_average_before'][0]:.1f}-{r['load_average_after'][0]:.1f} |"
+        )
+    return lines
 
 
 def tables(out: Path) -> str:
@@ -645,6 +721,7 @@ def tables(out: Path) -> str:
             total = {s: statistics.median(r["seconds_total"] for r in side[s]) for s in side}
             lines.append(f"\nwhole training (median over rounds): old {total['old']:.1f} s, new {total['new']:.1f} s, "
                          f"{total['old'] / total['new']:.1f}x")  # fmt: skip
+    lines += long_tables(_records(out, "long")) + jobs_table(_records(out, "jobs"))
     recs = _records(out, "sensitivity")
     if recs:
         lines += ["", *_head(["seed", "as is: test PSNR", "first camera nudged: test PSNR", "difference (dB)"], "rrrr")]
@@ -674,14 +751,55 @@ def run_long(args, trees: dict, sides: list) -> None:
                 "seed": seed,
                 "loss": RECIPE_LOSS,
                 "repeats": 5,
-                "eval": limits[side] == args.iters,
+                "eval": side == "new" or limits[side] == args.iters,
                 "profile": not args.no_profile,
             }  # fmt: skip
             for side in sides
         }
-        for side, rec in lockstep(jobs, trees, {s: limits[s] for s in sides}, args.chunk, args.work).items():
+        steps = {s: limits[s] for s in sides}
+        deadline = time.time() + args.deadline_s if args.deadline_s else None
+        for side, rec in lockstep(jobs, trees, steps, args.chunk, args.work, args.threads, deadline).items():
             records.append({"side": side, "seed": seed, "commit": _commit(trees[side]), **rec})
             save(args.out / "cpu_step_long.json", {"machine": machine(), "old_commit": args.old, "records": records})
+
+
+def run_jobs(args, tree: Path) -> None:
+    """The `jobs` phase: trainings per hour of the recipe on this machine for each layout JOBSxTHREADS of
+    --layouts: that many trainings at once (the next --seeds), each a real training and evaluation through the
+    protocol (what a sweep job runs) with OMP_NUM_THREADS = THREADS; layouts in the order given."""
+    scene = build_scene(args.work / "scene_recipe_ds1", 1, **RECIPE_ALIGN)
+    seeds, records = [int(x) for x in args.seeds.split(",")], []
+    for layout in args.layouts.split(","):
+        jobs, threads = (int(x) for x in layout.split("x"))
+        mine, seeds = seeds[:jobs], seeds[jobs:] + seeds[:jobs]
+        load, t = os.getloadavg(), time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=args.work) as tmp:
+            procs = [_spawn_train(tree, scene, seed, args.iters, threads, Path(tmp) / str(seed)) for seed in mine]
+            runs = [dict(_finish(proc), seed=seed) for proc, seed in zip(procs, mine)]
+        wall = time.perf_counter() - t
+        records.append({
+            "layout": layout, "jobs": jobs, "threads": threads, "iters": args.iters, "wall_seconds": wall,
+            "trainings_per_hour": 3600 * jobs / wall, "runs": runs, "load_average_before": load,
+            "load_average_after": os.getloadavg(), "commit": _commit(tree),
+        })  # fmt: skip
+        print(json.dumps({k: v for k, v in records[-1].items() if k != "runs"}), flush=True)
+        save(args.out / "cpu_step_jobs.json", {"machine": machine(), "records": records})
+
+
+def _spawn_train(tree: Path, scene: Path, seed: int, iters: int, threads: int, tmp: Path):
+    job = {"phase": "jobs", "side": "new", "size": "621x187", "init": "random10k", "scene": str(scene), "iters": iters,
+           "seed": seed, "loss": RECIPE_LOSS, "tmp": str(tmp)}  # fmt: skip
+    tmp.mkdir(parents=True)
+    env = _worker_env(tree, threads)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(job)]
+    return subprocess.Popen(cmd, env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc) -> dict:
+    out, err = proc.communicate()
+    if proc.returncode != 0:
+        raise RuntimeError(f"training failed:\n{err[-4000:]}")
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def _commit(tree: Path) -> str:
@@ -696,6 +814,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results")
     ap.add_argument("--phases", default="profile,steps,train")
     ap.add_argument("--old", default=OLD_COMMIT, help="commit of the old side ('none': new side only)")
+    ap.add_argument("--new", help="commit of the new side (default: this checkout as it is)")
     ap.add_argument("--sides", default="old,new")
     ap.add_argument("--sizes", default=",".join(SIZES))
     ap.add_argument("--inits", default=",".join(INITS))
@@ -708,6 +827,9 @@ def main(argv=None) -> int:
     ap.add_argument("--old-steps", type=int, default=3000, help="long phase: the old side's steps (a prefix)")
     ap.add_argument("--chunk", type=int, default=100, help="long phase: steps per turn of a side")
     ap.add_argument("--no-profile", action="store_true", help="long phase: no profile of the end state")
+    ap.add_argument("--threads", type=int, help="long phase: OMP_NUM_THREADS of both sides (default: inherited)")
+    ap.add_argument("--deadline-s", type=float, help="long phase: end both sides (PSNR, profile) after this long")
+    ap.add_argument("--layouts", default="1x2,2x1", help="jobs phase: JOBSxTHREADS, each run once, in this order")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
     ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -720,14 +842,17 @@ def main(argv=None) -> int:
         return 0
     args.work.mkdir(parents=True, exist_ok=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    trees = {"new": REPO}
+    trees = {"new": commit_tree(args.new, args.work) if args.new else REPO}
     if "old" in args.sides.split(","):
-        trees["old"] = old_tree(args.old, args.work)
+        trees["old"] = commit_tree(args.old, args.work)
     sides = [s for s in args.sides.split(",") if s in trees]
     scenes = {size: build_scene(args.work / f"scene_ds{ds}", ds) for size, ds in SIZES.items()}
     for phase in args.phases.split(","):
         if phase == "long":
             run_long(args, trees, sides)
+            continue
+        if phase == "jobs":
+            run_jobs(args, trees["new"])
             continue
         records = []
         cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]

@@ -98,6 +98,7 @@ def sweep_config(scene: Path, output: Path, seeds: List[int], iters: int, n: int
         train=TrainConfig(method="splatfacto-masked", iters=iters, save_every=10**9),
         executor="local-gpus",
         jobs_per_gpu=n,
+        cpu_jobs=n,  # N processes on a machine without a GPU too (each with the cores shared out)
     )
 
 

@@ -135,11 +135,17 @@ class SweepConfig:
     overrides: Dict[str, Dict[str, Any]] = field(default_factory=dict)
     """Per method: {dotted TrainerConfig path: value}, e.g. pipeline.model.num_downscales."""
     executor: Executor = "sequential"
-    """sequential | local-gpus (jobs_per_gpu processes per visible GPU; on a CPU-only machine jobs_per_gpu processes
-    in all) | slurm | submitit-local."""
+    """sequential | local-gpus (jobs_per_gpu processes per visible GPU; on a CPU-only machine cpu_jobs processes of
+    cpu_threads threads each) | slurm | submitit-local."""
     jobs_per_gpu: Union[int, Literal["auto"]] = 1
     """Trainings at once on each GPU (local-gpus, slurm array tasks); auto: from the card's free memory and the
     first baseline's measured peak, never oversubscribing."""
+    cpu_jobs: Union[int, Literal["auto"]] = "auto"
+    """local-gpus on a machine without a GPU: trainings at once. auto: one per core (os.cpu_count()), or jobs_per_gpu
+    where that is set above 1 (its meaning on a CPU before this field). One per core with one thread each is the
+    fastest layout measured on the 2-core CPU (docs/benchmarks.md, "Sweep throughput on the CPU")."""
+    cpu_threads: Union[int, Literal["auto"]] = "auto"
+    """Threads of each CPU training (its OMP_NUM_THREADS); auto: the cores shared out, max(1, cores // cpu_jobs)."""
     slurm: SlurmSpec = field(default_factory=SlurmSpec)
     """Slurm settings for executor slurm."""
 
@@ -177,8 +183,10 @@ class SweepConfig:
             raise DataError(
                 f"{where}.inits: lidar applies to splatfacto-masked only (mipnerf360-masked has no seed points)"
             )
-        if self.jobs_per_gpu != "auto" and self.jobs_per_gpu < 1:
-            raise DataError(f"{where}.jobs_per_gpu: {self.jobs_per_gpu!r} is not a positive integer or auto")
+        for key in ("jobs_per_gpu", "cpu_jobs", "cpu_threads"):
+            value = getattr(self, key)
+            if value != "auto" and value < 1:
+                raise DataError(f"{where}.{key}: {value!r} is not a positive integer or auto")
         if self.ablation is not None:
             a = self.ablation
             if not 0 < a.tau < 1:
@@ -417,7 +425,22 @@ def _raise_failures(failures) -> None:
         raise JobFailures(f"{len(failures)} job(s) failed:\n{lines}")
 
 
-def _spawn(cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple) -> Tuple[subprocess.Popen, Any, Path]:
+def cpu_layout(cfg: SweepConfig) -> Tuple[int, int]:
+    """(trainings at once, threads each) of local-gpus on a machine without a GPU, from the core count."""
+    cores = os.cpu_count() or 1
+    if cfg.cpu_jobs != "auto":
+        jobs = int(cfg.cpu_jobs)
+    elif cfg.jobs_per_gpu != "auto" and cfg.jobs_per_gpu > 1:
+        jobs = int(cfg.jobs_per_gpu)
+    else:
+        jobs = cores
+    threads = max(1, cores // jobs) if cfg.cpu_threads == "auto" else int(cfg.cpu_threads)
+    return jobs, threads
+
+
+def _spawn(
+    cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple, threads: Optional[int] = None
+) -> Tuple[subprocess.Popen, Any, Path]:
     folder = Path(job.run or job.baseline)
     folder.mkdir(parents=True, exist_ok=True)
     spec = folder / "job.json"
@@ -425,6 +448,8 @@ def _spawn(cfg: SweepConfig, job: Job, device: Optional[str], masks: Tuple) -> T
     env = dict(os.environ)
     if device is not None:
         env["CUDA_VISIBLE_DEVICES"] = device
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
     log_path = folder / "job.log"
     log_file = open(log_path, "a")  # noqa: SIM115 - closed when the process ends
     proc = subprocess.Popen(
@@ -477,8 +502,14 @@ def run_local(
             update_table(cfg)
             if on_done is not None:
                 on_done(first, ok)
+    threads = None
+    if devices == [None]:
+        per_gpu, threads = cpu_layout(cfg)
     slots = [(d, i) for d in devices for i in range(int(per_gpu))]
-    log(f"[local] {len(slots)} slot(s): {len(devices)} device(s) x {per_gpu}")
+    log(
+        f"[local] {len(slots)} slot(s): {len(devices)} device(s) x {per_gpu}"
+        + (f", {threads} thread(s) each" if threads else "")
+    )
     t_start = time.perf_counter()
     while queue or running:
         if deadline is not None and time.time() > deadline and queue:
@@ -497,7 +528,7 @@ def run_local(
                 break
             queue.remove(ready)
             masks = group_masks(cfg, ready, supervised) if ready.kind == "baseline" else ()
-            proc, f, path = _spawn(cfg, ready, slot[0], masks)
+            proc, f, path = _spawn(cfg, ready, slot[0], masks, threads)
             running[slot] = (ready, proc, f, path, time.perf_counter())
             log(f"[{'gpu' + slot[0] if slot[0] is not None else 'cpu'}.{slot[1]}] {ready.label()}")
         time.sleep(0.5)

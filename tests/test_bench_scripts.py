@@ -294,3 +294,37 @@ def test_the_trajectory_tables_time_the_steps_a_training_takes(tmp_path):
     assert "| 100-199 | 0.3000 | 0.1000 | 3.0x | [1] |" in text
     assert "| 0 | new | 200 | 0.1000 | 0.1000 (150 steps) | 17.5 | 8000 | 1.0 |" in text
     assert "| all | 0.4000 | 0.1000 | 4.0x | [1, 4] |" in text and "old 70.0 s, new 17.5 s, 4.0x" in text
+
+
+def test_the_long_tables_split_the_schedule_and_the_old_prefix(tmp_path):
+    """cpu_step's long phase: seconds per step by window of the 10,000-step schedule, old (a prefix) against new, with
+    the Gaussian count at each window's end; per record its totals and test PSNR (the prefix has none)."""
+    from benchmarks.cpu_step import tables
+
+    def rec(side, steps, seconds, psnr=None):
+        return {"side": side, "seed": 0, "steps": steps, "seconds_all": [seconds] * steps, "downscale": [1] * steps,
+                "gaussians": list(range(1, steps + 1)), "seconds_total": seconds * steps, "psnr": psnr,
+                "peak_rss_mib_training": 1000.0, "load_average_before": [1.0], "load_average_after": [2.0]}  # fmt: skip
+
+    records = [rec("old", 3000, 0.2), rec("new", 10000, 0.05, 16.5)]
+    (tmp_path / "cpu_step_long.json").write_text(json.dumps({"records": records}))
+    text = tables(tmp_path)
+    assert "| 0-999 | 0.2000 | 0.0500 | 4.0x | 1000 | [1] |" in text
+    assert "| 5000-7499 |  | 0.0500 |  | 7500 | [1] |" in text
+    assert "| 0 | new | 10000 | 500.0 | 1000 | 10000 | 16.500 | 1.0-2.0 |" in text
+    assert "| 0 | old | 3000 | 600.0 | 1000 | 3000 |  | 1.0-2.0 |" in text
+
+
+def test_the_cpu_executor_shares_the_cores_out(monkeypatch):
+    """local-gpus without a GPU: one training per core with one thread each by default; an explicit count gets the
+    cores shared out; jobs_per_gpu above 1 keeps its earlier meaning on a CPU."""
+    from reliable_depth.sweep import SweepConfig, cpu_layout
+
+    def layout(**kw):
+        return cpu_layout(SweepConfig(name="s", output="o", scenes=[], **kw))
+
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    assert layout() == (4, 1)
+    assert layout(cpu_jobs=2) == (2, 2) and layout(cpu_jobs=3) == (3, 1)
+    assert layout(jobs_per_gpu=2) == (2, 2)
+    assert layout(cpu_jobs=1, cpu_threads=3) == (1, 3)

@@ -50,10 +50,12 @@ inline __m256 exp_neg8(__m256 s) {
   return _mm256_mul_ps(e, _mm256_castsi256_ps(k));
 }
 
-inline float hsum(__m256 v) {
-  alignas(32) float t[8];
-  _mm256_store_ps(t, v);
-  return ((t[0] + t[1]) + (t[2] + t[3])) + ((t[4] + t[5]) + (t[6] + t[7]));
+// The horizontal sums of eight vectors at once, each added as ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7)): a fixed order
+// (the one a lane-by-lane sum of the stored vector had: the same bits; float addition commutes exactly).
+inline __m256 hsum8(const __m256* v) {
+  const __m256 a = _mm256_hadd_ps(_mm256_hadd_ps(v[0], v[1]), _mm256_hadd_ps(v[2], v[3]));
+  const __m256 b = _mm256_hadd_ps(_mm256_hadd_ps(v[4], v[5]), _mm256_hadd_ps(v[6], v[7]));
+  return _mm256_add_ps(_mm256_permute2f128_ps(a, b, 0x20), _mm256_permute2f128_ps(a, b, 0x31));
 }
 
 struct Gauss {
@@ -286,6 +288,7 @@ void backward_d(const float* xy, const float* con, const float* col, const float
       const int64_t gid = ids[i];
       const Gauss g = gauss_of(xy, con, op, gid, skip_above);
       const uint32_t* const m = reach + 2 * i;  // the forward's
+      if (!(m[0] | m[1])) continue;  // reaches no pixel of the tile: its gradients stay the caller's zeros
       const __m256i rel = _mm256_set1_epi32((int32_t)(i - start));
       __m256 cg[D], lcol[D];
       for (int k = 0; k < D; ++k) {
@@ -341,16 +344,15 @@ void backward_d(const float* xy, const float* con, const float* col, const float
           gys = _mm256_add_ps(gys, gy);
         }
       }
-      float* o = out + i * K;
-      o[0] = hsum(gxs);
-      o[1] = hsum(gys);
-      o[2] = 0.5f * hsum(sxx);
-      o[3] = hsum(sxy);
-      o[4] = 0.5f * hsum(syy);
-      for (int k = 0; k < D; ++k) o[5 + k] = hsum(lcol[k]);
-      o[5 + D] = hsum(sop);
-      o[6 + D] = hsum(sgx);
-      o[7 + D] = hsum(sgy);
+      const __m256 z = _mm256_setzero_ps();
+      __m256 v[16] = {gxs, gys, sxx, sxy, syy, z, z, z, z, z, z, z, z, z, z, z};
+      for (int k = 0; k < D; ++k) v[5 + k] = lcol[k];
+      v[5 + D] = sop, v[6 + D] = sgx, v[7 + D] = sgy;
+      alignas(32) float sums[16];
+      _mm256_store_ps(sums, hsum8(v));
+      if (K > 8) _mm256_store_ps(sums + 8, hsum8(v + 8));
+      sums[2] *= 0.5f, sums[4] *= 0.5f;
+      std::memcpy(out + i * K, sums, K * sizeof(float));
     }
   });
 }
