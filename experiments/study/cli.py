@@ -29,6 +29,7 @@ def _run_parser(sub) -> None:
     r.add_argument("--study", type=Path, default=specs.STUDY)
     r.add_argument("--results", type=Path, default=None, help="committed results (default: the study's folder)")
     r.add_argument("--iters", type=int, default=None, help="override the study's iterations (a smoke run)")
+    _narrowing(r)
     r.add_argument(
         "--selection-from",
         type=Path,
@@ -43,6 +44,11 @@ def _run_parser(sub) -> None:
     r.add_argument("--smoke", action="store_true", help="CPU check of the chain: 2 variants, 2000 random points")
     r.add_argument("--device", default=None, help="train.device of every job (cpu: the CPU path; default: cuda if any)")
     r.add_argument("--max-groups", type=int, default=None, help="at most this many (arm, seed) groups this call")
+
+
+def _narrowing(p) -> None:
+    p.add_argument("--iters-scale", type=float, default=None, help="every length times this (a smoke run: 0.01)")
+    p.add_argument("--folds", type=int, nargs="+", default=None, help="only these folds (a smoke run)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -71,6 +77,7 @@ def parser() -> argparse.ArgumentParser:
     pl.add_argument("--study", type=Path, default=specs.ANSWER)
     pl.add_argument("--stages", nargs="+", default=None)
     pl.add_argument("--iters", type=int, default=None)
+    _narrowing(pl)
     pl.add_argument("--jobs-per-gpu", type=int, default=None)
     pl.add_argument("--smoke", action="store_true")
     return p
@@ -79,6 +86,8 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> None:
     args = parser().parse_args(argv)
     study = specs.load(args.study, getattr(args, "smoke", False))
+    if study["kind"] == "answer":
+        specs.narrow(study, getattr(args, "folds", None), getattr(args, "iters_scale", None))
     kind = study["kind"]
     if getattr(args, "results", None) is None:
         args.results = specs.RESULTS[kind]
@@ -101,6 +110,8 @@ def main(argv: Optional[List[str]] = None) -> None:
 
         if kind == "depth":
             figures.depth_figure(study, args.stage, args.results, args.out)
+        elif specs.several_lengths(study):
+            figures.length_figure(study, args.results, args.out, args.seeds)
         else:
             figures.answer_figure(study, args.results, args.out, args.seeds)
         print(args.out)

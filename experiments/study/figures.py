@@ -93,3 +93,51 @@ def answer_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequenc
     ax.legend(fontsize=8, ncol=3, loc="upper center")
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same-seed differences", fontsize=9)
     save_figure(fig, out)
+
+
+def length_series(rep: Dict) -> Dict[str, Dict[tuple, Dict[int, Dict]]]:
+    """Per arm, per (contrast, test set): the paired PSNR difference at each length (the report's sections)."""
+    out: Dict[str, Dict[tuple, Dict[int, Dict]]] = {}
+    for entry in rep.values():
+        for views, e in (("fold views", entry), ("between frames", entry.get("between"))):
+            for a, b in (e or {}).get("pairs", []):
+                p = e["contrasts"].get(f"{a.label} - {b.label} (psnr)")
+                if p is not None and b.kind not in ("high", "random"):
+                    out.setdefault(a.arm, {}).setdefault((f"{a.what} - {b.what}", views), {})[entry["iters"]] = p
+    return out
+
+
+def length_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequence[int]] = None) -> None:
+    """The paired PSNR differences (masked - its global run, masked - RGB-only, global - RGB-only: mean and 95 %
+    t-interval over (fold, seed) pairs) against the number of iterations, one panel per arm; the fold views solid,
+    the between frames dashed."""
+    plt = pyplot()
+    series = length_series(answer_report(study, results, seeds))
+    lengths = sorted({n for arm in series.values() for points in arm.values() for n in points})
+    whats = sorted({what for arm in series.values() for what, _ in arm})
+    fig, axes = plt.subplots(1, max(len(series), 1), figsize=(4.2 * max(len(series), 1), 4), sharey=True, squeeze=False)
+    for ax, (arm, lines) in zip(axes[0], series.items()):
+        for k, ((what, views), points) in enumerate(sorted(lines.items())):
+            xs = sorted(points)
+            shift = 1 + 0.04 * (k - (len(lines) - 1) / 2)  # apart on the log axis, so the intervals do not overlap
+            mean = [points[x]["mean"] for x in xs]
+            err = [
+                [points[x]["mean"] - points[x]["lo"] if points[x]["lo"] is not None else 0 for x in xs],
+                [points[x]["hi"] - points[x]["mean"] if points[x]["hi"] is not None else 0 for x in xs],
+            ]
+            style = "o-" if views == "fold views" else "s--"
+            color = f"C{whats.index(what)}"
+            ax.errorbar([x * shift for x in xs], mean, yerr=err, fmt=style, color=color, capsize=3, ms=4,
+                        label=f"{what} ({views})")  # fmt: skip
+        ax.axhline(0, color="k", lw=0.8)
+        ax.axhline(GOAL_DB, color="grey", lw=0.8, ls=":")
+        ax.set_xscale("log")
+        ax.set_xticks(lengths, [f"{n:,}" for n in lengths])
+        ax.minorticks_off()
+        ax.set_title(arm, fontsize=9)
+        ax.set_xlabel("iterations")
+        ax.legend(fontsize=6, loc="best")
+    axes[0][0].set_ylabel("paired PSNR difference (dB)")
+    n = max((p["n"] for arm in series.values() for pts in arm.values() for p in pts.values()), default=0)
+    fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same (fold, seed) differences (n <= {n})", fontsize=9)
+    save_figure(fig, out)

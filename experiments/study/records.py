@@ -2,7 +2,8 @@
 
 A record is the protocol's public record of one trained model (`RunResult`, its result.json) with what the study adds:
 the machine that trained it, the arm (answer-kind studies), the network and fit of its depth target, its fold and
-the commit. Its length is the RunResult's `iters`. Both studies' files hold these flat, keyed by job.
+the commit, and (studies with `between` / `diagnostics`, experiments/study/extras.py) its metrics on the between
+frames and its diagnostics. Its length is the RunResult's `iters`. Both studies' files hold these flat, keyed by job.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from reliable_depth.decode import decode, to_plain
 from reliable_depth.io import read_json
 from reliable_depth.protocol.run import RunResult
 
-STUDY_FIELDS = ("card", "arm", "prior", "fold", "commit", "job_wall_seconds")
+STUDY_FIELDS = ("card", "arm", "prior", "fold", "commit", "job_wall_seconds", "between", "diagnostics")
 """What the study adds to a RunResult (card: the machine)."""
 _RESULT_FIELDS = {f.name for f in dataclasses.fields(RunResult)}
 
@@ -34,10 +35,19 @@ class Record:
     fold: Optional[int] = None
     commit: Optional[str] = None
     job_wall_seconds: Optional[float] = None
+    between: Optional[Dict] = None
+    """Its metrics on the between frames (extras.between_metrics), beside the fold views' in `metrics`."""
+    diagnostics: Optional[Dict] = None
+    """extras.diagnostics: Gaussian count, the RGB-only model's training-view metrics, the mask's coverage and the
+    prior's error inside vs outside it."""
 
     @property
     def metrics(self) -> Dict:
         return self.result.metrics
+
+    def metrics_of(self, views: str) -> Dict:
+        """The metrics of one test set: "test" (the fold's views) or "between" (the skipped frames; {} if none)."""
+        return self.metrics if views == "test" else (self.between or {})
 
     @property
     def unit(self):
@@ -58,6 +68,7 @@ class Record:
         extra = {"card": self.machine, "arm": self.arm, "prior": self.prior}
         out.update({k: v for k, v in extra.items() if v is not None})
         out.update(fold=self.fold, commit=self.commit, job_wall_seconds=self.job_wall_seconds)
+        out.update({k: v for k, v in (("between", self.between), ("diagnostics", self.diagnostics)) if v is not None})
         return out
 
 
@@ -79,6 +90,8 @@ def from_json(raw: Dict, where: str) -> Record:
         fold=raw.get("fold"),
         commit=raw.get("commit"),
         job_wall_seconds=raw.get("job_wall_seconds"),
+        between=raw.get("between"),
+        diagnostics=raw.get("diagnostics"),
     )
 
 

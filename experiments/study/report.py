@@ -116,28 +116,41 @@ def test_records(study: Dict, results: Path, seeds: Optional[Sequence[int]] = No
 
 def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
     """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior (and length, where the study
-    has several), from the report stages; `seeds`: only these (e.g. the pre-registered 0-4 beside all 10)."""
+    has several: shortest first), from the report stages; `seeds`: only these (e.g. the pre-registered 0-4 beside
+    all 10). Where the records have them, each entry also holds the same on the between frames (`between`) and the
+    diagnostics per row (`diagnostics`)."""
     jobs, twins = test_records(study, results, seeds)
     groups: Dict[tuple, Dict[Row, Dict]] = {}
     for r in jobs.values():
         rows = groups.setdefault((r.arm["prior"], r.result.iters), {})
         rows.setdefault(row_of(r, study.get("paper", {}).get("name")), {})[r.unit] = r
     several = len({n for _, n in groups}) > 1
+    priors = list(study.get("priors", {}))
     report: Dict = {}
-    for (prior, iters), rows in groups.items():
+    for (prior, iters), rows in sorted(groups.items(), key=lambda g: (_index(priors, g[0][0]), g[0][1])):
         entry = report_entry(rows, twins.get((prior, iters), []))
+        models = [r for recs in rows.values() for r in recs.values()]
+        if any(r.between for r in models):
+            entry["between"] = report_entry(rows, [], "between")
+        if any(r.diagnostics for r in models):
+            entry["diagnostics"] = {row.label: diagnostics_cell(rows[row]) for row in sorted(rows, key=Row.order)}
         report[f"{prior}, {iters} iterations" if several else prior] = {"prior": prior, "iters": iters, **entry}
     return report
 
 
-def report_entry(rows: Dict[Row, Dict], twins: list) -> Dict:
+def _index(names: List[str], name: str) -> int:
+    return names.index(name) if name in names else len(names)
+
+
+def report_entry(rows: Dict[Row, Dict], twins: list, views: str = "test") -> Dict:
+    """The rows and contrasts of one test set: "test" (the fold views) or "between" (the skipped frames)."""
     order = sorted(rows, key=Row.order)
-    entry: Dict = {"rows": {row.label: row_cell(rows[row], row) for row in order}, "contrasts": {}}
+    entry: Dict = {"rows": {row.label: row_cell(rows[row], row, views) for row in order}, "contrasts": {}}
     entry["pairs"] = arm_contrasts(order)
     for a, b in entry["pairs"]:
         for m in ("psnr", "depth_abs_rel"):
-            pa = {u: r.metrics[m] for u, r in rows[a].items() if r.metrics.get(m) is not None}
-            pb = {u: r.metrics[m] for u, r in rows[b].items() if r.metrics.get(m) is not None}
+            pa = {u: r.metrics_of(views)[m] for u, r in rows[a].items() if r.metrics_of(views).get(m) is not None}
+            pb = {u: r.metrics_of(views)[m] for u, r in rows[b].items() if r.metrics_of(views).get(m) is not None}
             entry["contrasts"][f"{a.label} - {b.label} ({m})"] = paired(pa, pb)
     entry["goal"] = {
         row.label: goal_verdict(entry, row.label, Row(row.arm, "global").label)
@@ -150,16 +163,47 @@ def report_entry(rows: Dict[Row, Dict], twins: list) -> Dict:
     # where the same job (same settings, same seed) ran under two code digests: do their metrics agree exactly?
     same = sum(all(a.metrics.get(m) == b.metrics.get(m) for m in ("psnr", "ssim")) for a, b in twins)
     entry["code_twins"] = {"jobs": len(twins), "bit_identical": same}
+    if views == "between":
+        entry["frames"] = sorted({(r.between or {}).get("frames") for recs in rows.values() for r in recs.values()},
+                                 key=str)  # fmt: skip
     return entry
 
 
-def row_cell(recs: Dict, row: Row) -> Dict:
-    cell: Dict = {"seeds": sorted(recs)}
+def row_cell(recs: Dict, row: Row, views: str = "test") -> Dict:
+    cell: Dict = {"seeds": sorted(u for u in recs if recs[u].metrics_of(views))}
     for m in ("psnr", "ssim", "depth_abs_rel"):
-        v = np.array([recs[u].metrics.get(m, np.nan) for u in cell["seeds"]], float)
-        cell[m] = {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else float("nan")}
+        v = np.array([recs[u].metrics_of(views).get(m, np.nan) for u in cell["seeds"]], float)
+        mean = float(np.mean(v)) if v.size else float("nan")
+        cell[m] = {"mean": mean, "std": float(np.std(v, ddof=1)) if v.size > 1 else float("nan")}
     cell["chosen_tau"] = [recs[u].result.tau for u in cell["seeds"]] if row.kind == "auto" else None
     cell["prior"] = next(iter(recs.values())).prior
+    return cell
+
+
+DIAGNOSTICS = {
+    "gaussians": ("gaussians",),
+    "train_psnr": ("train_views", "psnr"),
+    "coverage": ("mask", "coverage"),
+    "mae_in": ("mask", "mae_in"),
+    "mae_out": ("mask", "mae_out"),
+    "abs_rel_in": ("mask", "abs_rel_in"),
+    "abs_rel_out": ("mask", "abs_rel_out"),
+}
+"""The plan's diagnostics per row: where each lies in a record's `diagnostics` (extras.diagnostics)."""
+
+
+def diagnostics_cell(recs: Dict) -> Dict:
+    """Mean of each diagnostic over a row's models that have it (None: none has it); `models` / `with`: how many
+    models the row has and how many carry diagnostics."""
+    found = [r.diagnostics for r in recs.values() if r.diagnostics]
+    cell: Dict = {"models": len(recs), "with": len(found)}
+    for name, path in DIAGNOSTICS.items():
+        values = []
+        for d in found:
+            for step in path:
+                d = d.get(step) if isinstance(d, dict) else None
+            values += [d] if isinstance(d, (int, float)) else []
+        cell[name] = float(np.mean(values)) if values else None
     return cell
 
 
@@ -200,8 +244,25 @@ def _heading(name: str, entry: Dict) -> str:
 
 
 def entry_text(name: str, entry: Dict) -> str:
-    """One prior's (and length's) rows, contrasts and goal verdicts, as `show` prints them."""
-    lines = [_heading(name, entry), "| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|"]
+    """One prior's (and length's) rows, contrasts and goal verdicts, as `show` prints them; then, where the records
+    have them, the same on the between frames (the goal is judged on the fold views alone) and the diagnostics."""
+    lines = [_heading(name, entry), *_tables(entry)]
+    for row, g in entry["goal"].items():
+        verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
+        lines.append(
+            f"\ngoal (>= {GOAL_DB} dB over RGB-only and {g['own_global']}, CIs above 0, AbsRel no worse), {row}: {verdict}"
+        )
+    if "between" in entry:
+        frames = ", ".join(str(f) for f in entry["between"]["frames"])
+        lines += [f"\n### {name}: the between frames ({frames} frames the subsample skips; the second test set)\n"]
+        lines += _tables(entry["between"])
+    if "diagnostics" in entry:
+        lines += ["", *diagnostics_lines(name, entry["diagnostics"])]
+    return "\n".join(lines) + "\n"
+
+
+def _tables(entry: Dict) -> List[str]:
+    lines = ["| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|"]
     for row, c in entry["rows"].items():
         cols = " | ".join(f"{c[m]['mean']:.3f} ± {c[m]['std']:.3f}" for m in ("psnr", "ssim", "depth_abs_rel"))
         lines.append(f"| {row} | {len(c['seeds'])} | {cols} |")
@@ -210,12 +271,32 @@ def entry_text(name: str, entry: Dict) -> str:
         ci = f"{p['lo']:+.3f} .. {p['hi']:+.3f}" if p["lo"] is not None else "n/a"
         per = ", ".join(f"{d:+.2f}" for d in p["per_seed"])
         lines.append(f"| {name_} | {p['n']} | {p['mean']:+.3f} | {ci} | {per} |")
-    for row, g in entry["goal"].items():
-        verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
+    return lines
+
+
+def diagnostics_lines(name: str, cells: Dict[str, Dict]) -> List[str]:
+    """The plan's diagnostics per row (means over its models); what no model has is named as missing."""
+
+    def fmt(v, digits=3):
+        return "n/a" if v is None else f"{v:.{digits}f}"
+
+    lines = [
+        f"### {name}: diagnostics (means over the row's models; mask and prior error on the training views)\n",
+        "| row | models | Gaussians | train-view PSNR | mask coverage | prior MAE in / out (m) | AbsRel in / out |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row, c in cells.items():
         lines.append(
-            f"\ngoal (>= {GOAL_DB} dB over RGB-only and {g['own_global']}, CIs above 0, AbsRel no worse), {row}: {verdict}"
+            f"| {row} | {c['with']}/{c['models']} | {fmt(c['gaussians'], 0)} | {fmt(c['train_psnr'])} | "
+            f"{fmt(c['coverage'])} | {fmt(c['mae_in'])} / {fmt(c['mae_out'])} | "
+            f"{fmt(c['abs_rel_in'])} / {fmt(c['abs_rel_out'])} |"
         )
-    return "\n".join(lines) + "\n"
+    short = [row for row, c in cells.items() if c["with"] < c["models"]]
+    lines.append(
+        "\nmissing: " + (f"diagnostics of some models in {', '.join(short)}; " if short else "")
+        + "the 1e-6 m camera nudge (plan: 10,000 iterations, 3 seeds of RGB-only) is not part of these records"
+    )  # fmt: skip
+    return lines
 
 
 def validation_text(study: Dict, results: Path, prior: str) -> str:

@@ -126,6 +126,9 @@ def run_unit(ctx: Context, unit: Unit, book: StageFile, sel: Dict, others: Dict[
             key = unit.key(job.label())
             if key in others and not book.has(key):
                 book.put(key, others[key])
+            if book.has(key):  # finished in an earlier call: its extras if they are missing or of another checkpoint
+                add_extras(ctx, book, key, Path(job.run or job.baseline), job.kind == "baseline")
+    book.save()
     pending = pending_groups(ctx, unit, book, plans)
     for cfg, (baselines, supervised) in zip(unit.sweeps, plans):
         todo = [j for j in supervised if j.group() in pending and not book.has(unit.key(j.label()))]
@@ -184,6 +187,7 @@ def recorder(ctx: Context, unit: Unit, book: StageFile, call: Dict):
             arm = unit.arm.record() if unit.arm else None
             prior = records.prior_provenance(Path(job.baseline))
             book.put(key, Record(result, ctx.machine, arm, prior, unit.fold, ctx.commit))
+            add_extras(ctx, book, key, folder, job.kind == "baseline")
             if job.kind == "baseline":
                 ctx.donors.setdefault(donor_key(unit, job), Path(job.baseline))
         else:
@@ -191,6 +195,28 @@ def recorder(ctx: Context, unit: Unit, book: StageFile, call: Dict):
         book.save()
 
     return on_done
+
+
+def add_extras(ctx: Context, book: StageFile, key: str, folder: Path, baseline: bool) -> None:
+    """The study's extras of a finished job's model (extras.py: `between` and `diagnostics`, where the study asks for
+    them) into its record, unless it has them for the model's current checkpoint. A failure is said and left for the
+    next call: the training's record stays as it is."""
+    from experiments.study import extras
+
+    wanted = [name for name in ("between", "diagnostics") if ctx.study.get(name)]
+    job = book.data["jobs"][key]
+    if not wanted or not (folder / "result.json").exists():
+        return
+    try:
+        if all(name in job for name in wanted) and not extras.stale(job, folder):
+            return
+        if "between" in wanted:
+            job["between"] = extras.between_metrics(folder)
+        if "diagnostics" in wanted:
+            job["diagnostics"] = extras.diagnostics(folder, baseline)
+    except Exception as err:  # noqa: BLE001 - an extra must not cost the call its other jobs
+        print(f"[extra] {key}: {type(err).__name__}: {err} (tried again by the next call)")
+    book.dirty = True
 
 
 def donor_key(unit: Unit, job) -> tuple:

@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 from typing import Callable, Dict, Optional, Tuple
 
+from reliable_depth.data.kitti import SplitSpec
 from reliable_depth.io import read_json, write_json
 
 HELD_OUT_POSITIONS = (2, 7)
@@ -47,8 +48,9 @@ def validation_scene(scene: Path, out: Path) -> Path:
 
 def fold_scene(scene: Path, fold: int, out: Path) -> Path:
     """Fold `fold` of a prepared scene: of its sparse frames (train and test, in frame order) every `test_every`-th
-    starting at `fold` is a test view, the rest train. The same scene as `prepare-kitti --test-offset FOLD` (its
-    transforms.json to the byte: the split recorded with its offset), made from the prepared one by a copy."""
+    starting at `fold` is a test view, the rest train; `between_filenames` (prepared with --between) kept as they
+    are. The same scene as `prepare-kitti --test-offset FOLD` (its transforms.json to the byte: the split recorded
+    with its offset), made from the prepared one by a copy."""
     meta = read_json(scene / "transforms.json")
     record = meta.get("reliable_depth", {})
     test_every = record.get("split", {}).get("test_every", SPARSE["test_every"])
@@ -58,7 +60,9 @@ def fold_scene(scene: Path, fold: int, out: Path) -> Path:
     test = frames[fold::test_every]
     split = {"train_filenames": [f for f in frames if f not in test], "val_filenames": test, "test_filenames": test}
     if "split" in record:
-        split["reliable_depth"] = {**record, "split": {**record["split"], "test_offset": fold}}
+        # SplitSpec's own record: its field order (test_offset before between) is prepare-kitti's
+        spec = SplitSpec(**{**record["split"], "test_offset": fold})
+        split["reliable_depth"] = {**record, "split": spec.record()}
     return _copy_scene(scene, out, split)
 
 
@@ -86,22 +90,26 @@ class Scenes:
         return self._made[views, fold]
 
 
-def bundled_scene(out: Path, resolution: str, max_points: Optional[int] = None) -> Path:
-    """The bundled frames prepared here in the sparse split: 621x187 (half) or 310x93 (quarter)."""
+def bundled_scene(out: Path, resolution: str, max_points: Optional[int] = None, between: bool = False) -> Path:
+    """The bundled frames prepared here in the sparse split: 621x187 (half) or 310x93 (quarter); `between`: with the
+    15 frames the subsample skips as a second test set (they also join the pose normalisation, so every fold made
+    from this scene is normalised alike)."""
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
-    from reliable_depth.data.kitti import SplitSpec, prepare_kitti
+    from reliable_depth.data.kitti import prepare_kitti
 
     if not (out / "transforms.json").exists():
         down = {"half": 1, "quarter": 2}[resolution]
         points = max_points or 60_000 // down**2
-        prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, out, SplitSpec(**SPARSE), down, max_points=points)
+        split = SplitSpec(**SPARSE, between=between)
+        prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, out, split, down, max_points=points)
     return out
 
 
 def base_scene(args, study: Dict, work: Path) -> Tuple[Path, str]:
     """The study's scene and its resolution. The depth study: 310x93 prepared here (quarter), 621x187 (half) or the
     full frames from the pack. An answer-kind study: 621x187 from the pack where it holds the priors' maps (GPU
-    machine), else prepared here from the bundled frames (the priors then run here); 310x93 with --smoke."""
+    machine), else prepared here from the bundled frames (the priors then run here); 310x93 with --smoke. A study
+    with `between: true` always prepares its own (scene_RES_between: the pack has no in-between frames)."""
     from benchmarks.scenes import prepare_half_scene, unpack_scene
 
     packed = Path(args.packed)
@@ -114,6 +122,8 @@ def base_scene(args, study: Dict, work: Path) -> Tuple[Path, str]:
             return (scene if scene.exists() else prepare_half_scene(packed.parent, work)), resolution
         return (work / "scene" if (work / "scene").exists() else unpack_scene(packed, work)), resolution
     resolution = "quarter" if args.smoke else args.resolution or study.get("resolution", "half")
+    if study.get("between"):
+        return bundled_scene(work / f"scene_{resolution}_between", resolution, between=True), resolution
     scene = work / f"scene_{resolution}"
     if not (scene / "transforms.json").exists() and resolution == "half":
         if (packed.parent / "pydnet_raw_half.npz").exists():

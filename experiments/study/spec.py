@@ -60,3 +60,27 @@ def lengths(study: Dict, stage: str, override: Optional[int] = None) -> List[int
 def folds(study: Dict, stage: str) -> List[Optional[int]]:
     """The folds of a stage ([None]: no fold axis, the scene's own split)."""
     return list(study["stages"][stage].get("folds", study.get("folds")) or [None])
+
+
+def several_lengths(study: Dict) -> bool:
+    """Whether the study trains at more than one length (its figure is then against the number of iterations)."""
+    return len({n for stage in study["stages"] for n in lengths(study, stage)}) > 1
+
+
+def narrow(study: Dict, folds: Optional[List[int]] = None, iters_scale: Optional[float] = None) -> Dict:
+    """--folds: only these folds, in every stage; --iters-scale F: every length times F (at least 2 iterations), so a
+    smoke run of a length study keeps its lengths apart (and its stages' records in their own sections)."""
+    stages = list(study["stages"].values())
+    if folds is not None:
+        study["folds"] = list(folds)
+        for stage in stages:
+            stage.pop("folds", None)
+
+    def scaled(n):
+        return [scaled(x) for x in n] if isinstance(n, list) else max(2, round(int(n) * iters_scale))
+
+    if iters_scale:
+        for entry in [study, *stages]:
+            if entry.get("iters"):
+                entry["iters"] = scaled(entry["iters"])
+    return study
