@@ -128,7 +128,12 @@ def _folder(run, key: str) -> Path:
 
 def test_two_lengths_are_two_sections_and_each_mask_is_cut_from_its_own_lengths_rgb_model(tiny_run):
     jobs = _jobs(tiny_run)
-    assert sorted((r["iters"], r["variant"]) for r in jobs.values()) == [(4, None), (4, "l1"), (6, None), (6, "l1")]
+    assert sorted((r["iters"], str(r["variant"])) for r in jobs.values()) == [
+        (4, "None"),
+        (4, "l1"),
+        (6, "None"),
+        (6, "l1"),
+    ]
     assert {r["fold"] for r in jobs.values()} == {2}
     rep = report.answer_report(tiny_run["study"], tiny_run["out"])
     assert list(rep) == ["pydnet-kitti, 4 iterations", "pydnet-kitti, 6 iterations"]
