@@ -12,8 +12,11 @@
 # time allows); resumable: the same command goes on where it stopped (finished jobs are kept in --out):
 #   OMP_NUM_THREADS=1 python -m experiments.study run --study configs/study/length.yaml --device cpu --jobs-per-gpu 2 \
 #     --stages len-3000 --work /tmp/study_length --out docs/results/study_length --results docs/results/study_length \
-#     --budget-s 36000 --job-s 900
-#   (then --stages len-10000 --job-s 3000, len-10000-auto --job-s 3000, len-1000 --job-s 300)
+#     --budget-s 36000 --job-s 3600
+#   (then --stages len-10000 --job-s 14400, len-10000-auto --job-s 14400, len-1000 --job-s 900). --job-s is a job's
+#   expected wall time (none starts later than budget - job-s): under the present load a 1000-iteration training
+#   took 503-744 s two at once, and a 10,000-iteration one passes 90,000 Gaussians by step 2000 at 1.6-1.8 s a step
+#   (docs/benchmarks.md, "CPU: 10,000-iteration trainings"): hours each on this CPU.
 #   python -m experiments.study plan --study configs/study/length.yaml --jobs-per-gpu 2          # trainings per stage
 #   python -m experiments.study show --study configs/study/length.yaml --results docs/results/study_length
 #   python -m experiments.study figure --study configs/study/length.yaml --results docs/results/study_length \
