@@ -490,12 +490,15 @@ def test_a_fold_is_the_sparse_frames_with_every_fifth_from_k_held_out(scene, tmp
         scenes.fold_scene(scene, 5, tmp_path / "bad")
 
 
-def test_a_fold_copy_is_the_scene_prepare_kitti_makes_with_its_test_offset(scene, tmp_path):
+def test_a_fold_copy_is_the_scene_prepare_kitti_makes_with_its_test_offset(tmp_path):
     """The fold hook's copy of the prepared scene and `prepare-kitti --test-offset K` agree to the byte (every file,
     transforms.json with its recorded split included): the study's folds are that command's scenes."""
     from reliable_depth.data.bundled import BUNDLED_ROOT, BUNDLED_SEQUENCE
     from reliable_depth.data.kitti import SplitSpec, prepare_kitti
 
+    # A scene of its own: the session's `scene` gathers other tests' outputs (a lock file, priors), which a copy keeps.
+    scene = tmp_path / "base"
+    prepare_kitti(BUNDLED_ROOT, BUNDLED_SEQUENCE, scene, SplitSpec(subsample=2, test_every=5), 2, max_points=3000)
     made = read_json(scene / "transforms.json")["reliable_depth"]
     for k in (0, 2):
         split = SplitSpec(**{**made["split"], "test_offset": k})
