@@ -247,7 +247,11 @@ class Pipeline(PipelineConfig):
 
 @dataclass
 class Sweep:
-    """Run a sweep config (grid over tau x lambda x seeds x scenes x methods, plus the matched-ratio ablation)."""
+    """Run a sweep config (grid over tau x lambda x seeds x scenes x methods, plus the matched-ratio ablation).
+
+    `executor: local-gpus` on a machine without a GPU runs `cpu_jobs` trainings at once with `cpu_threads` threads
+    each; both default to auto: one training per core, one thread each (2.7x the trainings per hour of one training
+    on both cores, measured on this 2-core machine under load, docs/benchmarks.md)."""
 
     config: Path
     """YAML sweep config (see configs/)."""
