@@ -1,7 +1,8 @@
 """The pure-torch compositing path of the CPU rasterizer (`reliable_depth.rasterizer`): gsplat's compositing rules
 (alpha threshold, alpha cap, transmittance cut-off, footprints), the tile-vectorised torch kernel with its analytic
 backward (the fallback where no compiled kernel loads, and the kernel of float64 parity runs) and the autograd-through
-reference `composite_tiles_autograd` that the parity tests compare every kernel with. Split from rasterizer.py, which
+reference `composite_tiles_autograd` that the parity tests compare every kernel with, and the tile intersections
+(`intersect_tiles`) both paths use. Split from rasterizer.py, which imports this module (never the reverse) and
 re-exports these names."""
 
 from __future__ import annotations
@@ -244,8 +245,6 @@ def composite_tiles_autograd(
 
     Returns render_colors [H, W, D] and render_alphas [H, W, 1].
     """
-    from reliable_depth.rasterizer import intersect_tiles  # the rasterizer imports this module
-
     device, dtype = means2d.device, means2d.dtype
     D = colors.shape[-1]
     tile_width = math.ceil(width / tile_size)
@@ -293,6 +292,47 @@ def composite_tiles_autograd(
     if background is not None:
         out_colors = out_colors + (1.0 - out_alpha) * background
     return _tiles_to_image(out_colors, width, height, tile_size), _tiles_to_image(out_alpha, width, height, tile_size)
+
+
+@torch.no_grad()
+def intersect_tiles(
+    means2d: Tensor, half_extents: Tensor, depths: Tensor, tile_size: int, tile_width: int, tile_height: int
+) -> Tuple[Tensor, Tensor]:
+    """Gaussian-tile intersections of one camera, sorted by tile then depth (gsplat's `isect_tiles` order).
+
+    Args:
+        means2d: [N, 2] pixel-space means.
+        half_extents: [N, 2] half width and height of each Gaussian's footprint; gsplat uses its radius for both.
+            A Gaussian with a zero extent is culled.
+        depths: [N] camera-space z.
+
+    Returns:
+        tile_ids [M] and gaussian_ids [M] (int64) of the M intersections.
+    """
+    device = means2d.device
+    r = half_extents.to(means2d.dtype)
+    lo = torch.floor((means2d - r) / tile_size).long()
+    hi = torch.ceil((means2d + r) / tile_size).long()
+    lo[:, 0].clamp_(0, tile_width)
+    hi[:, 0].clamp_(0, tile_width)
+    lo[:, 1].clamp_(0, tile_height)
+    hi[:, 1].clamp_(0, tile_height)
+    extent = (hi - lo).clamp(min=0)
+    counts = extent[:, 0] * extent[:, 1] * (half_extents > 0).all(-1)
+    gaussian_ids = torch.repeat_interleave(torch.arange(len(counts), device=device), counts)
+    if len(gaussian_ids) == 0:
+        return gaussian_ids, gaussian_ids
+    # Position of each intersection inside its Gaussian's tile rectangle.
+    starts = torch.cumsum(counts, 0) - counts
+    local = torch.arange(len(gaussian_ids), device=device) - starts[gaussian_ids]
+    wx = extent[gaussian_ids, 0]
+    tx = lo[gaussian_ids, 0] + local % wx
+    ty = lo[gaussian_ids, 1] + local // wx
+    tile_ids = ty * tile_width + tx
+    depth_rank = torch.empty_like(depths, dtype=torch.long)
+    depth_rank[torch.argsort(depths, stable=True)] = torch.arange(len(depths), device=device)
+    order = torch.argsort(tile_ids * len(depths) + depth_rank[gaussian_ids])
+    return tile_ids[order], gaussian_ids[order]
 
 
 @torch.no_grad()

@@ -49,6 +49,7 @@ from reliable_depth.raster_torch import (  # noqa: F401
     _TorchComposite,
     composite_tiles_autograd,
     footprint,
+    intersect_tiles,
     pixel_extents,
 )
 
@@ -242,47 +243,6 @@ def _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, s
     from reliable_depth._raster_kernels import load_composite_kernel
 
     return load_composite_kernel()
-
-
-@torch.no_grad()
-def intersect_tiles(
-    means2d: Tensor, half_extents: Tensor, depths: Tensor, tile_size: int, tile_width: int, tile_height: int
-) -> Tuple[Tensor, Tensor]:
-    """Gaussian-tile intersections of one camera, sorted by tile then depth (gsplat's `isect_tiles` order).
-
-    Args:
-        means2d: [N, 2] pixel-space means.
-        half_extents: [N, 2] half width and height of each Gaussian's footprint; gsplat uses its radius for both.
-            A Gaussian with a zero extent is culled.
-        depths: [N] camera-space z.
-
-    Returns:
-        tile_ids [M] and gaussian_ids [M] (int64) of the M intersections.
-    """
-    device = means2d.device
-    r = half_extents.to(means2d.dtype)
-    lo = torch.floor((means2d - r) / tile_size).long()
-    hi = torch.ceil((means2d + r) / tile_size).long()
-    lo[:, 0].clamp_(0, tile_width)
-    hi[:, 0].clamp_(0, tile_width)
-    lo[:, 1].clamp_(0, tile_height)
-    hi[:, 1].clamp_(0, tile_height)
-    extent = (hi - lo).clamp(min=0)
-    counts = extent[:, 0] * extent[:, 1] * (half_extents > 0).all(-1)
-    gaussian_ids = torch.repeat_interleave(torch.arange(len(counts), device=device), counts)
-    if len(gaussian_ids) == 0:
-        return gaussian_ids, gaussian_ids
-    # Position of each intersection inside its Gaussian's tile rectangle.
-    starts = torch.cumsum(counts, 0) - counts
-    local = torch.arange(len(gaussian_ids), device=device) - starts[gaussian_ids]
-    wx = extent[gaussian_ids, 0]
-    tx = lo[gaussian_ids, 0] + local % wx
-    ty = lo[gaussian_ids, 1] + local // wx
-    tile_ids = ty * tile_width + tx
-    depth_rank = torch.empty_like(depths, dtype=torch.long)
-    depth_rank[torch.argsort(depths, stable=True)] = torch.arange(len(depths), device=device)
-    order = torch.argsort(tile_ids * len(depths) + depth_rank[gaussian_ids])
-    return tile_ids[order], gaussian_ids[order]
 
 
 _KERNEL_ANNOUNCED = False
