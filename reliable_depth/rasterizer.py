@@ -21,9 +21,9 @@ Compositing (`composite_tiles`) is a `torch.autograd.Function` with that analyti
 graph is kept. Two kernels implement it: a compiled C++ one (`reliable_depth/_raster_kernels`, built on first use
 with the system compiler in a few seconds and cached; torch's threads take 16x16 tiles and visit only the pixels
 of each Gaussian's footprint, float32 eight pixels at a time with AVX2) and a pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
-Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` is the earlier compositing whose
-backward is autograd's, kept as a second reference. `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel (torch:
-projection and SH on gsplat's torch pieces too).
+Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` (tests/raster_reference.py) is the
+earlier compositing whose backward is autograd's, kept by the tests as a second reference.
+`RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel (torch: projection and SH on gsplat's torch pieces too).
 """
 
 from __future__ import annotations
@@ -47,7 +47,6 @@ from reliable_depth.raster_torch import (  # noqa: F401
     MAX_ALPHA,
     TRANSMITTANCE_EPS,
     _TorchComposite,
-    composite_tiles_autograd,
     footprint,
     intersect_tiles,
     pixel_extents,

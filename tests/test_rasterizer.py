@@ -9,6 +9,7 @@ import shutil
 
 import pytest
 import torch
+from raster_reference import composite_tiles_autograd
 
 import reliable_depth.rasterizer as rast
 from reliable_depth.compat import gsplat_torch_impl
@@ -17,7 +18,6 @@ from reliable_depth.rasterizer import (
     MAX_ALPHA,
     TRANSMITTANCE_EPS,
     composite_tiles,
-    composite_tiles_autograd,
     intersect_tiles,
     rasterization,
     rasterization_torch,
