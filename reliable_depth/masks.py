@@ -47,6 +47,11 @@ VALIDATION_TAUS: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
 """Thresholds of the mask validation table (the paper's grid and global supervision)."""
 
 
+def reliable(error, tau):
+    """The paper's mask rule: a pixel is reliable where its photometric error is below tau (`error < tau`)."""
+    return error < tau
+
+
 def run_scene(config) -> Path:
     """The scene folder a run was trained on."""
     scene = Path(config.pipeline.datamanager.data or config.pipeline.datamanager.dataparser.data)
@@ -190,7 +195,7 @@ def build_mask(
     folder, record = render_views(config_path, "train")
     stems = sorted(p.stem for p in (folder / "train").glob("*.npz"))
     errors, rendered = load_renders(folder, "train", stems)
-    low = [e < tau for e in errors]
+    low = [reliable(e, tau) for e in errors]
     counts = [int(m.sum()) for m in low]
     info: Dict = {"kind": kind, "tau": tau, "seed": seed if kind == "random" else None}
     if kind == "low":
@@ -346,9 +351,9 @@ def validate_masks(
     lidar = [read_depth(scene / lidar_dir / f"{s}.npy") for s in stems]
     rows = []
     for tau in taus:
-        rows.append({"tau": tau, **split_stats([e < tau for e in errors], prior, lidar)})
+        rows.append({"tau": tau, **split_stats([reliable(e, tau) for e in errors], prior, lidar)})
     dim_tau = dim_tau if dim_tau is not None else record.get("tau", 0.18)
-    photometric = [e < dim_tau for e in errors]
+    photometric = [reliable(e, dim_tau) for e in errors]
     frac = float(sum(m.sum() for m in photometric) / sum(m.size for m in photometric))
     dims, epsilon = dim_masks(prior, rendered, frac)
     comparison = [

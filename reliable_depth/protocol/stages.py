@@ -315,7 +315,7 @@ def auto_tau(
     is in-sample for the prior (it is a property of the mask, not a score of the model).
     """
     from reliable_depth.io import read_depth
-    from reliable_depth.masks import load_renders, render_views, split_stats
+    from reliable_depth.masks import load_renders, reliable, render_views, split_stats
 
     gt_dir = scene.ground_truth_dir()
     folder, _ = render_views(rgb_config, "train")
@@ -323,7 +323,7 @@ def auto_tau(
     errors, _ = load_renders(folder, "train", stems)
     prior = [read_depth(scene.root / depth_dir / f"{s}.npy") for s in stems]
     gt = [read_depth(gt_dir / f"{s}.npy") for s in stems]
-    rows = [{"tau": t, **split_stats([e < t for e in errors], prior, gt)} for t in grid]
+    rows = [{"tau": t, **split_stats([reliable(e, t) for e in errors], prior, gt)} for t in grid]
     keys = ("mask_fraction", "ratio", "mae_in", "mae_out")
     rows = [{"tau": r["tau"], **{k: json_number(r[k]) for k in keys}} for r in rows]  # n/a (NaN or None) -> None
     ok = [r for r in rows if (r["mask_fraction"] or 0) >= min_coverage and (r["ratio"] or 0) > 1]
