@@ -14,6 +14,7 @@ from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR
 from reliable_depth.io import DataError
 from reliable_depth.masks import VALIDATION_TAUS
+from reliable_depth.paper import PAPER_TAU
 from reliable_depth.protocol.config import AlignConfig, PipelineConfig
 from reliable_depth.protocol.run import run_pipeline
 
@@ -165,7 +166,7 @@ class BuildMask:
 
     load_config: Path
     """config.yml of the RGB-only run (either method)."""
-    tau: float = 0.18
+    tau: float = PAPER_TAU
     """Photometric error threshold; tau = 1 keeps every pixel (global supervision)."""
     name: Optional[str] = None
     """Mask set name under SCENE/masks/ (default: KIND_tauTAU, plus _seedS for random)."""
@@ -270,7 +271,7 @@ class Report:
     """Folder searched for result.json files (a sweep's runs/ or a pipeline's output)."""
     output: Path
     """Report folder."""
-    ablation_tau: float = 0.18
+    ablation_tau: float = PAPER_TAU
     """tau of the matched-ratio ablation table."""
     ablation_lambda: Optional[float] = None
     """lambda of the ablation and multi-sequence tables (default: the ablation runs' lambda)."""

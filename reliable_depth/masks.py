@@ -39,6 +39,7 @@ from reliable_depth.io import (
     write_mask,
     write_npy,
 )
+from reliable_depth.paper import PAPER_TAU
 
 MaskKind = Literal["low", "high", "random", "dim"]
 
@@ -352,7 +353,7 @@ def validate_masks(
     rows = []
     for tau in taus:
         rows.append({"tau": tau, **split_stats([reliable(e, tau) for e in errors], prior, lidar)})
-    dim_tau = dim_tau if dim_tau is not None else record.get("tau", 0.18)
+    dim_tau = dim_tau if dim_tau is not None else record.get("tau", PAPER_TAU)
     photometric = [reliable(e, dim_tau) for e in errors]
     frac = float(sum(m.sum() for m in photometric) / sum(m.size for m in photometric))
     dims, epsilon = dim_masks(prior, rendered, frac)

@@ -15,6 +15,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from reliable_depth.io import write_text
+from reliable_depth.paper import PAPER_TAU
 from reliable_depth.results import BEST, METRIC_HEADERS, METRICS, aggregate, collect_results, same
 
 
@@ -290,9 +291,9 @@ def validation_tables(folder: Path, output: Optional[Path] = None) -> Optional[s
 def experiment_report(
     runs: Path,
     output: Path,
-    ablation_tau: float = 0.18,
+    ablation_tau: float = PAPER_TAU,
     ablation_lambda: Optional[float] = None,
-    masked_tau: float = 0.18,
+    masked_tau: float = PAPER_TAU,
 ) -> Dict[str, str]:
     """Every table and figure for the runs under `runs`; returns the Markdown of each table by name."""
 

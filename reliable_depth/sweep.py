@@ -27,6 +27,7 @@ from reliable_depth.decode import decode, to_plain
 from reliable_depth.gpu_slots import _visible_devices, auto_jobs_per_gpu, free_gpu_memory
 from reliable_depth.io import DataError, read_json, write_json, write_text
 from reliable_depth.masks import VALIDATION_TAUS
+from reliable_depth.paper import PAPER_TAU
 from reliable_depth.protocol.config import (
     METHODS,
     AlignConfig,
@@ -68,7 +69,7 @@ class VariantSpec:
 
 @dataclass
 class AblationSpec:
-    tau: float = 0.18
+    tau: float = PAPER_TAU
     """tau of the matched-ratio ablation."""
     lam: float = 0.1
     """lambda of the matched-ratio ablation."""

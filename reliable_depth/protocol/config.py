@@ -21,6 +21,7 @@ from reliable_depth.data.scene import LIDAR_DIR
 from reliable_depth.decode import field_types
 from reliable_depth.io import DataError
 from reliable_depth.masks import VALIDATION_TAUS
+from reliable_depth.paper import PAPER_TAU
 
 Method = Literal["splatfacto-masked", "mipnerf360-masked"]
 METHODS = ("splatfacto-masked", "mipnerf360-masked")
@@ -118,7 +119,7 @@ class MaskConfig:
     """Stage 4: the fixed reliability mask from the RGB-only model's training-view renders (default: the paper's
     low-error mask at tau 0.18)."""
 
-    tau: Union[float, Literal["auto"]] = 0.18
+    tau: Union[float, Literal["auto"]] = PAPER_TAU
     """Threshold on e = mean_c |I_hat - I| in (0, 1] (1 = global supervision), or auto (chosen on the training
     views, see docs/pipeline.md). Default 0.18: the paper's."""
     kind: Literal["low", "high", "random", "dim"] = "low"
