@@ -98,6 +98,7 @@ def nudged_scene(scene: Path, metres: float) -> Path:
 
 
 def _overrides(full_res: bool) -> dict:
+    """The trees before the typed option blocks (dotted TrainerConfig paths)."""
     overrides = {"pipeline.datamanager.dataparser.max_seed_points": 0}
     if full_res:
         overrides["pipeline.model.num_downscales"] = 0  # time the full resolution from the first step
@@ -116,11 +117,9 @@ def _old_settings(scene: Path, init: str, iters: int, seed: int, full_res: bool,
     )  # fmt: skip
 
 
-def training_config(
-    scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True, loss: str = "inverse-l1"
-):
-    """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or the
-    old tree's `reliable_depth.pipeline`)."""
+def _old_training_config(scene: Path, init: str, iters: int, out: Path, seed: int, full_res: bool, loss: str):
+    """`training_config` in the old trees' APIs: the protocol with dotted overrides and `model_options` (7f8b243 ..
+    37e5f7e), or b81a42b's `reliable_depth.pipeline`."""
     try:
         from reliable_depth.protocol.config import TrainConfig, model_options
         from reliable_depth.protocol.training import trainer_config
@@ -135,6 +134,26 @@ def training_config(
     )  # fmt: skip
     model = model_options(train.method, {"depth_loss": loss})
     return trainer_config(train, scene, out, "cpu", 0.1, model, None, "depth_prior")
+
+
+def training_config(
+    scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True, loss: str = "inverse-l1"
+):
+    """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or an
+    old tree's API)."""
+    try:
+        from reliable_depth.protocol.config import DataOptions, SplatfactoOptions, SupervisionConfig, TrainConfig
+        from reliable_depth.protocol.training import trainer_config
+    except ImportError:
+        return _old_training_config(scene, init, iters, out, seed, full_res, loss)
+    kind, n = INITS[init]
+    train = TrainConfig(
+        iters=iters, seed=seed, init=kind, random_points=n, device="cpu", save_every=10**9,
+        data=DataOptions(max_seed_points=0), splatfacto=SplatfactoOptions(num_downscales=0 if full_res else None),
+    )  # fmt: skip
+    supervision = SupervisionConfig(lam=0.1)
+    supervision.depth.depth_loss = loss
+    return trainer_config(train, scene, out, "cpu", 0.1, supervision.model_settings(), None, "depth_prior")
 
 
 def make_trainer(

@@ -13,9 +13,7 @@ methods: [splatfacto-masked]
 taus: [0.14, 0.16, 0.18, 0.20, 0.22, 1.0]
 lambdas: [0.05, 0.10, 0.15]
 seeds: [0]
-train: {iters: 50000}
+train: {iters: 50000, data: {downscale_factor: 4}}
 prior: {backend: depth-anything-v2, checkpoint: /path/to/Depth-Anything-V2-Large-hf}
 align: {space: depth, fit: lsq, max_depth: 1.0e+6, anchors: colmap_depth}
-overrides:
-  splatfacto-masked: {pipeline.datamanager.dataparser.downscale_factor: 4}
 executor: local-gpus

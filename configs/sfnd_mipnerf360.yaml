@@ -10,14 +10,10 @@ methods: [mipnerf360-masked]
 taus: [0.18, 1.0]
 lambdas: [0.01]
 seeds: [0]
-train: {iters: 500, device: cpu}
+train:
+  iters: 500
+  device: cpu
+  mipnerf360: {train_num_rays_per_batch: 1024, nerf_mlp_width: 64, proposal_mlp_width: 32,
+               num_proposal_samples_per_ray: [48, 32], num_nerf_samples_per_ray: 24, eval_num_rays_per_chunk: 4096}
 prior: {backend: pydnet}
 executor: sequential
-overrides:
-  mipnerf360-masked:
-    pipeline.datamanager.train_num_rays_per_batch: 1024
-    pipeline.model.nerf_mlp_width: 64
-    pipeline.model.proposal_mlp_width: 32
-    pipeline.model.num_proposal_samples_per_ray: [48, 32]
-    pipeline.model.num_nerf_samples_per_ray: 24
-    pipeline.model.eval_num_rays_per_chunk: 4096

@@ -13,9 +13,8 @@ from typing_extensions import Annotated
 from reliable_depth.data.kitti import KittiFragment
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR
 from reliable_depth.io import DataError
-from reliable_depth.masks import VALIDATION_TAUS
-from reliable_depth.paper import PAPER_TAU
-from reliable_depth.protocol.config import AlignConfig, PipelineConfig
+from reliable_depth.paper import PAPER_TAU, VALIDATION_TAUS
+from reliable_depth.protocol.config import AlignConfig, FitConfig, MaskConfig, PipelineConfig, PriorConfig
 from reliable_depth.protocol.run import run_pipeline
 
 
@@ -34,25 +33,18 @@ class PrepareKitti(KittiFragment):
         )
 
 
-@dataclass
-class Prior:
-    """Run a monocular network over every image of a scene; raw maps to SCENE/priors/NAME/ (resumable)."""
+@dataclass(kw_only=True)
+class Prior(PriorConfig):
+    """Run a monocular network over every image of a scene; raw maps to SCENE/priors/NAME/ (resumable).
+
+    Takes the pipeline's prior settings whole (`PriorConfig`), plus where precomputed maps come from."""
 
     data: Path
     """Scene folder (transforms.json)."""
-    backend: Literal["pydnet", "depth-anything-v2", "precomputed"] = "pydnet"
-    """pydnet: the shipped MIT PyDNet-KITTI (or another PyDNet .tflite via --checkpoint); depth-anything-v2:
-    Hugging Face weights from --checkpoint DIR or the local HF cache; precomputed: maps from --maps."""
-    checkpoint: Optional[Path] = None
-    """Weights: a .tflite file (pydnet) or a Hugging Face checkpoint folder (depth-anything-v2)."""
-    model: str = "small"
-    """Depth Anything V2 variant when no --checkpoint: small, base, large, metric-outdoor-{small,base,large}."""
     maps: Optional[Path] = None
     """Folder of <image stem>.npy (float) or 16-bit .png maps for --backend precomputed."""
     sense: Optional[Literal["disparity", "depth"]] = None
     """Whether precomputed maps grow with disparity or with depth (required for precomputed)."""
-    name: Optional[str] = None
-    """Output name under SCENE/priors/ (default: the backend name)."""
     batch_size: int = 4
     """Images per forward pass (Depth Anything; the TFLite PyDNet runs one at a time)."""
     device: Optional[str] = None
@@ -61,16 +53,14 @@ class Prior:
     """Recompute every frame, replacing maps from another backend."""
 
     def main(self) -> None:
-        from reliable_depth.prior import DepthAnythingV2Backend, PrecomputedBackend, PyDNetBackend, run_prior
+        from reliable_depth.prior import PrecomputedBackend, run_prior
 
-        if self.backend == "pydnet":
-            backend = PyDNetBackend(self.checkpoint)
-        elif self.backend == "depth-anything-v2":
-            backend = DepthAnythingV2Backend(self.checkpoint, self.model, self.batch_size, self.device)
-        else:
+        if self.backend == "precomputed":
             if self.maps is None or self.sense is None:
                 raise DataError("--backend precomputed needs --maps DIR and --sense disparity|depth")
             backend = PrecomputedBackend(self.maps, self.sense)
+        else:
+            backend = self.setup(self.device, self.batch_size)
         run = run_prior(self.data, backend, self.name, self.overwrite)
         print(f"{run.folder}: {len(run.computed)} computed, {len(run.skipped)} already done ({backend.sense}-like)")
 
@@ -86,13 +76,8 @@ class _ScenePrior:
 
 
 @dataclass(kw_only=True)
-class _PriorFit(_ScenePrior):
+class _PriorFit(_ScenePrior, FitConfig):
     """Which raw prior of a scene, and how its per-image scale and shift are fitted (the alignment reports)."""
-
-    space: Optional[Literal["depth", "disparity"]] = None
-    """Fit d = s r + t (depth) or 1/d = s r + t (disparity). Default: from the prior's recorded sense."""
-    fit: Literal["lsq", "robust"] = "lsq"
-    """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
 
 
 @dataclass(kw_only=True)
@@ -160,21 +145,17 @@ class PriorReport(_PriorFit):
         print(out["markdown"])
 
 
-@dataclass
-class BuildMask:
-    """Render the training views of an RGB-only run and write a fixed reliability mask set into its scene."""
+@dataclass(kw_only=True)
+class BuildMask(MaskConfig):
+    """Render the training views of an RGB-only run and write a fixed reliability mask set into its scene.
+
+    Takes the pipeline's mask settings whole (`MaskConfig`; tau auto is the pipeline's, chosen with its validation
+    settings), plus the mask's name and what kind dim needs."""
 
     load_config: Path
     """config.yml of the RGB-only run (either method)."""
-    tau: float = PAPER_TAU
-    """Photometric error threshold; tau = 1 keeps every pixel (global supervision)."""
     name: Optional[str] = None
     """Mask set name under SCENE/masks/ (default: KIND_tauTAU, plus _seedS for random)."""
-    kind: Literal["low", "high", "random", "dim"] = "low"
-    """low: e < tau; high / random: the same pixel count per frame from the highest errors / at random;
-    dim: static depth-inconsistency proxy (see docs/masks.md) at --target-fraction."""
-    seed: int = 0
-    """Seed of --kind random."""
     target_fraction: Optional[float] = None
     """Pixel fraction of --kind dim (default: the low mask's fraction at tau)."""
     prior_dir: str = DEFAULT_ALIGNED_DIR
@@ -183,14 +164,13 @@ class BuildMask:
     def main(self) -> None:
         from reliable_depth.masks import build_mask
 
-        name = self.name or default_mask_name(self.kind, self.tau, self.seed)
+        self.check("mask")
+        if self.tau == "auto":
+            raise DataError("--tau auto: chosen by `reliable-depth pipeline` on its training views; give a number here")
+        name = self.name or self.label()
         meta = build_mask(self.load_config, self.tau, name, self.kind, self.seed, self.target_fraction, self.prior_dir)
         extra = f", epsilon {meta['epsilon_m']:.2f} m" if self.kind == "dim" else ""
         print(f"mask {name}: {meta['overall_fraction']:.1%} of {meta['n_pixels']} training pixels{extra}")
-
-
-def default_mask_name(kind: str, tau: float, seed: int = 0) -> str:
-    return f"{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
 
 
 @dataclass
@@ -355,9 +335,29 @@ Commands = Union[
 ]
 
 
+MIGRATIONS = {
+    "--supervision.model": "the supervised model's depth settings are typed fields now: --supervision.depth.FIELD "
+    "VALUE (e.g. --supervision.depth.depth-loss pearson --supervision.depth.depth-trim 0.05; see pipeline --help)",
+}
+"""Flags that were removed, with the one line that says what replaced them."""
+
+
+def check_removed_flags(argv) -> None:
+    for arg in argv:
+        flag = arg.split("=", 1)[0].replace("_", "-")
+        for old, new in MIGRATIONS.items():
+            if flag == old.replace("_", "-"):
+                raise DataError(f"{old}: {new}")
+
+
 def entrypoint() -> None:
     from reliable_depth.sweep import JobFailures
 
+    try:
+        check_removed_flags(sys.argv[1:])
+    except DataError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
     command = tyro.cli(Commands)  # type: ignore[arg-type]
     try:
         command.main()

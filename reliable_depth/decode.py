@@ -118,6 +118,18 @@ def decode(cls, data: Any, where: str):
     return obj
 
 
+def decode_partial(cls, data: Any, where: str) -> Dict[str, Any]:
+    """Some fields of dataclass `cls`, checked as `decode` checks them (known keys, values of the fields' types), kept
+    as a mapping: a partial config laid over another (a sweep variant's depth settings over the defaults)."""
+    if not isinstance(data, dict):
+        raise DataError(f"{where}: expected a mapping, got {type(data).__name__}")
+    types = field_types(cls)
+    unknown = sorted(set(data) - set(types))
+    if unknown:
+        raise DataError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(types)})")
+    return {name: decode_value(types[name], value, f"{where}.{name}") for name, value in data.items()}
+
+
 def field_types(cls) -> Dict[str, Any]:
     """Field name -> type of a dataclass (resolved annotations)."""
     hints = _hints(cls)

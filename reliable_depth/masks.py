@@ -39,13 +39,9 @@ from reliable_depth.io import (
     write_mask,
     write_npy,
 )
-from reliable_depth.paper import PAPER_TAU
+from reliable_depth.paper import PAPER_TAU, VALIDATION_TAUS
 
 MaskKind = Literal["low", "high", "random", "dim"]
-
-
-VALIDATION_TAUS: Tuple[float, ...] = (0.14, 0.16, 0.18, 0.20, 0.22, 1.0)
-"""Thresholds of the mask validation table (the paper's grid and global supervision)."""
 
 
 def reliable(error, tau):

@@ -23,13 +23,12 @@ from typing import Any, Callable, Dict, List, Literal, Optional, Tuple, Union
 import yaml
 
 from reliable_depth.data.kitti import KittiFragment
-from reliable_depth.decode import decode, to_plain
+from reliable_depth.decode import decode, decode_partial, to_plain
+from reliable_depth.depth_options import DepthLossOptions
 from reliable_depth.gpu_slots import _visible_devices, auto_jobs_per_gpu, free_gpu_memory
 from reliable_depth.io import DataError, read_json, write_json, write_text
-from reliable_depth.masks import VALIDATION_TAUS
-from reliable_depth.paper import PAPER_TAU
+from reliable_depth.paper import PAPER_TAU, VALIDATION_TAUS
 from reliable_depth.protocol.config import (
-    METHODS,
     AlignConfig,
     MaskConfig,
     Method,
@@ -38,7 +37,8 @@ from reliable_depth.protocol.config import (
     SupervisionConfig,
     TrainConfig,
     ValidationConfig,
-    model_options,
+    check_depth,
+    overrides_migration,
 )
 from reliable_depth.protocol.run import Layout, run_protocol
 
@@ -62,9 +62,16 @@ class VariantSpec:
     name: str
     """Label in tables and folder names."""
     model: Dict[str, Any] = field(default_factory=dict)
-    """Model-config fields, e.g. {depth_loss: pearson, depth_trim: 0.05} (see `ns-train splatfacto-masked --help`)."""
+    """Depth settings of the supervised model laid over the defaults (fields of `DepthLossOptions`, the protocol's
+    supervision.depth), e.g. {depth_loss: pearson, depth_trim: 0.05}."""
     lambdas: Optional[List[float]] = None
     """This variant's lambda grid (default: the sweep's lambdas); loss forms differ in scale."""
+
+    def check(self, where: str) -> None:
+        self.model = decode_partial(DepthLossOptions, self.model, f"{where}.model")
+
+    def supervision(self, lam: float) -> SupervisionConfig:
+        return SupervisionConfig(lam=lam, depth=dataclasses.replace(DepthLossOptions(), **self.model))
 
 
 @dataclass
@@ -133,8 +140,6 @@ class SweepConfig:
     """Mask validation and the auto-tau criterion."""
     ablation: Optional[AblationSpec] = None
     """Matched-ratio ablation (omit to skip)."""
-    overrides: Dict[str, Dict[str, Any]] = field(default_factory=dict)
-    """Per method: {dotted TrainerConfig path: value}, e.g. pipeline.model.num_downscales."""
     executor: Executor = "sequential"
     """sequential | local-gpus (jobs_per_gpu processes per visible GPU; on a CPU-only machine cpu_jobs processes of
     cpu_threads threads each) | slurm | submitit-local."""
@@ -176,7 +181,7 @@ class SweepConfig:
             if vnames.count(v.name) > 1 or not v.name or "/" in v.name:
                 raise DataError(f"{where}.variants[{i}].name: {v.name!r} is empty, has '/' or is used twice")
             for m in self.methods:
-                model_options(m, v.model, f"{where}.variants[{i}].model")
+                check_depth(v.supervision(1.0).depth, 1.0, m, f"{where}.variants[{i}].model")
             for j, lam in enumerate(v.lambdas or []):
                 if lam <= 0:
                     raise DataError(f"{where}.variants[{i}].lambdas[{j}]: {lam!r} is not a positive depth weight")
@@ -199,9 +204,6 @@ class SweepConfig:
                     raise DataError(f"{where}.ablation.mask_seeds[{i}]: {s!r} is not a non-negative integer seed")
             if a.variant is not None and a.variant not in vnames:
                 raise DataError(f"{where}.ablation.variant: {a.variant!r} is not one of the variants {vnames}")
-        for m, over in self.overrides.items():
-            if m not in METHODS:
-                raise DataError(f"{where}.overrides: unknown method {m!r}")
 
 
 def load_sweep_config(path: Path) -> SweepConfig:
@@ -213,22 +215,19 @@ def load_sweep_config(path: Path) -> SweepConfig:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as err:
         raise DataError(f"{path}: not valid YAML ({err})") from err
+    if isinstance(data, dict) and "overrides" in data:
+        raise overrides_migration(str(path), data["overrides"])
     return decode(SweepConfig, data, str(path))
 
 
 def check_inputs(cfg: SweepConfig) -> None:
-    """Input paths exist and overrides name real config fields (before any training)."""
-    from reliable_depth.protocol.training import trainer_config
-
+    """Input paths exist (before any training)."""
     for i, s in enumerate(cfg.scenes):
         if s.data is not None and not (Path(s.data) / "transforms.json").exists():
             raise DataError(f"scenes[{i}].data: {s.data} is not a prepared scene (no transforms.json)")
         if s.kitti is not None and not (Path(s.kitti.root) / "sequences" / s.kitti.sequence).is_dir():
             raise DataError(f"scenes[{i}].kitti: no sequence {s.kitti.sequence!r} under {s.kitti.root}")
     cfg.prior.check_files("prior")
-    for m, over in cfg.overrides.items():
-        # Only the overrides' names are checked here: any device does.
-        trainer_config(dataclasses.replace(cfg.train, method=m, overrides=over), Path("."), Path("/tmp/_check"), "cpu")
 
 
 @dataclass
@@ -298,13 +297,7 @@ def plan(cfg: SweepConfig) -> Tuple[List[Job], List[Job]]:
 def pipeline_config(cfg: SweepConfig, job: Job) -> PipelineConfig:
     """The protocol's settings of one job: the sweep's stage settings with the job's grid values."""
     variant = next((v for v in cfg.variants if v.name == job.variant), cfg.variants[0])
-    train = dataclasses.replace(
-        cfg.train,
-        method=job.method,
-        init=job.init,
-        seed=job.seed,
-        overrides={**cfg.train.overrides, **cfg.overrides.get(job.method, {})},
-    )
+    train = dataclasses.replace(cfg.train, method=job.method, init=job.init, seed=job.seed)
     tau = 1.0 if job.tau is None else job.tau
     return PipelineConfig(
         data=Path(job.scene_path),
@@ -314,7 +307,7 @@ def pipeline_config(cfg: SweepConfig, job: Job) -> PipelineConfig:
         train=train,
         mask=MaskConfig(tau=tau, kind=job.mask_kind or "low", seed=job.mask_seed),
         validation=cfg.validation,
-        supervision=SupervisionConfig(lam=job.lam or 0.0, model=dict(variant.model)),
+        supervision=variant.supervision(job.lam or 0.0),
     )
 
 

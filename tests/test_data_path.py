@@ -123,7 +123,9 @@ def test_bad_depth_values_and_sizes(scene, tmp_path):
     )
 
 
-def test_missing_depth_folder_is_no_depth_and_names_the_fix(scene):
+def test_missing_depth_folder_is_no_depth_and_names_the_fix(scene, tmp_path):
+    # A copy without depth_prior/: the session's scene gets one from any test that aligns it.
+    scene = shutil.copytree(scene, tmp_path / "scene", ignore=shutil.ignore_patterns("depth_prior", "renders"))
     outputs = ReliableDepthDataParserConfig(data=scene).setup().get_dataparser_outputs("train")  # no depth_prior/
     dataset = ReliableDepthDataset(outputs)
     assert dataset.metadata["has_depth_targets"] is False

@@ -7,10 +7,9 @@ import math
 import pytest
 import torch
 
+from reliable_depth.depth_options import DepthLossOptions, check_depth_loss_options
 from reliable_depth.io import DataError
 from reliable_depth.losses import (
-    DepthLossOptions,
-    check_depth_loss_options,
     clipped_fallback,
     depth_lambda_at,
     inverse_depth,

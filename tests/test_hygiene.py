@@ -37,9 +37,9 @@ def test_a_device_this_machine_lacks_stops_before_any_stage(scene, tmp_path):
 
 def test_a_bad_supervised_model_value_stops_before_any_stage(scene, tmp_path):
     cfg = settings(scene, tmp_path / "run")
-    cfg.supervision.model = {"depth_trim": "2"}
+    cfg.supervision.depth.depth_trim = 2.0
     logs = []
-    with pytest.raises(DataError, match=r"^supervision.model: --pipeline.model.depth-trim 2.0: must be in \[0, 1\)"):
+    with pytest.raises(DataError, match=r"^supervision.depth: --pipeline.model.depth-trim 2.0: must be in \[0, 1\)"):
         run_pipeline(cfg, log=logs.append)
     assert logs == [] and not (tmp_path / "run").exists()
 

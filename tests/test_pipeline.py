@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from reliable_depth.depth_options import DepthLossOptions
 from reliable_depth.io import DataError, code_identity
 from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
 from reliable_depth.protocol.run import run_pipeline
@@ -202,7 +203,10 @@ def test_changed_inputs_rerun_and_alignments_do_not_overwrite_each_other(scene, 
         (("train", "method", "nerfacto"), "unknown method"),
         (("train", "device", "tpu"), "train.device: 'tpu' is not cpu or cuda"),
         (("align", "max_depth", float("nan")), "align.max_depth: must be a finite number > 0"),
-        (("supervision", "model", {"depth_lozz": "l1"}), "has no model setting 'depth_lozz'"),
+        (
+            ("supervision", "depth", DepthLossOptions(depth_loss="depth_lozz")),
+            r"^supervision.depth: --pipeline.model.depth-loss depth_lozz: not available here",
+        ),
     ],
 )
 def test_impossible_settings_stop_before_training(scene, tmp_path, edit, message):

@@ -20,7 +20,7 @@ from typing import Dict, List
 import pytest
 import torch
 
-from reliable_depth.protocol.config import TrainConfig
+from reliable_depth.protocol.config import MipNerf360Options, SplatfactoOptions, TrainConfig
 from reliable_depth.protocol.training import evaluate, train, trainer_config
 
 STUDY = os.environ.get("RELIABLE_DEPTH_STUDY_RESUME")
@@ -28,34 +28,32 @@ STUDY = os.environ.get("RELIABLE_DEPTH_STUDY_RESUME")
 each method's own schedules and 10,000 random Gaussians; outside `make test`."""
 ITERS, SAVE_EVERY = (int(v) for v in STUDY.split(",")) if STUDY else (30, 5)
 tiny = pytest.mark.skipif(bool(STUDY), reason="RELIABLE_DEPTH_STUDY_RESUME runs the study-length check instead")
-SPLATFACTO = {
+SPLATFACTO = SplatfactoOptions(
     # Densification every 4 steps from step 16 (num_train_data 12 + refine_every 4 after the start) to 24; no opacity
     # reset (every 40). The resolution schedule is 3 steps at 30 iterations: 1/4 until step 3, 1/2 until 6, then 1.
-    "pipeline.model.refine_every": 4,
-    "pipeline.model.stop_split_at": 25,
-    "pipeline.model.reset_alpha_every": 10,
-}
-MIPNERF360 = {
+    refine_every=4,
+    stop_split_at=25,
+    reset_alpha_every=10,
+)
+MIPNERF360 = MipNerf360Options(
     # Annealing over the first 20 steps; the proposal networks trained every 1..3 steps along a 20-step warm-up.
-    "pipeline.model.proposal_weights_anneal_max_num_iters": 20,
-    "pipeline.model.proposal_warmup": 20,
-    "pipeline.model.proposal_update_every": 3,
-    "pipeline.model.nerf_mlp_width": 64,
-    "pipeline.model.proposal_mlp_width": 32,
-    "pipeline.model.num_proposal_samples_per_ray": [32, 32],
-    "pipeline.model.num_nerf_samples_per_ray": 16,
-    "pipeline.datamanager.train_num_rays_per_batch": 256,
-}
+    proposal_weights_anneal_max_num_iters=20,
+    proposal_warmup=20,
+    proposal_update_every=3,
+    nerf_mlp_width=64,
+    proposal_mlp_width=32,
+    num_proposal_samples_per_ray=(32, 32),
+    num_nerf_samples_per_ray=16,
+    train_num_rays_per_batch=256,
+)
 
 
 def config(scene: Path, out: Path, method: str):
-    overrides = SPLATFACTO if method == "splatfacto-masked" else MIPNERF360
+    blocks = {"splatfacto": SPLATFACTO, "mipnerf360": MIPNERF360}
     points = 500
-    if STUDY:
-        overrides, points = {}, 10000
-    cfg = TrainConfig(
-        method=method, iters=ITERS, save_every=SAVE_EVERY, device="cpu", random_points=points, overrides=overrides
-    )
+    if STUDY:  # each method's own schedules
+        blocks, points = {}, 10000
+    cfg = TrainConfig(method=method, iters=ITERS, save_every=SAVE_EVERY, device="cpu", random_points=points, **blocks)
     return trainer_config(cfg, scene, out, "cpu")
 
 

@@ -22,11 +22,9 @@ methods: [splatfacto-masked]
 taus: [0.5, 1.0]
 lambdas: [0.05]
 seeds: [0]
-train: {{iters: 12, device: cpu, random_points: 2000}}  # init random (the default), small for the CPU
+train: {{iters: 12, device: cpu, random_points: 2000, splatfacto: {{num_downscales: 0}}}}  # init random (default)
 executor: {executor}
 jobs_per_gpu: {jobs}
-overrides:
-  splatfacto-masked: {{pipeline.model.num_downscales: 0}}
 """
 
 
@@ -63,8 +61,27 @@ def test_shipped_configs_parse(path):
         (("seeds: [0]", "seeds: [0]\nprior: {backend: foo}"), r"prior.backend: 'foo' is not one of pydnet"),
         (("seeds: [0]", "seeds: [0]\nalign: {max_depth: -5}"), r"align.max_depth: must be a finite number > 0"),
         (("seeds: [0]", "seeds: [0]\nablation: {mask_seeds: [-3]}"), r"ablation.mask_seeds\[0\]: -3 is not a non"),
-        (("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_loss_typo: l1}}]"), "has no model setting"),
-        (("num_downscales: 0", "num_downscalez: 0"), "override 'pipeline.model.num_downscalez'"),
+        (
+            ("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_loss_typo: l1}}]"),
+            r"variants\[0\].model: unknown key 'depth_loss_typo' \(known: depth_loss, ",
+        ),
+        (
+            ("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_trim: lots}}]"),
+            r"variants\[0\].model.depth_trim: 'lots' is not a finite number",
+        ),
+        (
+            ("seeds: [0]", "seeds: [0]\nvariants: [{name: x, model: {depth_trim: 2}}]"),
+            r"variants\[0\].model: --pipeline.model.depth-trim 2.0: must be in \[0, 1\)",
+        ),
+        (("num_downscales: 0", "num_downscalez: 0"), r"train.splatfacto: unknown key 'num_downscalez'"),
+        (("num_downscales: 0", "num_downscales: -1"), r"train.splatfacto.num_downscales: must be a non-negative"),
+        (
+            (
+                "executor: sequential",
+                "executor: sequential\noverrides: {splatfacto-masked: {pipeline.model.refine_every: 4}}",
+            ),
+            r"overrides: dotted settings are typed fields now; write train: \{splatfacto: \{refine_every: 4\}\}",
+        ),
         (
             ("methods: [splatfacto-masked]", "methods: [mipnerf360-masked]\ninits: [lidar]"),
             r"inits: lidar applies to splatfacto-masked only \(mipnerf360-masked has no seed points\)",

@@ -94,14 +94,20 @@ def settings(
     lam: float,
     mask: Optional[str] = None,
     depth_dir: str = "depth_prior",
-    overrides: Optional[Dict] = None,
+    splatfacto=None,
 ) -> BenchTraining:
-    """Seed 0, no intermediate checkpoints; lam 0 is the RGB-only model (no depth target read)."""
-    from reliable_depth.protocol.config import SupervisionConfig, TrainConfig
+    """Seed 0, no intermediate checkpoints; lam 0 is the RGB-only model (no depth target read). `splatfacto`: a
+    `SplatfactoOptions` (default: the method's)."""
+    from reliable_depth.protocol.config import SplatfactoOptions, SupervisionConfig, TrainConfig
 
     # init lidar: the recorded timings' setting (the protocol's default is random since flow2)
     train = TrainConfig(
-        iters=iters, seed=0, device=ctx.device, save_every=10**9, init="lidar", overrides=dict(overrides or {})
+        iters=iters,
+        seed=0,
+        device=ctx.device,
+        save_every=10**9,
+        init="lidar",
+        splatfacto=splatfacto or SplatfactoOptions(),
     )
     return BenchTraining(train, SupervisionConfig(lam=lam) if lam > 0 else None, mask, depth_dir)
 

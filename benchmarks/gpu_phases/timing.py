@@ -33,7 +33,9 @@ MASKED = "splatfacto-masked lambda=0.1 tau=0.18 mask"
 
 def variant_configs(ctx: Context, mask_name: str, densify: bool) -> Dict:
     """name -> TrainerConfig of each variant, writing under WORK/timing/<densify|fixed>/<name>."""
-    overrides = {} if densify else {"pipeline.model.warmup_length": 10**9}  # refinement never starts
+    from reliable_depth.protocol.config import SplatfactoOptions
+
+    options = SplatfactoOptions(warmup_length=None if densify else 10**9)  # fixed: refinement never starts
     masked = {
         "splatfacto-masked lambda=0": (0.0, None),
         "splatfacto-masked lambda=0.1 global": (0.1, None),
@@ -44,7 +46,7 @@ def variant_configs(ctx: Context, mask_name: str, densify: bool) -> Dict:
     if ctx.device == "cuda":
         configs[STOCK] = stock_config(bench_config(ctx, settings(ctx, SCHEDULE_ITERS, 0.0), folder / "stock"), densify)
     for name, (lam, mask) in masked.items():
-        s = settings(ctx, SCHEDULE_ITERS, lam, mask, overrides=overrides)
+        s = settings(ctx, SCHEDULE_ITERS, lam, mask, splatfacto=options)
         configs[name] = bench_config(ctx, s, folder / name.replace(" ", "_").replace("=", ""))
     return configs
 

@@ -39,9 +39,8 @@ from torch.nn import Parameter
 from torchmetrics.image import PeakSignalNoiseRatio
 
 from reliable_depth.data.dataset import check_depth_targets
+from reliable_depth.depth_options import DepthModelOptions, check_depth_loss_options, warn_schedule_length
 from reliable_depth.losses import (
-    DepthLossOptions,
-    check_depth_loss_options,
     clipped_fallback,
     depth_lambda_at,
     inverse_depth,
@@ -49,13 +48,12 @@ from reliable_depth.losses import (
     pearson_depth_loss,
     pointwise_depth_loss,
     valid_depth,
-    warn_schedule_length,
 )
-from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, OfflineLPIPS, depth_eval_images, depth_metrics
+from reliable_depth.models.evaluation import OfflineLPIPS, depth_eval_images, depth_metrics
 
 
 @dataclass
-class MipNerf360MaskedModelConfig(ModelConfig, DepthLossOptions):
+class MipNerf360MaskedModelConfig(ModelConfig, DepthModelOptions):
     """Mip-NeRF-360 with an optional masked depth prior loss."""
 
     _target: Type = field(default_factory=lambda: MipNerf360MaskedModel)
@@ -95,13 +93,6 @@ class MipNerf360MaskedModelConfig(ModelConfig, DepthLossOptions):
     """Steps of the proposal-weight annealing."""
     background_color: Literal["random", "last_sample", "black", "white"] = "last_sample"
     """Background: unbounded scenes end on the last sample."""
-    depth_lambda: float = 0.1
-    """Weight of the masked depth loss (the paper's lambda; 0 trains RGB only)."""
-    depth_loss_normalization: Literal["masked", "all"] = "masked"
-    """'masked': mean over the supervised rays M_eff; 'all': sum over M_eff divided by all rays. Pearson forms:
-    mean of 1 - r over the valid groups, or sum of n_g (1 - r_g) divided by all rays."""
-    max_eval_depth: float = MAX_EVAL_DEPTH
-    """Ground-truth depths beyond this many metres are left out of the depth metrics."""
 
 
 def frequency_encoding(num_frequencies: int) -> NeRFEncoding:

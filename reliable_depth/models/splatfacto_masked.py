@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Dict, List, Literal, Type, Union
+from typing import Dict, List, Type, Union
 
 import torch
 from nerfstudio.cameras.cameras import Cameras
@@ -18,11 +18,14 @@ from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttrib
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig, get_viewmat
 
 from reliable_depth.data.dataset import check_depth_targets
+from reliable_depth.depth_options import (
+    POINTWISE_FORMS,
+    DepthModelOptions,
+    check_depth_loss_options,
+    warn_schedule_length,
+)
 from reliable_depth.losses import (
     ALPHA_EPS,
-    POINTWISE_FORMS,
-    DepthLossOptions,
-    check_depth_loss_options,
     clipped_fallback,
     depth_lambda_at,
     depth_loss_weights,
@@ -34,27 +37,19 @@ from reliable_depth.losses import (
     pointwise_depth_loss,
     trim_mask,
     valid_depth,
-    warn_schedule_length,
 )
-from reliable_depth.models.evaluation import MAX_EVAL_DEPTH, depth_eval_images, depth_metrics, offline_lpips
+from reliable_depth.models.evaluation import depth_eval_images, depth_metrics, offline_lpips
 from reliable_depth.models.ssim import CpuSSIM
 from reliable_depth.rasterizer import rasterization
 
 
 @dataclass
-class SplatfactoMaskedModelConfig(SplatfactoModelConfig, DepthLossOptions):
-    """Splatfacto + masked depth supervision; everything else is stock Splatfacto."""
+class SplatfactoMaskedModelConfig(SplatfactoModelConfig, DepthModelOptions):
+    """Splatfacto + masked depth supervision (`DepthModelOptions`); everything else is stock Splatfacto."""
 
     _target: Type = field(default_factory=lambda: SplatfactoMaskedModel)
-    depth_lambda: float = 0.1
-    """Weight of the masked depth loss (the paper's lambda; 0 trains RGB only)."""
-    depth_loss_normalization: Literal["masked", "all"] = "masked"
-    """'masked': mean over the supervised pixels M_eff; 'all': sum over M_eff divided by all pixels. Pearson forms:
-    mean of 1 - r over the valid groups, or sum of n_g (1 - r_g) divided by all pixels."""
     output_depth_during_training: bool = False
     """Render depth during training also when depth_lambda = 0 (with depth_lambda > 0 it is always rendered)."""
-    max_eval_depth: float = MAX_EVAL_DEPTH
-    """Ground-truth depths beyond this many metres are left out of the depth metrics (KITTI's 80 m)."""
 
 
 class SplatfactoMaskedModel(SplatfactoModel):

@@ -10,18 +10,16 @@ recipe is configs/recommended.yaml (`reliable-depth sweep --config configs/recom
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Literal, Optional, Tuple, Union
-
-import tyro
+from typing import Any, ClassVar, Dict, List, Literal, Optional, Tuple, Union
 
 from reliable_depth.data.scene import LIDAR_DIR
-from reliable_depth.decode import field_types
+from reliable_depth.depth_options import DepthLossOptions, DepthModelOptions, check_depth_loss_options
 from reliable_depth.io import DataError
-from reliable_depth.masks import VALIDATION_TAUS
-from reliable_depth.paper import PAPER_TAU
+from reliable_depth.paper import MAX_DEPTH, PAPER_TAU, VALIDATION_TAUS
 
 Method = Literal["splatfacto-masked", "mipnerf360-masked"]
 METHODS = ("splatfacto-masked", "mipnerf360-masked")
@@ -32,12 +30,13 @@ class PriorConfig:
     """Stage 1: the monocular network (skipped when SCENE/priors/NAME holds a complete run from the same network)."""
 
     backend: Literal["pydnet", "depth-anything-v2", "precomputed"] = "pydnet"
-    """pydnet (shipped PyDNet-KITTI), depth-anything-v2 (local weights), or precomputed: maps that `reliable-depth
-    prior --backend precomputed` already wrote under SCENE/priors/NAME."""
+    """pydnet (the shipped MIT PyDNet-KITTI, or another PyDNet .tflite via checkpoint), depth-anything-v2 (Hugging
+    Face weights from checkpoint or the local HF cache), or precomputed: maps of your own (`reliable-depth prior
+    --backend precomputed --maps DIR`; the pipeline then reads them from SCENE/priors/NAME)."""
     checkpoint: Optional[Path] = None
     """Weights for the backend (a .tflite for pydnet, a Hugging Face folder for depth-anything-v2)."""
     model: str = "small"
-    """Depth Anything V2 variant when no checkpoint (small, base, large, metric-outdoor-*)."""
+    """Depth Anything V2 variant when no checkpoint: small, base, large, metric-outdoor-{small,base,large}."""
     name: Optional[str] = None
     """Which SCENE/priors/NAME (default: the backend's name)."""
 
@@ -49,14 +48,15 @@ class PriorConfig:
         if self.checkpoint is not None and not Path(self.checkpoint).exists():
             raise DataError(f"{where}.checkpoint: {self.checkpoint} not found")
 
-    def setup(self, device: str):
-        """Build the backend on `device` (Depth Anything V2 runs on the run's GPU when there is one)."""
+    def setup(self, device: Optional[str], batch_size: int = 4):
+        """Build the backend on `device` (Depth Anything V2 runs on the run's GPU when there is one; None: cuda when
+        available), `batch_size` images per forward pass."""
         from reliable_depth.prior import DepthAnythingV2Backend, PyDNetBackend
 
         if self.backend == "pydnet":
             return PyDNetBackend(self.checkpoint)
         if self.backend == "depth-anything-v2":
-            return DepthAnythingV2Backend(self.checkpoint, self.model, device=device)
+            return DepthAnythingV2Backend(self.checkpoint, self.model, batch_size, device=device)
         raise DataError(
             f"prior.backend: {self.backend!r} cannot run inside the pipeline; run `reliable-depth prior --backend "
             f"precomputed` first and pass prior.name"
@@ -67,15 +67,21 @@ class PriorConfig:
             raise DataError(f"{where}.name: required with backend precomputed (which SCENE/priors/NAME to use)")
 
 
-@dataclass
-class AlignConfig:
-    """Stage 2: the per-image scale and shift to the metric anchors."""
+@dataclass(kw_only=True)
+class FitConfig:
+    """How a raw prior's per-image scale and shift are fitted (the alignment and its reports)."""
 
     space: Optional[Literal["depth", "disparity"]] = None
-    """Alignment space (default: from the prior's sense)."""
+    """Fit d = s r + t (depth) or 1/d = s r + t (disparity). Default: from the prior's recorded sense."""
     fit: Literal["lsq", "robust"] = "lsq"
     """lsq: closed-form least squares (the paper); robust: median/MAD start + Tukey IRLS."""
-    max_depth: float = 80.0
+
+
+@dataclass(kw_only=True)
+class AlignConfig(FitConfig):
+    """Stage 2: the per-image scale and shift to the metric anchors."""
+
+    max_depth: float = MAX_DEPTH
     """Clip of the aligned prior (metres for LiDAR anchors, COLMAP units for COLMAP anchors)."""
     anchors: str = LIDAR_DIR
     """Anchor folder of the scene: lidar_depth (prepare-kitti) or colmap_depth (colmap-anchors)."""
@@ -128,6 +134,11 @@ class MaskConfig:
     seed: int = 0
     """Seed of kind random."""
 
+    def label(self) -> str:
+        """The mask's name at a fixed tau: KIND_tauTAU, plus _seedS for kind random (build-mask's default name and
+        the pipeline's mask stage's)."""
+        return f"{self.kind}_tau{float(self.tau):g}" + (f"_seed{self.seed}" if self.kind == "random" else "")
+
     def check(self, where: str = "mask") -> None:
         if self.tau != "auto" and not (
             isinstance(self.tau, (int, float)) and not isinstance(self.tau, bool) and 0 < float(self.tau) <= 1
@@ -157,6 +168,142 @@ class ValidationConfig:
             raise DataError(f"{where}.auto_min_coverage: must be in (0, 1], got {self.auto_min_coverage!r}")
 
 
+def _set_fields(options, defaults) -> Dict[str, Any]:
+    """The fields of a dataclass whose value differs from `defaults`' (None for the option blocks: 'the method's')."""
+    return {
+        f.name: getattr(options, f.name)
+        for f in dataclasses.fields(options)
+        if getattr(options, f.name) != getattr(defaults, f.name)
+    }
+
+
+@dataclass
+class Options:
+    """A block of nerfstudio settings of a training, each field named as in the TrainerConfig part that `OWNER`
+    names for it (its dotted path); None keeps the method config's value (scaled to train.iters where it is a step
+    count). tests/test_config_flow.py pins every field to a field of the same name and type there."""
+
+    OWNER: ClassVar[Dict[str, str]] = {}
+
+    def set_fields(self) -> Dict[str, Any]:
+        return _set_fields(self, type(self)())
+
+    def dotted(self) -> Dict[str, Any]:
+        """The set fields as {dotted TrainerConfig path: value} (the training key's form)."""
+        return {f"{self.OWNER[name]}.{name}": v for name, v in self.set_fields().items()}
+
+    def apply(self, config) -> None:
+        """Set the fields that are not None on `config` (a TrainerConfig)."""
+        for name, value in self.set_fields().items():
+            owner = config
+            for part in self.OWNER[name].split("."):
+                owner = getattr(owner, part)
+            setattr(owner, name, tuple(value) if isinstance(value, list) else value)
+
+    def check(self, where: str) -> None:
+        for name, value in self.set_fields().items():
+            values = value if isinstance(value, (list, tuple)) else [value]
+            if not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in values):
+                raise DataError(f"{where}.{name}: must be a non-negative integer (or a list of them), got {value!r}")
+
+
+@dataclass
+class DataOptions(Options):
+    """The data path's settings (the reliable-depth-data dataparser's)."""
+
+    OWNER: ClassVar[Dict[str, str]] = dict.fromkeys(
+        ("downscale_factor", "max_seed_points"), "pipeline.datamanager.dataparser"
+    )
+    downscale_factor: Optional[int] = None
+    """Load the images downscaled by this factor (the scene's images_N/; the priors are reduced at load time)."""
+    max_seed_points: Optional[int] = None
+    """Seed points kept of the scene's PLY at init lidar (0: none)."""
+
+
+@dataclass
+class SplatfactoOptions(Options):
+    """Splatfacto's settings that benchmarks, tests and sweeps change (SplatfactoModelConfig's)."""
+
+    OWNER: ClassVar[Dict[str, str]] = dict.fromkeys(
+        ("num_downscales", "warmup_length", "refine_every", "stop_split_at", "reset_alpha_every"), "pipeline.model"
+    )
+    num_downscales: Optional[int] = None
+    """Downscales of the resolution schedule at the start (0: full resolution from the first step)."""
+    warmup_length: Optional[int] = None
+    """Steps before the first densification (a value beyond the run: no densification)."""
+    refine_every: Optional[int] = None
+    """Steps between densifications."""
+    stop_split_at: Optional[int] = None
+    """Step after which no Gaussian is split or duplicated."""
+    reset_alpha_every: Optional[int] = None
+    """Densifications between opacity resets."""
+
+
+@dataclass
+class MipNerf360Options(Options):
+    """Mip-NeRF-360's settings that the CPU configs and tests make smaller (MipNerf360MaskedModelConfig's, and the
+    ray datamanager's batch size)."""
+
+    OWNER: ClassVar[Dict[str, str]] = {
+        "train_num_rays_per_batch": "pipeline.datamanager",
+        **dict.fromkeys(
+            (
+                "nerf_mlp_width",
+                "proposal_mlp_width",
+                "num_proposal_samples_per_ray",
+                "num_nerf_samples_per_ray",
+                "eval_num_rays_per_chunk",
+                "proposal_warmup",
+                "proposal_update_every",
+                "proposal_weights_anneal_max_num_iters",
+            ),
+            "pipeline.model",
+        ),
+    }
+    train_num_rays_per_batch: Optional[int] = None
+    """Rays per training batch."""
+    nerf_mlp_width: Optional[int] = None
+    """Width of the NeRF MLP."""
+    proposal_mlp_width: Optional[int] = None
+    """Width of the proposal MLPs."""
+    num_proposal_samples_per_ray: Optional[Tuple[int, ...]] = None
+    """Samples per ray of each proposal level."""
+    num_nerf_samples_per_ray: Optional[int] = None
+    """Samples per ray of the NeRF level."""
+    eval_num_rays_per_chunk: Optional[int] = None
+    """Rays per chunk when rendering a whole image."""
+    proposal_warmup: Optional[int] = None
+    """Steps of the proposal-update warm-up."""
+    proposal_update_every: Optional[int] = None
+    """Steps between proposal updates after the warm-up."""
+    proposal_weights_anneal_max_num_iters: Optional[int] = None
+    """Steps of the proposal-weight annealing."""
+
+
+OPTION_BLOCKS = {"data": DataOptions, "splatfacto": SplatfactoOptions, "mipnerf360": MipNerf360Options}
+"""TrainConfig's option blocks by field name."""
+
+
+def overrides_migration(where: str, overrides: Dict[str, Any], method: Optional[str] = None) -> DataError:
+    """The one-line error for a config that still has the dotted `overrides` (gone since the settings they set are
+    typed fields of train's option blocks), naming the replacement. `overrides` maps dotted paths to values, or (a
+    sweep's, `method` None) methods to such mappings."""
+    per_method = overrides if method is None else {method: overrides}
+    blocks: Dict[str, Dict[str, Any]] = {}
+    for m, paths in per_method.items():
+        own = {"splatfacto-masked": "splatfacto", "mipnerf360-masked": "mipnerf360"}.get(m)
+        for dotted, value in (paths or {}).items():
+            prefix, _, name = str(dotted).rpartition(".")
+            block = next((b for b in ("data", own) if b and OPTION_BLOCKS[b].OWNER.get(name) == prefix), None)
+            if block is None:
+                return DataError(
+                    f"{where}.overrides: dotted settings are gone and {dotted!r} is none of train.data, train.splatfacto, train.mipnerf360's fields"
+                )
+            blocks.setdefault(block, {})[name] = value
+    text = ", ".join(f"{b}: {{{', '.join(f'{k}: {v}' for k, v in f.items())}}}" for b, f in blocks.items())
+    return DataError(f"{where}.overrides: dotted settings are typed fields now; write train: {{{text}}} instead")
+
+
 @dataclass
 class TrainConfig:
     """What both trainings (RGB-only and supervised) share. Default init random: the paper's "no ground-truth depth"
@@ -184,8 +331,25 @@ class TrainConfig:
     keep_stale: int = 2
     """Trainings of other settings kept beside a model folder (model.stale-<key>; the newest N, older ones deleted);
     one whose settings come back resumes from its own checkpoints. `reliable-depth clean RUN` removes them all."""
-    overrides: tyro.conf.Suppress[Dict[str, Any]] = field(default_factory=dict)
-    """Dotted TrainerConfig paths set in both trainings, e.g. {"pipeline.model.num_downscales": 1} (sweeps)."""
+    data: DataOptions = field(default_factory=DataOptions)
+    """The data path's settings of both trainings (None: the method's)."""
+    splatfacto: SplatfactoOptions = field(default_factory=SplatfactoOptions)
+    """Splatfacto's settings of both trainings when method is splatfacto-masked (None: the method's)."""
+    mipnerf360: MipNerf360Options = field(default_factory=MipNerf360Options)
+    """Mip-NeRF-360's settings of both trainings when method is mipnerf360-masked (None: the method's)."""
+
+    def method_options(self) -> List[Options]:
+        """The option blocks this training's method reads (the other method's block does not change it)."""
+        return [self.data, self.splatfacto if self.method == "splatfacto-masked" else self.mipnerf360]
+
+    def key_settings(self) -> Dict[str, Any]:
+        """What identifies the trained model: every field but how often it saves and how many set-aside trainings it
+        keeps, with the option blocks as the {dotted TrainerConfig path: value} they set. That is the form the keys
+        had before the blocks were typed fields, so a run folder trained then is still finished."""
+        skip = ("save_every", "keep_stale", "data", "splatfacto", "mipnerf360")
+        settings = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
+        settings["overrides"] = {path: v for block in self.method_options() for path, v in block.dotted().items()}
+        return settings
 
     def resolved_device(self, where: str = "train") -> str:
         """The device (cuda when available, else cpu); a cuda device this machine lacks is a DataError naming it, so
@@ -223,75 +387,44 @@ class TrainConfig:
             raise DataError(f"{where}.random_scale: must be > 0, got {self.random_scale!r}")
         if self.init == "lidar" and self.method != "splatfacto-masked":
             raise DataError(f"{where}.init: lidar applies to splatfacto-masked only ({self.method} has no seed points)")
+        for name in ("data", "splatfacto", "mipnerf360"):
+            getattr(self, name).check(f"{where}.{name}")
 
 
-@dataclass
-class SupervisionConfig:
-    """The depth-supervised model: its weight and any other model setting it alone gets (the depth loss form...)."""
-
-    lam: float = 0.1
-    """Depth loss weight (the paper's lambda; default 0.1: the paper's)."""
-    model: Dict[str, str] = field(default_factory=dict)
-    """Model-config fields of the supervised model only, by name, e.g. depth_loss pearson depth_trim 0.05 (every
-    field of `ns-train METHOD --help`'s pipeline.model group; checked against the method's config). Default: none,
-    so the model's own, the paper's MSE depth loss (the recipe: depth_loss inverse-l1)."""
-
-    def check(self, where: str = "supervision") -> None:
-        if isinstance(self.lam, bool) or not (isinstance(self.lam, (int, float)) and math.isfinite(self.lam)):
-            raise DataError(f"{where}.lam: must be a finite number >= 0, got {self.lam!r}")
-        if self.lam < 0:
-            raise DataError(f"{where}.lam: must be a finite number >= 0, got {self.lam!r}")
-
-
-def model_config_class(method: str):
-    from reliable_depth.models.mipnerf360_masked import MipNerf360MaskedModelConfig
-    from reliable_depth.models.splatfacto_masked import SplatfactoMaskedModelConfig
-
-    return SplatfactoMaskedModelConfig if method == "splatfacto-masked" else MipNerf360MaskedModelConfig
-
-
-def model_options(method: str, options: Dict[str, Any], where: str = "supervision.model") -> Dict[str, Any]:
-    """Options checked against the method's model config: known field names, values of the field's type (strings
-    from the command line are converted)."""
-    from reliable_depth.decode import decode_value
-
-    types = field_types(model_config_class(method))
-    out = {}
-    for name, value in options.items():
-        key = name.replace("-", "_")
-        if key not in types:
-            close = sorted(k for k in types if k.startswith("depth") or k in ("random_init", "num_random"))
-            raise DataError(f"{where}.{name}: {method} has no model setting {name!r} (depth settings: {close})")
-        if key == "depth_lambda":
-            raise DataError(f"{where}.{name}: set the depth weight with supervision.lam")
-        out[key] = decode_value(types[key], _parse_scalar(value), f"{where}.{name}")
-    return out
-
-
-def check_model_values(method: str, model: Dict[str, Any], lam: float, where: str = "supervision.model") -> None:
-    """The supervised model's depth settings checked as the model will check them at its setup (a trim of 2, a
-    patch-pearson on ray batches), so a bad value stops the protocol before its first stage."""
-    from reliable_depth.losses import check_depth_loss_options
-
-    config = model_config_class(method)(**model)
-    config.depth_lambda = lam
+def check_depth(depth: DepthLossOptions, lam: float, method: str, where: str) -> None:
+    """Depth settings checked as `method`'s model checks them at its setup, so a bad value stops a run before its
+    first stage."""
     try:
-        check_depth_loss_options(config, ray_batches=method == "mipnerf360-masked")
+        check_depth_loss_options(
+            DepthModelOptions(**vars(depth), depth_lambda=lam), ray_batches=method == "mipnerf360-masked"
+        )
     except DataError as err:
         raise DataError(f"{where}: {err}") from None
 
 
-def _parse_scalar(value: Any) -> Any:
-    """Command-line strings to YAML scalars ("0.05" -> 0.05, "true" -> True); other values unchanged."""
-    if not isinstance(value, str):
-        return value
-    import yaml
+@dataclass
+class SupervisionConfig:
+    """The depth-supervised model: its weight and its depth loss (the RGB-only model has neither)."""
 
-    try:
-        parsed = yaml.safe_load(value)
-    except yaml.YAMLError:
-        return value
-    return parsed if isinstance(parsed, (bool, int, float)) or parsed is None else value
+    lam: float = 0.1
+    """Depth loss weight (the paper's lambda; default 0.1: the paper's)."""
+    depth: DepthLossOptions = field(default_factory=DepthLossOptions)
+    """The depth loss of the supervised model (default: the paper's MSE; the recipe: depth-loss l1). Copied onto the
+    model config of either method (`DepthLossOptions`, `ns-train METHOD --help`'s pipeline.model group)."""
+
+    def check(self, where: str = "supervision", method: str = "splatfacto-masked") -> None:
+        """The weight, and the depth settings as the model will check them at its setup (a trim of 2, a patch-pearson
+        on ray batches), so a bad value stops the protocol before its first stage."""
+        if isinstance(self.lam, bool) or not (isinstance(self.lam, (int, float)) and math.isfinite(self.lam)):
+            raise DataError(f"{where}.lam: must be a finite number >= 0, got {self.lam!r}")
+        if self.lam < 0:
+            raise DataError(f"{where}.lam: must be a finite number >= 0, got {self.lam!r}")
+        check_depth(self.depth, self.lam, method, f"{where}.depth")
+
+    def model_settings(self) -> Dict[str, Any]:
+        """The depth settings that differ from `DepthLossOptions`' defaults: what the supervised model's config gets
+        (its iteration-scaled depth_schedule_steps stays unless set) and what its key and record name."""
+        return _set_fields(self.depth, DepthLossOptions())
 
 
 @dataclass
@@ -313,14 +446,13 @@ class PipelineConfig:
 
     def resolve(self) -> Resolved:
         """Check every setting (before any stage runs); the values the stages need derived from them, once."""
-        for name in ("prior", "align", "train", "mask", "validation", "supervision"):
+        for name in ("prior", "align", "train", "mask", "validation"):
             getattr(self, name).check(name)
+        self.supervision.check("supervision", self.train.method)
         self.prior.check_files("prior")
-        model = model_options(self.train.method, self.supervision.model)
-        check_model_values(self.train.method, model, self.supervision.lam)
         if not (Path(self.data) / "transforms.json").exists():
             raise DataError(f"data: {self.data} is not a scene (no transforms.json); run prepare-kitti first")
-        return Resolved(device=self.train.resolved_device(), model=model)
+        return Resolved(device=self.train.resolved_device(), model=self.supervision.model_settings())
 
 
 @dataclass(frozen=True)
@@ -331,4 +463,4 @@ class Resolved:
     device: str
     """train.device, or cuda when available, else cpu: the trainings' and the prior network's device."""
     model: Dict[str, Any]
-    """supervision.model checked against the method's model config, values of the fields' types."""
+    """The supervised model's depth settings (`SupervisionConfig.model_settings`)."""

@@ -4,7 +4,7 @@ upstream stages), what it writes, and how it builds. docs/pipeline.md lists them
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -164,8 +164,7 @@ def train_stage(
     if cfg.method == "splatfacto-masked" and cfg.init == "lidar":
         files += scene.seed_points()
     reads = {**labelled(scene.root, files, "scene:"), **at.images("train")}
-    # How often it saves and how many set-aside trainings it keeps: the same model.
-    settings = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("save_every", "keep_stale")}
+    settings = cfg.key_settings()
     if lam is not None:
         settings.update(lam=lam, model=model or {})
         reads.update(at.depth(depth_dir, "train"))

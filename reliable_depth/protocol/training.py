@@ -32,9 +32,10 @@ def trainer_config(
     """The (reliable) TrainerConfig of a training on `device` (resolved: cpu, cuda or cuda:N), writing into
     out_dir/METHOD/run/{config.yml,nerfstudio_models/}.
 
-    `lam` (supervision.lam) makes it the depth-supervised model, with `model` (supervision.model as `model_options`
-    returns it: checked once, when the protocol starts), the mask and the aligned prior in `depth_dir`. Without it,
-    the RGB-only model (depth-lambda 0, no depth target read: it depends on neither the prior nor the alignment)."""
+    `lam` (supervision.lam) makes it the depth-supervised model, with `model` (its depth settings,
+    `SupervisionConfig.model_settings`: checked once, when the protocol starts), the mask and the aligned prior in
+    `depth_dir`. Without it, the RGB-only model (depth-lambda 0, no depth target read: it depends on neither the prior
+    nor the alignment)."""
     from reliable_depth.method_configs import mipnerf360_masked_config, splatfacto_masked_config
     from reliable_depth.trainer import as_reliable
 
@@ -69,14 +70,8 @@ def trainer_config(
     for name, value in (model or {}).items():
         setattr(model_config, name, value)
     model_config.depth_lambda = 0.0 if lam is None else lam
-    for dotted, value in train.overrides.items():
-        target = config
-        *parents, leaf = dotted.split(".")
-        for p in parents:
-            target = getattr(target, p)
-        if not hasattr(target, leaf):
-            raise DataError(f"override {dotted!r}: {type(target).__name__} has no field {leaf!r}")
-        setattr(target, leaf, tuple(value) if isinstance(value, list) else value)
+    for block in train.method_options():
+        block.apply(config)
     return config
 
 
