@@ -23,6 +23,7 @@ import numpy as np
 
 from reliable_depth.data.scene import CLIPPED_DIR, LIDAR_DIR
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR as ALIGNED_DIR
+from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_depth, write_json, write_mask, write_npy
 from reliable_depth.prior import PRIORS_DIR, load_prior_record, prior_key, scene_images
 
@@ -238,15 +239,7 @@ def align_and_clip(pred: np.ndarray, fit: FrameFit, space: Space, max_depth: flo
 def error_stats(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> Dict[str, float]:
     """MAE, AbsRel, RMSE (m) over `mask` pixels where the prediction is defined; counts too."""
     m = mask & (pred > 0)
-    if not m.any():
-        return {"mae": float("nan"), "abs_rel": float("nan"), "rmse": float("nan"), "n": 0}
-    err = pred[m].astype(np.float64) - gt[m]
-    return {
-        "mae": float(np.abs(err).mean()),
-        "abs_rel": float((np.abs(err) / gt[m]).mean()),
-        "rmse": float(np.sqrt((err**2).mean())),
-        "n": int(m.sum()),
-    }
+    return {**depth_errors(pred[m].astype(np.float64) - gt[m], gt[m]), "n": int(m.sum())}
 
 
 def _json_stats(stats: Dict[str, float]) -> Dict:

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from reliable_depth.checkpoints import load_pipeline, read_run_config, run_checkpoint
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR, LIDAR_DIR, MASKS_DIR, RENDERS_DIR, Scene
+from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import (
     DataError,
     atomic_path,
@@ -252,14 +253,11 @@ def check_taus(taus, flag: str = "--taus") -> None:
             raise DataError(f"{flag}: {tau!r} is not a threshold in (0, 1]")
 
 
-def _error_stats(err: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
+def _error_stats(err: np.ndarray, gt: np.ndarray) -> Dict[str, Optional[float]]:
+    """depth_errors with None (JSON's null) for a side of the mask with no scored pixel."""
     if err.size == 0:
         return {"mae": None, "abs_rel": None, "rmse": None}
-    return {
-        "mae": float(np.abs(err).mean()),
-        "abs_rel": float((np.abs(err) / gt).mean()),
-        "rmse": float(np.sqrt((err**2).mean())),
-    }
+    return depth_errors(err, gt)
 
 
 def split_stats(masks: List[np.ndarray], prior: List[np.ndarray], lidar: List[np.ndarray]) -> Dict:
@@ -277,7 +275,7 @@ def split_stats(masks: List[np.ndarray], prior: List[np.ndarray], lidar: List[np
         for sel, errs, gts, fr in ((valid & m, err_in, gt_in, frame_in), (valid & ~m, err_out, gt_out, frame_out)):
             errs.append(e[sel])
             gts.append(g[sel].astype(np.float64))
-            fr.append(np.abs(e[sel]).mean() if sel.any() else np.nan)
+            fr.append(depth_errors(errs[-1], gts[-1])["mae"])  # NaN where the frame has no pixel on this side
     e_in, e_out = np.concatenate(err_in), np.concatenate(err_out)
     g_in, g_out = np.concatenate(gt_in), np.concatenate(gt_out)
     n_valid = len(e_in) + len(e_out)

@@ -17,6 +17,7 @@ from nerfstudio.pipelines.base_pipeline import VanillaPipeline, VanillaPipelineC
 from nerfstudio.utils import colormaps
 from torch import Tensor, nn
 
+from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import file_hash, write_image
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
@@ -94,12 +95,12 @@ def depth_metrics(pred: Tensor, gt: Optional[Tensor], max_depth: float = MAX_EVA
     n = int(valid.sum())
     if n == 0:
         return {"depth_abs_rel": math.nan, "depth_rmse": math.nan, "depth_mae": math.nan, "depth_gt_pixels": 0.0}
-    p, g = pred[valid], gt[valid]
-    err = p - g
+    g = gt[valid]
+    stats = depth_errors(pred[valid] - g, g)
     return {
-        "depth_abs_rel": float((err.abs() / g).mean()),
-        "depth_rmse": float(torch.sqrt((err**2).mean())),
-        "depth_mae": float(err.abs().mean()),
+        "depth_abs_rel": stats["abs_rel"],
+        "depth_rmse": stats["rmse"],
+        "depth_mae": stats["mae"],
         "depth_gt_pixels": float(n),
     }
 
