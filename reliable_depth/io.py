@@ -69,6 +69,18 @@ def json_number(value: Any) -> Optional[float]:
     return value if math.isfinite(value) else None
 
 
+def relative(path: Path, folder: Path, resolve: bool = False) -> str:
+    """`path` relative to `folder`, as a record stores it: the record then reads the same from any cwd and moves
+    with its folder.
+
+    resolve=False works on the spelled paths (os.path.abspath: `..` collapsed as text, symbolic links kept);
+    resolve=True follows symbolic links on both sides first (Path.resolve), so the real locations are related.
+    """
+    if resolve:
+        return os.path.relpath(Path(path).resolve(), Path(folder).resolve())
+    return os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
+
+
 def _json_safe(data: Any, path: Path, where: str = "") -> Any:
     """numpy scalars become Python numbers and paths strings; NaN and inf are refused (JSON has neither, and
     writing them as null would hide a bug: a record that means "n/a" writes None)."""

@@ -36,6 +36,7 @@ from reliable_depth.io import (
     json_number,
     read_depth,
     read_json,
+    relative,
     write_json,
     write_mask,
     write_npy,
@@ -72,8 +73,8 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     folder = scene / RENDERS_DIR / file_hash(checkpoint)[:16]  # by content: a moved run keeps its renders
     ensure_writable_dir(folder / split, "render folder")
     record = {
-        "config": _relative(config_path, folder),
-        "checkpoint": _relative(checkpoint, folder),
+        "config": relative(config_path, folder),
+        "checkpoint": relative(checkpoint, folder),
         "step": int(step),
         "method": config.method_name,
         "scale": float(dataset.metadata["dataparser_scale"]),
@@ -100,13 +101,12 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     return folder, record
 
 
-def _relative(path: Path, folder: Path) -> str:
-    """`path` relative to the folder of the record that stores it, so the record reads the same from any cwd."""
-    return os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
-
-
 def _resolve(value: str, folder: Path) -> Path:
-    """A path stored by `_relative` (or an absolute one) as a path usable from the current directory."""
+    """A path stored by `relative` (or an absolute one) as a path usable from the current directory.
+
+    mask.json's paths are relative to the spelled folders (io.relative without resolve): this textual join is
+    their inverse even where a folder on the way is a symbolic link.
+    """
     return Path(os.path.normpath(Path(folder) / value))
 
 
@@ -221,10 +221,10 @@ def build_mask(
         "overall_fraction": float(sum(m.sum() for m in masks) / total),
         "low_fraction": float(sum(counts) / total),
         "n_pixels": int(total),
-        "checkpoint": _relative(_resolve(record["checkpoint"], folder), out),
-        "config": _relative(config_path, out),
+        "checkpoint": relative(_resolve(record["checkpoint"], folder), out),
+        "config": relative(config_path, out),
         "step": record["step"],
-        "renders": _relative(folder, out),
+        "renders": relative(folder, out),
         "paths_relative_to": "this file's folder",
         "files": {f"{s}.png": file_hash(out / f"{s}.png") for s in stems},
         **({"key": key} if key is not None else {}),

@@ -14,7 +14,7 @@ import torch
 
 from reliable_depth.cli import Clean
 from reliable_depth.data.scene import Scene
-from reliable_depth.io import DataError, write_json
+from reliable_depth.io import DataError, relative, write_json
 from reliable_depth.protocol.config import AlignConfig, PipelineConfig, PriorConfig, SupervisionConfig, TrainConfig
 from reliable_depth.protocol.graph import Records
 from reliable_depth.protocol.run import run_pipeline
@@ -71,6 +71,19 @@ def test_a_priors_folder_that_is_a_symbolic_link_works(scene_copy, tmp_path):
     logs.clear()
     prior_stage(stage_at(scene_copy, tmp_path / "run", logs), PriorConfig(), "cpu")
     assert logs[0].startswith("[skip] prior")
+
+
+def test_relative_keeps_symbolic_links_as_spelled_or_follows_them(tmp_path):
+    real = tmp_path / "disk" / "priors"
+    real.mkdir(parents=True)
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "priors").symlink_to(real)
+    f = scene / "priors" / "a.npy"
+    assert relative(f, scene) == "priors/a.npy"  # mask.json's way: joined back as text
+    assert relative(f, scene, resolve=True) == "../disk/priors/a.npy"  # the records' way: real places
+    assert relative(scene / "priors" / ".." / "x", scene) == "x"  # `..` collapsed as text, not through the link
+    assert relative(scene / "priors" / ".." / "x", scene, resolve=True) == "../disk/x"
 
 
 def test_only_the_changed_images_prior_map_is_recomputed(scene_copy, tmp_path):

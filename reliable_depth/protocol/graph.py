@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optio
 
 from reliable_depth.decode import to_plain
 from reliable_depth.io import HASHES as _HASHES
-from reliable_depth.io import DataError, file_hash, read_json, write_json
+from reliable_depth.io import DataError, file_hash, read_json, relative, write_json
 
 Log = Callable[[str], None]
 HASH_CACHE = ".hash_cache.json"
@@ -54,7 +54,7 @@ def files_below(paths: Iterable[Path]) -> List[Path]:
 def labelled(root: Path, files: Iterable[Path], prefix: str = "") -> Dict[str, Path]:
     """{prefix + path relative to root: path}: input labels that stay the same when the folders move."""
     root = Path(root)
-    return {prefix + os.path.relpath(f, root): Path(f) for f in files_below(files)}
+    return {prefix + relative(f, root): Path(f) for f in files_below(files)}
 
 
 @dataclass

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Optional, Tuple
@@ -12,7 +11,7 @@ from typing import Dict, Optional, Tuple
 from reliable_depth.checkpoints import loads_shared
 from reliable_depth.data.scene import Scene
 from reliable_depth.decode import to_plain
-from reliable_depth.io import ensure_writable_dir, read_json, write_json
+from reliable_depth.io import ensure_writable_dir, read_json, relative, write_json
 from reliable_depth.protocol.config import MaskConfig, PipelineConfig
 from reliable_depth.protocol.graph import Log, Records, locked, output
 from reliable_depth.protocol.stages import (
@@ -59,7 +58,7 @@ class RunResult:
         """result.json's content at `path` (the scene's path relative to it: a run folder moves with its scene)."""
         record = to_plain(self)
         record["lambda"] = record.pop("lam")
-        record["scene_path"] = os.path.relpath(Path(self.scene_path).resolve(), Path(path).parent.resolve())
+        record["scene_path"] = relative(self.scene_path, Path(path).parent, resolve=True)  # as stages' At.rel
         record["run"] = "."
         return record
 

@@ -3,7 +3,6 @@ upstream stages), what it writes, and how it builds. docs/pipeline.md lists them
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
@@ -12,7 +11,7 @@ import numpy as np
 
 from reliable_depth import checkpoints
 from reliable_depth.data.scene import CLIPPED_DIR, Scene
-from reliable_depth.io import DataError, file_hash, json_number, read_json, write_bytes, write_json
+from reliable_depth.io import DataError, file_hash, json_number, read_json, relative, write_bytes, write_json
 from reliable_depth.protocol.config import (
     AlignConfig,
     MaskConfig,
@@ -38,7 +37,7 @@ class At:
 
     def rel(self, path: Path) -> str:
         """A path as the records store it: relative to their folder (the run folder can move)."""
-        return os.path.relpath(Path(path).resolve(), self.records.folder.resolve())
+        return relative(path, self.records.folder, resolve=True)  # real places: a run folder may be reached by a link
 
     def views(self, folder: Path, split: str, label: str, suffix: str = ".npy") -> Dict[str, Path]:
         """{label/<stem><suffix>: file} of a split's views in `folder` (a label, not the folder's keyed name, so
@@ -241,7 +240,7 @@ def render_stage(at: At, rgb: Dict, split: str) -> None:
         files = at.scene.per_view(folder / split, split, ".npz")
         if not all(f.is_file() for f in files):  # (a sweep's jobs find the baseline's renders: no model load)
             folder = render_views(output(rgb, "config"), split)[0]
-        return {"folder": os.path.relpath(folder, at.scene.root)}, at.scene.per_view(folder / split, split, ".npz")
+        return {"folder": relative(folder, at.scene.root)}, at.scene.per_view(folder / split, split, ".npz")
 
     reads = {"checkpoint": ckpt, **at.images(split)}
     at.run(f"render_{split}", build, reads=reads, upstream=[rgb])

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
 from reliable_depth import checkpoints
-from reliable_depth.io import DataError, code_identity, read_json, write_json
+from reliable_depth.io import DataError, code_identity, read_json, relative, write_json
 from reliable_depth.protocol.config import TrainConfig
 from reliable_depth.protocol.graph import Log
 
@@ -235,7 +235,7 @@ def evaluate(config_path: Path, out_json: Path, images_dir: Optional[Path] = Non
     record = {
         "experiment_name": config.experiment_name,
         "method_name": config.method_name,
-        "checkpoint": os.path.relpath(checkpoint, Path(out_json).parent),
+        "checkpoint": relative(checkpoint, Path(out_json).parent),
         "checkpoint_sha256": file_hash(checkpoint),
         "results": metrics,
         "seconds": {"load": t1 - t0, "metrics_and_images": time.perf_counter() - t1},
