@@ -117,6 +117,53 @@ def rasterization_torch(
     DefaultStrategy reads (`means2d` with `.absgrad` after backward when `absgrad=True`, `radii`, `width`,
     `height`, `n_cameras`, `gaussian_ids=None`, ...). `max_chunk_elements` bounds pixels x Gaussians per chunk.
     """
+    _check_supported(packed, sparse_grad, render_mode, rasterize_mode, unsupported)
+    C = viewmats.shape[0]
+    module = _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree)
+    radii, means2d, depths, conics, compensations = _project(
+        means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
+        rasterize_mode == "antialiased", camera_model, module,
+    )  # fmt: skip
+    if radius_clip > 0:
+        radii = torch.where(radii.float() <= radius_clip, torch.zeros_like(radii), radii)
+    opacities = opacities.repeat(C, 1)
+    if compensations is not None:
+        opacities = opacities * compensations
+    colors = _view_colors(colors, sh_degree, means, viewmats, module)
+    colors, backgrounds = _with_depth_channel(colors, depths, backgrounds, render_mode, C)
+
+    if absgrad:
+        # Filled during composite_tiles' backward: sum over pixels of |dL/dmean2d|, as gsplat does.
+        means2d.absgrad = torch.zeros_like(means2d)  # type: ignore[attr-defined]
+
+    render_colors, render_alphas = _composite_cameras(
+        means2d, conics, colors, opacities, radii, depths, width, height, tile_size, backgrounds,
+        means2d.absgrad if absgrad else None, max_chunk_elements,  # type: ignore[attr-defined]
+    )  # fmt: skip
+    if render_mode in ("ED", "RGB+ED"):
+        render_colors = torch.cat(
+            [render_colors[..., :-1], render_colors[..., -1:] / render_alphas.clamp(min=1e-10)], dim=-1
+        )
+    meta = {
+        "camera_ids": None,
+        "gaussian_ids": None,
+        "radii": radii,
+        "means2d": means2d,
+        "depths": depths,
+        "conics": conics,
+        "opacities": opacities,
+        "tile_width": math.ceil(width / tile_size),
+        "tile_height": math.ceil(height / tile_size),
+        "width": width,
+        "height": height,
+        "tile_size": tile_size,
+        "n_cameras": C,
+    }
+    return render_colors, render_alphas, meta
+
+
+def _check_supported(packed, sparse_grad, render_mode, rasterize_mode, unsupported) -> None:
+    """Refuse what rasterization_torch does not implement, before any work, instead of rendering something else."""
     if packed:
         raise NotImplementedError("rasterization_torch implements packed=False only (what Splatfacto uses).")
     if sparse_grad:
@@ -131,45 +178,52 @@ def rasterization_torch(
     if rasterize_mode not in ("classic", "antialiased"):
         raise ValueError(f"Unknown rasterize_mode {rasterize_mode!r}")
 
-    C = viewmats.shape[0]
-    module = _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree)
+
+def _project(
+    means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, antialiased, camera_model, module
+):
+    """Radii, 2D means, depths, conics and compensations per camera: the compiled kernel when `module` covers the
+    call, else gsplat's torch reference (covariances, then the fully fused projection)."""
     if module is not None:
-        radii, means2d, depths, conics, compensations = Project.apply(
-            means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane,
-            rasterize_mode == "antialiased", module,
-        )  # fmt: skip
-    else:
-        covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
-        radii, means2d, depths, conics, compensations = _fully_fused_projection(
-            means,
-            covars,
-            viewmats,
-            Ks,
-            width,
-            height,
-            eps2d=eps2d,
-            near_plane=near_plane,
-            far_plane=far_plane,
-            calc_compensations=rasterize_mode == "antialiased",
-            camera_model=camera_model,  # type: ignore[arg-type]
+        return Project.apply(
+            means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, antialiased, module
         )
-    if radius_clip > 0:
-        radii = torch.where(radii.float() <= radius_clip, torch.zeros_like(radii), radii)
-    opacities = opacities.repeat(C, 1)
-    if compensations is not None:
-        opacities = opacities * compensations
+    covars, _ = _quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
+    return _fully_fused_projection(
+        means,
+        covars,
+        viewmats,
+        Ks,
+        width,
+        height,
+        eps2d=eps2d,
+        near_plane=near_plane,
+        far_plane=far_plane,
+        calc_compensations=antialiased,
+        camera_model=camera_model,  # type: ignore[arg-type]
+    )
 
+
+def _view_colors(colors: Tensor, sh_degree: Optional[int], means: Tensor, viewmats: Tensor, module) -> Tensor:
+    """Colours per camera [C, N, D]: given ones broadcast, or SH evaluated towards each camera (clamped at -0.5 as
+    gsplat does)."""
+    C = viewmats.shape[0]
     if sh_degree is None:
-        colors = colors.expand(C, -1, -1) if colors.dim() == 2 else colors
-    elif module is not None:
+        return colors.expand(C, -1, -1) if colors.dim() == 2 else colors
+    if module is not None:
         campos = torch.inverse(viewmats.detach())[:, :3, 3].to(means.dtype)
-        colors = SHColors.apply((sh_degree + 1) ** 2, colors, means, campos, module)
-    else:
-        shs = colors.expand(C, -1, -1, -1) if colors.dim() == 3 else colors
-        campos = torch.inverse(viewmats)[:, None, :3, 3]
-        colors = _spherical_harmonics(sh_degree, means[None] - campos, shs[..., : (sh_degree + 1) ** 2, :])
-        colors = torch.clamp_min(colors + 0.5, 0.0)
+        return SHColors.apply((sh_degree + 1) ** 2, colors, means, campos, module)
+    shs = colors.expand(C, -1, -1, -1) if colors.dim() == 3 else colors
+    campos = torch.inverse(viewmats)[:, None, :3, 3]
+    colors = _spherical_harmonics(sh_degree, means[None] - campos, shs[..., : (sh_degree + 1) ** 2, :])
+    return torch.clamp_min(colors + 0.5, 0.0)
 
+
+def _with_depth_channel(
+    colors: Tensor, depths: Tensor, backgrounds: Optional[Tensor], render_mode: str, C: int
+) -> Tuple[Tensor, Optional[Tensor]]:
+    """Colours and backgrounds as the render mode composites them: depth appended as a channel (its background 0),
+    or depth alone."""
     if render_mode in ("RGB+D", "RGB+ED"):
         colors = torch.cat([colors, depths[..., None]], dim=-1)
         if backgrounds is not None:
@@ -178,13 +232,26 @@ def rasterization_torch(
         colors = depths[..., None]
         if backgrounds is not None:
             backgrounds = backgrounds.new_zeros(C, 1)
+    return colors, backgrounds
 
-    if absgrad:
-        # Filled during composite_tiles' backward: sum over pixels of |dL/dmean2d|, as gsplat does.
-        means2d.absgrad = torch.zeros_like(means2d)  # type: ignore[attr-defined]
 
+def _composite_cameras(
+    means2d,
+    conics,
+    colors,
+    opacities,
+    radii,
+    depths,
+    width,
+    height,
+    tile_size,
+    backgrounds,
+    absgrad,
+    max_chunk_elements,
+) -> Tuple[Tensor, Tensor]:
+    """Colours [C, H, W, D] and alphas [C, H, W, 1], one camera at a time: composite_tiles works on one image."""
     render_colors, render_alphas = [], []
-    for c in range(C):
+    for c in range(means2d.shape[0]):
         rc, ra = composite_tiles(
             means2d[c],
             conics[c],
@@ -196,36 +263,12 @@ def rasterization_torch(
             height,
             tile_size,
             background=None if backgrounds is None else backgrounds[c],
-            absgrad_out=means2d.absgrad[c] if absgrad else None,  # type: ignore[attr-defined]
+            absgrad_out=None if absgrad is None else absgrad[c],
             max_chunk_elements=max_chunk_elements,
         )
         render_colors.append(rc)
         render_alphas.append(ra)
-    render_colors = torch.stack(render_colors)
-    render_alphas = torch.stack(render_alphas)
-    if render_mode in ("ED", "RGB+ED"):
-        render_colors = torch.cat(
-            [render_colors[..., :-1], render_colors[..., -1:] / render_alphas.clamp(min=1e-10)], dim=-1
-        )
-
-    tile_width = math.ceil(width / tile_size)
-    tile_height = math.ceil(height / tile_size)
-    meta = {
-        "camera_ids": None,
-        "gaussian_ids": None,
-        "radii": radii,
-        "means2d": means2d,
-        "depths": depths,
-        "conics": conics,
-        "opacities": opacities,
-        "tile_width": tile_width,
-        "tile_height": tile_height,
-        "width": width,
-        "height": height,
-        "tile_size": tile_size,
-        "n_cameras": C,
-    }
-    return render_colors, render_alphas, meta
+    return torch.stack(render_colors), torch.stack(render_alphas)
 
 
 def _compiled_module(means, quats, scales, viewmats, Ks, colors, camera_model, sh_degree):
