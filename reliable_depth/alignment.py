@@ -380,19 +380,10 @@ def align_scene(
     clipped); alignment.json counts the clipped share per frame and overall. Arguments are checked first.
     """
     t0 = time.perf_counter()
-    check_fit_args(max_depth, num_anchors, space, fit)
-    if Path(output) == Path(anchors_dir):
-        raise DataError(f"--output {output}: would overwrite the anchors it is fitted to")
     scene = Path(scene)
-    if beyond_reach is not None and not (isinstance(beyond_reach, float) and 0 < beyond_reach < 1):
-        raise DataError(f"--beyond-reach must be a share in (0, 1), got {beyond_reach!r}")
-    name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
-    if bound_shift and (space, record["sense"]) != ("disparity", "disparity"):
-        # a depth-like map fitted in disparity has a negative scale: its shift is the near end, not a far cap
-        raise DataError(
-            f"{scene}: bound_shift bounds the shift of a disparity prior fitted in disparity space; this is a "
-            f"{record['sense']} prior fitted in {space} space"
-        )
+    name, record, space, stems, maps, anchors = _checked_inputs(
+        scene, prior, space, fit, max_depth, num_anchors, output, anchors_dir, bound_shift, beyond_reach
+    )
     out = ensure_writable_dir(scene / output, "aligned prior folder")
     ensure_writable_dir(out / CLIPPED_DIR, "clip record folder")
     rng = np.random.default_rng(seed)
@@ -400,43 +391,14 @@ def align_scene(
     max_shift = 1.0 / max_depth if bound_shift else None
     fits = fit_frames(maps, anchors, space, fit, record["sense"], fit_masks, max_shift)
     frames, fit_stats, held_stats = {}, [], []
-    n_clipped = n_pixels = n_far = n_anchor = n_left = 0
+    counts = dict.fromkeys(("clipped", "pixels", "far", "anchors", "left"), 0)
     for s, m, a, fm, ff in zip(stems, maps, anchors, fit_masks, fits):
-        aligned, clipped = align_and_clip(m, ff, space, max_depth)
-        # the far range is measured on the whole fitted map, before any band is left out
-        far = a[(a > 0) & (a <= max_depth)]
-        top = float(aligned.max()) if ff.status == "ok" else 0.0
-        reach, band = far_band(aligned, a, max_depth, beyond_reach) if beyond_reach and top > 0 else (None, None)
-        if band is not None:
-            aligned, clipped = np.where(band, 0.0, aligned).astype(np.float32), clipped & ~band
-            n_left += int(band.sum())
-        write_npy(out / f"{s}.npy", aligned)
-        write_mask(out / CLIPPED_DIR / f"{s}.png", clipped)
-        n_clipped, n_pixels = n_clipped + int(clipped.sum()), n_pixels + clipped.size
-        st = error_stats(aligned, a, fm) if ff.status == "ok" else error_stats(aligned, a, np.zeros_like(fm))
-        entry = {
-            "scale": json_number(ff.scale),
-            "shift": json_number(ff.shift),
-            "space": space,
-            "fit": fit,
-            "n_anchors": int(fm.sum()),
-        }
-        entry.update({k: json_number(st[k]) for k in ("mae", "abs_rel", "rmse")})
-        entry["clipped_fraction"] = float(clipped.mean())
-        # A fit can cap the depth below the anchors' range (disparity space with a positive shift: z <= 1/t), so
-        # the far field and sky are supervised at the cap; the share of anchors (within max_depth: beyond it the
-        # clip is meant) beyond the map's largest depth says how much of the scene that is.
-        entry["prior_max_depth"] = top
-        if beyond_reach is not None:
-            entry["reach_depth"] = reach
-            entry["left_out_fraction"] = float(band.mean()) if band is not None else 0.0
-        beyond = int((far > top * (1 + 1e-3)).sum()) if top > 0 else 0
-        entry["anchors_beyond_prior"] = beyond / far.size if far.size else 0.0
-        n_far, n_anchor = n_far + beyond, n_anchor + far.size
-        entry["status"] = ff.status
-        if num_anchors is not None:
-            held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st
-            entry.update({f"heldout_{k}": json_number(held[k]) for k in ("mae", "abs_rel", "rmse")})
+        entry, st, held, frame_counts = _align_frame(
+            out, s, m, a, fm, ff, space, fit, max_depth, beyond_reach, num_anchors is not None
+        )
+        for k, v in frame_counts.items():
+            counts[k] += v
+        if held is not None:
             held_stats.append(held)
         frames[s] = entry
         fit_stats.append(st)
@@ -458,25 +420,91 @@ def align_scene(
         "frames_ok": len(ok),
         "frames_failed": len(frames) - len(ok),
         **{k: json_number(v) if k != "n" else v for k, v in pooled(fit_stats).items()},
-        "clipped_fraction": n_clipped / n_pixels if n_pixels else 0.0,
+        "clipped_fraction": counts["clipped"] / counts["pixels"] if counts["pixels"] else 0.0,
         "clipped_dir": CLIPPED_DIR,
-        "anchors_beyond_prior": n_far / n_anchor if n_anchor else 0.0,
-        "left_out_fraction": n_left / n_pixels if n_pixels else 0.0,
+        "anchors_beyond_prior": counts["far"] / counts["anchors"] if counts["anchors"] else 0.0,
+        "left_out_fraction": counts["left"] / counts["pixels"] if counts["pixels"] else 0.0,
     }
     if overall["anchors_beyond_prior"] > SATURATION_WARN:
-        tops = [f["prior_max_depth"] for f in ok]
-        warnings.warn(
-            f"{out / 'alignment.json'}: {100 * overall['anchors_beyond_prior']:.1f} % of the anchors lie beyond the "
-            f"aligned prior's largest depth ({min(tops):.1f}-{max(tops):.1f} m per frame, {space}/{fit} fit): far "
-            "structure and sky are supervised at that depth, not at their own (docs/study.md, the prior's far range)",
-            stacklevel=2,
-        )
+        _warn_beyond_prior(out / "alignment.json", overall["anchors_beyond_prior"], ok, space, fit)
     if num_anchors is not None:
         overall.update({f"heldout_{k}": json_number(v) if k != "n" else v for k, v in pooled(held_stats).items()})
     overall["seconds"] = time.perf_counter() - t0
     result = {"frames": frames, "overall": overall}
     write_json(out / "alignment.json", result)
     return result
+
+
+def _checked_inputs(scene, prior, space, fit, max_depth, num_anchors, output, anchors_dir, bound_shift, beyond_reach):
+    """align_scene's arguments checked and its inputs loaded, so a bad setting stops before anything is written."""
+    check_fit_args(max_depth, num_anchors, space, fit)
+    if Path(output) == Path(anchors_dir):
+        raise DataError(f"--output {output}: would overwrite the anchors it is fitted to")
+    if beyond_reach is not None and not (isinstance(beyond_reach, float) and 0 < beyond_reach < 1):
+        raise DataError(f"--beyond-reach must be a share in (0, 1), got {beyond_reach!r}")
+    name, record, space, stems, maps, anchors = load_inputs(scene, prior, space, anchors_dir)
+    if bound_shift and (space, record["sense"]) != ("disparity", "disparity"):
+        # a depth-like map fitted in disparity has a negative scale: its shift is the near end, not a far cap
+        raise DataError(
+            f"{scene}: bound_shift bounds the shift of a disparity prior fitted in disparity space; this is a "
+            f"{record['sense']} prior fitted in {space} space"
+        )
+    return name, record, space, stems, maps, anchors
+
+
+def _align_frame(
+    out: Path, stem: str, raw, a, fm, ff: FrameFit, space, fit, max_depth, beyond_reach, held_out: bool
+) -> Tuple[Dict, Dict, Optional[Dict], Dict[str, int]]:
+    """One frame (raw map, anchors a, fit mask fm, its fit ff) aligned and written: its alignment.json entry, fit and
+    held-out error stats, and the counts the overall record pools."""
+    aligned, clipped = align_and_clip(raw, ff, space, max_depth)
+    # the far range is measured on the whole fitted map, before any band is left out
+    far = a[(a > 0) & (a <= max_depth)]
+    top = float(aligned.max()) if ff.status == "ok" else 0.0
+    reach, band = far_band(aligned, a, max_depth, beyond_reach) if beyond_reach and top > 0 else (None, None)
+    left = 0
+    if band is not None:
+        aligned, clipped = np.where(band, 0.0, aligned).astype(np.float32), clipped & ~band
+        left = int(band.sum())
+    write_npy(out / f"{stem}.npy", aligned)
+    write_mask(out / CLIPPED_DIR / f"{stem}.png", clipped)
+    st = error_stats(aligned, a, fm) if ff.status == "ok" else error_stats(aligned, a, np.zeros_like(fm))
+    entry = {
+        "scale": json_number(ff.scale),
+        "shift": json_number(ff.shift),
+        "space": space,
+        "fit": fit,
+        "n_anchors": int(fm.sum()),
+    }
+    entry.update({k: json_number(st[k]) for k in ("mae", "abs_rel", "rmse")})
+    entry["clipped_fraction"] = float(clipped.mean())
+    # A fit can cap the depth below the anchors' range (disparity space with a positive shift: z <= 1/t), so
+    # the far field and sky are supervised at the cap; the share of anchors (within max_depth: beyond it the
+    # clip is meant) beyond the map's largest depth says how much of the scene that is.
+    entry["prior_max_depth"] = top
+    if beyond_reach is not None:
+        entry["reach_depth"] = reach
+        entry["left_out_fraction"] = float(band.mean()) if band is not None else 0.0
+    beyond = int((far > top * (1 + 1e-3)).sum()) if top > 0 else 0
+    entry["anchors_beyond_prior"] = beyond / far.size if far.size else 0.0
+    entry["status"] = ff.status
+    held = None
+    if held_out:
+        held = error_stats(aligned, a, (a > 0) & ~fm) if ff.status == "ok" else st
+        entry.update({f"heldout_{k}": json_number(held[k]) for k in ("mae", "abs_rel", "rmse")})
+    counts = {"clipped": int(clipped.sum()), "pixels": clipped.size, "far": beyond, "anchors": far.size, "left": left}
+    return entry, st, held, counts
+
+
+def _warn_beyond_prior(record: Path, share: float, ok: List[Dict], space: str, fit: str) -> None:
+    """Say, naming the record, that the prior cannot reach much of the scene: its far field is supervised too near."""
+    tops = [f["prior_max_depth"] for f in ok]
+    warnings.warn(
+        f"{record}: {100 * share:.1f} % of the anchors lie beyond the "
+        f"aligned prior's largest depth ({min(tops):.1f}-{max(tops):.1f} m per frame, {space}/{fit} fit): far "
+        "structure and sky are supervised at that depth, not at their own (docs/study.md, the prior's far range)",
+        stacklevel=3,  # names align_scene's caller, the code that asked for this alignment
+    )
 
 
 PROVENANCE_KEYS = tuple(
