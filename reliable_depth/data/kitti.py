@@ -331,6 +331,50 @@ def prepare_kitti(
     kitti_root, output = Path(kitti_root), Path(output)
     check_split(split)
     check_scene_settings(downscale, voxel_size, max_points, far_points_per_frame, max_depth)
+    seq_dir, calib, poses, image_files = _read_sequence(kitti_root, sequence)
+    train, test = split_frames(len(image_files), split)
+    between = between_frames(len(image_files), split)
+    frames = sorted(train + test + between)
+    scan_files, (width, height) = _check_frames(seq_dir, image_files, frames, downscale)
+    ensure_writable_dir(output, "scene folder")
+
+    cam = _camera2(calib, downscale, width, height)
+    rng = np.random.default_rng(seed)
+    out_frames, points_world, colors = _write_frames(
+        output, sequence, frames, set(between), image_files, scan_files, poses, cam, downscale, max_depth,
+        far_points_per_frame, rng,
+    )  # fmt: skip
+    xyz, rgb = _voxel_downsample(np.concatenate(points_world), np.concatenate(colors), voxel_size)
+    if len(xyz) > max_points:
+        keep = rng.choice(len(xyz), max_points, replace=False)
+        xyz, rgb = xyz[keep], rgb[keep]
+    write_ply_points(output / "points3D.ply", xyz, rgb)
+
+    names = {f: f"images/{image_files[f].stem}.png" for f in frames}
+    meta = {
+        **_camera_fields(cam),
+        "frames": out_frames,
+        "ply_file_path": "points3D.ply",
+        "train_filenames": [names[f] for f in train],
+        "val_filenames": [names[f] for f in test],
+        "test_filenames": [names[f] for f in test],
+        **({"between_filenames": [names[f] for f in between]} if between else {}),
+        "reliable_depth": {
+            "source": "kitti-odometry",
+            "kitti_root": str(kitti_root),
+            "sequence": sequence,
+            "split": split.record(),
+            "downscale": downscale,
+            "lidar_depth_dir": "lidar_depth",
+            "num_seed_points": int(len(xyz)),
+        },
+    }
+    write_json(output / "transforms.json", meta)  # written last: its presence marks a complete scene
+    return meta
+
+
+def _read_sequence(kitti_root: Path, sequence: str) -> Tuple[Path, Dict, np.ndarray, List[Path]]:
+    """(sequence folder, calibration, poses, images) of a sequence, checked: images pair with poses by position."""
     seq_dir = kitti_root / "sequences" / sequence
     if not seq_dir.is_dir():
         known = (
@@ -355,9 +399,13 @@ def prepare_kitti(
         raise DataError(f"{poses_file}: {len(poses)} poses for {len(image_files)} images")
     if not (seq_dir / "times.txt").exists():
         raise DataError(f"{seq_dir / 'times.txt'}: timestamps file not found")
-    train, test = split_frames(len(image_files), split)
-    between = between_frames(len(image_files), split)
-    frames = sorted(train + test + between)
+    return seq_dir, calib, poses, image_files
+
+
+def _check_frames(
+    seq_dir: Path, image_files: List[Path], frames: List[int], downscale: int
+) -> Tuple[Dict[int, Path], Tuple[int, int]]:
+    """({frame: its scan}, (width, height)) of the selected frames, every scan and image checked before any output."""
     scan_files = {}
     width = height = None
     for f in frames:
@@ -373,78 +421,89 @@ def prepare_kitti(
             raise DataError(f"{image_files[f]}: size {size[0]}x{size[1]} differs from {width}x{height}")
     if width < downscale or height < downscale:
         raise DataError(f"--downscale {downscale}: larger than the {width}x{height} images")
-    ensure_writable_dir(output, "scene folder")
+    return scan_files, (width, height)
 
+
+@dataclass(frozen=True)
+class _Camera2:
+    """Camera 2 at the written image size: its projection and intrinsics, LiDAR to cam0, and cam2 in cam0."""
+
+    P2: np.ndarray
+    K: np.ndarray
+    Tr: np.ndarray
+    T_cam0_cam2: np.ndarray
+    width: int
+    height: int
+
+
+def _camera2(calib: Dict, downscale: int, width: int, height: int) -> _Camera2:
+    """Camera 2's geometry for images downscaled by `downscale` from width x height."""
     P2_full, Tr = calib["P2"], calib["Tr"]
     P2 = scale_projection(P2_full, downscale)
-    K = P2[:, :3]
     # Camera 2 sits at K^-1 P2[:, 3] in rectified cam0 coordinates (rectified cameras share R = I).
     T_cam2_cam0 = np.eye(4)
     T_cam2_cam0[:3, 3] = np.linalg.solve(P2_full[:, :3], P2_full[:, 3])
-    T_cam0_cam2 = np.linalg.inv(T_cam2_cam0)
-    width, height = width // downscale, height // downscale
+    return _Camera2(P2, P2[:, :3], Tr, np.linalg.inv(T_cam2_cam0), width // downscale, height // downscale)
 
-    rng = np.random.default_rng(seed)
+
+def _write_frames(
+    output,
+    sequence,
+    frames,
+    between_set,
+    image_files,
+    scan_files,
+    poses,
+    cam: _Camera2,
+    downscale,
+    max_depth,
+    far_points_per_frame,
+    rng,
+) -> Tuple[List[Dict], List[np.ndarray], List[np.ndarray]]:
+    """Each frame's image and LiDAR depth written; its transforms.json entry, and its seed points (world) and colours.
+
+    Frames in `between_set` seed nothing (nor draw from `rng`): a second test set.
+    """
     points_world, colors = [], []
     out_frames = []
-    between_set = set(between)
     for f in tqdm(frames, desc=f"prepare-kitti {sequence}", unit="frame"):
         stem = image_files[f].stem
         image = downscale_image(np.asarray(load_image(image_files[f], "RGB")), downscale)
         scan = load_velo_scan(scan_files[f])
-        rows, cols, z, idx = project_lidar(scan, P2, Tr, width, height)
+        rows, cols, z, idx = project_lidar(scan, cam.P2, cam.Tr, cam.width, cam.height)
         write_image(output / "images" / f"{stem}.png", image)
-        write_npy(output / "lidar_depth" / f"{stem}.npy", lidar_depth_image(rows, cols, z, width, height))
-        c2w = poses[f] @ T_cam0_cam2 @ OPENCV_TO_OPENGL
+        write_npy(output / "lidar_depth" / f"{stem}.npy", lidar_depth_image(rows, cols, z, cam.width, cam.height))
+        c2w = poses[f] @ cam.T_cam0_cam2 @ OPENCV_TO_OPENGL
         out_frames.append({"file_path": f"images/{stem}.png", "transform_matrix": c2w.tolist(), "kitti_frame": f})
         if f in between_set:
             continue  # a second test set: none of its geometry seeds a model (nor draws from the seed RNG)
         near = z <= max_depth
-        xyz_cam0 = np.concatenate([scan[idx[near], :3], np.ones((near.sum(), 1))], 1) @ Tr.T
+        xyz_cam0 = np.concatenate([scan[idx[near], :3], np.ones((near.sum(), 1))], 1) @ cam.Tr.T
         points_world.append((xyz_cam0 @ poses[f].T)[:, :3])
         colors.append(image[rows[near], cols[near]])
-        far_xyz, far_rgb = _far_seed_points(image, rows, cols, K, max_depth, far_points_per_frame, rng)
-        points_world.append((far_xyz @ T_cam0_cam2.T @ poses[f].T)[:, :3])
+        far_xyz, far_rgb = _far_seed_points(image, rows, cols, cam.K, max_depth, far_points_per_frame, rng)
+        points_world.append((far_xyz @ cam.T_cam0_cam2.T @ poses[f].T)[:, :3])
         colors.append(far_rgb)
+    return out_frames, points_world, colors
 
-    xyz, rgb = _voxel_downsample(np.concatenate(points_world), np.concatenate(colors), voxel_size)
-    if len(xyz) > max_points:
-        keep = rng.choice(len(xyz), max_points, replace=False)
-        xyz, rgb = xyz[keep], rgb[keep]
-    write_ply_points(output / "points3D.ply", xyz, rgb)
 
-    names = {f: f"images/{image_files[f].stem}.png" for f in frames}
-    meta = {
+def _camera_fields(cam: _Camera2) -> Dict:
+    """transforms.json's camera: nerfstudio's OPENCV model with no distortion (KITTI's images are rectified)."""
+    K = cam.K
+    return {
         "camera_model": "OPENCV",
         "fl_x": float(K[0, 0]),
         "fl_y": float(K[1, 1]),
         # KITTI (OpenCV) puts pixel centres at integers, nerfstudio and gsplat at +0.5.
         "cx": float(K[0, 2]) + 0.5,
         "cy": float(K[1, 2]) + 0.5,
-        "w": int(width),
-        "h": int(height),
+        "w": int(cam.width),
+        "h": int(cam.height),
         "k1": 0.0,
         "k2": 0.0,
         "p1": 0.0,
         "p2": 0.0,
-        "frames": out_frames,
-        "ply_file_path": "points3D.ply",
-        "train_filenames": [names[f] for f in train],
-        "val_filenames": [names[f] for f in test],
-        "test_filenames": [names[f] for f in test],
-        **({"between_filenames": [names[f] for f in between]} if between else {}),
-        "reliable_depth": {
-            "source": "kitti-odometry",
-            "kitti_root": str(kitti_root),
-            "sequence": sequence,
-            "split": split.record(),
-            "downscale": downscale,
-            "lidar_depth_dir": "lidar_depth",
-            "num_seed_points": int(len(xyz)),
-        },
     }
-    write_json(output / "transforms.json", meta)  # written last: its presence marks a complete scene
-    return meta
 
 
 def _far_seed_points(image, rows, cols, K, depth: float, count: int, rng) -> Tuple[np.ndarray, np.ndarray]:
