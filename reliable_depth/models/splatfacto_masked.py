@@ -149,12 +149,7 @@ class SplatfactoMaskedModel(SplatfactoModel):
         self.last_size = (H, W)
         camera.rescale_output_resolution(scale)
 
-        if self.training and self.config.depth_lambda > 0:
-            render_mode = "RGB+D"  # the loss divides by alpha itself (see expected_depth_squared_error)
-        elif self.training and not self.config.output_depth_during_training:
-            render_mode = "RGB"
-        else:
-            render_mode = "RGB+ED"
+        render_mode = self._render_mode()
         if self.config.sh_degree > 0:
             sh_degree = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
         else:
@@ -184,6 +179,18 @@ class SplatfactoMaskedModel(SplatfactoModel):
                 self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info
             )
 
+        return self._render_outputs(render, alpha, render_mode, camera, H, W)
+
+    def _render_mode(self) -> str:
+        """What get_outputs renders: depth only when a loss or a display needs it (RGB alone is cheaper)."""
+        if self.training and self.config.depth_lambda > 0:
+            return "RGB+D"  # the loss divides by alpha itself (see expected_depth_squared_error)
+        if self.training and not self.config.output_depth_during_training:
+            return "RGB"
+        return "RGB+ED"
+
+    def _render_outputs(self, render, alpha, render_mode: str, camera: Cameras, H: int, W: int) -> Dict:
+        """get_outputs' dict from the rasterized render: RGB on the background, depth as the loss and display take it."""
         # One split, not two slices: its backward is one concatenation instead of zero-filled copies and a sum.
         rgb, extra = (render, None) if render_mode == "RGB" else render.split([3, 1], dim=-1)
         background = self._get_background_color()
