@@ -142,21 +142,8 @@ def run_protocol(
         # The RGB-only model's readers (its evaluation, the masks, auto tau, the validation) share one load of it.
         with loads_shared():
             result.rgb_eval = eval_stage(base, "eval_rgb", rgb, base_dir)
-            rgb_result = RunResult(
-                tau=None,
-                lam=0.0,
-                mask_kind=None,
-                mask_seed=None,
-                metrics=result.rgb_eval["results"],
-                key=rgb["key"],
-                **record,
-                **_speed(output(rgb, "config"), t.iters),
-            )
-            rgb_json = base_dir / "result.json"
-            result_stage(base, "result_rgb", rgb_result.record(rgb_json), result.rgb_eval, rgb_json)
-            for tau, kind, seed in masks_for_group:
-                stage = f"mask_{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
-                mask_stage(base, stage, MaskConfig(tau=tau, kind=kind, seed=seed), t.method, rgb, depth_dir)
+            _rgb_result_stage(base, rgb, result.rgb_eval, record, base_dir, t.iters)
+            _group_mask_stages(base, masks_for_group, t.method, rgb, depth_dir)
             if layout.run is None:
                 return result
             out = Path(layout.run)
@@ -193,6 +180,29 @@ def run_protocol(
         sup_json = sup_dir / "result.json"
         result_stage(at, "result_masked", sup_result.record(sup_json), result.supervised_eval, sup_json)
     return result
+
+
+def _rgb_result_stage(base: At, rgb: Dict, rgb_eval: Dict, record: Dict, base_dir: Path, iters: int) -> None:
+    """The RGB-only model's result.json (lambda 0, no mask): the baseline every supervised run is compared with."""
+    rgb_result = RunResult(
+        tau=None,
+        lam=0.0,
+        mask_kind=None,
+        mask_seed=None,
+        metrics=rgb_eval["results"],
+        key=rgb["key"],
+        **record,
+        **_speed(output(rgb, "config"), iters),
+    )
+    rgb_json = base_dir / "result.json"
+    result_stage(base, "result_rgb", rgb_result.record(rgb_json), rgb_eval, rgb_json)
+
+
+def _group_mask_stages(base: At, masks_for_group, method: str, rgb: Dict, depth_dir) -> None:
+    """The masks of the jobs sharing this baseline, built by it up front so that parallel jobs never write one."""
+    for tau, kind, seed in masks_for_group:
+        stage = f"mask_{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
+        mask_stage(base, stage, MaskConfig(tau=tau, kind=kind, seed=seed), method, rgb, depth_dir)
 
 
 def run_pipeline(cfg: PipelineConfig, log: Log = print) -> Dict:
