@@ -485,24 +485,7 @@ def run_local(
     running: Dict[Tuple[Optional[str], int], Tuple[Job, subprocess.Popen, Any, Path, float]] = {}
     failures, times = [], {}
     if per_gpu == "auto":
-        per_gpu = 1
-        if devices != [None] and queue:
-            first = queue.pop(0)
-            log(f"[auto] {first.label()} alone, to measure one job's peak memory")
-            proc, f, path = _spawn(cfg, first, devices[0], group_masks(cfg, first, supervised))
-            proc.wait()
-            f.close()
-            ok = proc.returncode == 0
-            done_groups[first.group()] = ok
-            if not ok:
-                failures.append((first, f"exit {proc.returncode}; see {path}"))
-            else:
-                peak = read_json(Path(first.baseline) / "result.json").get("peak_gpu_memory_bytes")
-                per_gpu = auto_jobs_per_gpu(peak, free_gpu_memory(devices[0]))
-                log(f"[auto] peak {peak / 2**30 if peak else float('nan'):.2f} GiB -> jobs_per_gpu {per_gpu}")
-            update_table(cfg)
-            if on_done is not None:
-                on_done(first, ok)
+        per_gpu = _measured_jobs_per_gpu(cfg, queue, supervised, devices, done_groups, failures, log, on_done)
     threads = None
     if devices == [None]:
         per_gpu, threads = cpu_layout(cfg)
@@ -533,29 +516,59 @@ def run_local(
             running[slot] = (ready, proc, f, path, time.perf_counter())
             log(f"[{'gpu' + slot[0] if slot[0] is not None else 'cpu'}.{slot[1]}] {ready.label()}")
         time.sleep(0.5)
-        for slot, (job, proc, f, path, t0) in list(running.items()):
-            if proc.poll() is None:
-                continue
-            f.close()
-            del running[slot]
-            times[job.label()] = time.perf_counter() - t0
-            ok = proc.returncode == 0
-            if job.kind == "baseline":
-                done_groups[job.group()] = ok
-            if not ok:
-                failures.append((job, f"exit {proc.returncode}; see {path}"))
-                log(f"[fail] {job.label()} (exit {proc.returncode}; see {path})")
-            else:
-                log(f"[done] {job.label()} in {times[job.label()]:.1f} s")
-            update_table(cfg)
-            if on_done is not None:
-                on_done(job, ok)
+        _collect_finished(cfg, running, times, done_groups, failures, log, on_done)
         if not running and queue and all(j.kind == "supervised" and j.group() not in done_groups for j in queue):
             failures += [(j, "its baseline was not queued") for j in queue]  # reported, not silently dropped
             break
     wall = time.perf_counter() - t_start
     _raise_failures(failures)
     return {"wall_seconds": wall, "job_seconds": times, "slots": len(slots), "jobs_per_gpu": per_gpu}
+
+
+def _measured_jobs_per_gpu(cfg, queue, supervised, devices, done_groups, failures, log, on_done) -> int:
+    """jobs_per_gpu "auto": the first queued job runs alone, and its peak GPU memory against the free memory sets the
+    count (1 on a CPU, or when that job fails; the job is taken off `queue` and recorded like any other)."""
+    per_gpu = 1
+    if devices != [None] and queue:
+        first = queue.pop(0)
+        log(f"[auto] {first.label()} alone, to measure one job's peak memory")
+        proc, f, path = _spawn(cfg, first, devices[0], group_masks(cfg, first, supervised))
+        proc.wait()
+        f.close()
+        ok = proc.returncode == 0
+        done_groups[first.group()] = ok
+        if not ok:
+            failures.append((first, f"exit {proc.returncode}; see {path}"))
+        else:
+            peak = read_json(Path(first.baseline) / "result.json").get("peak_gpu_memory_bytes")
+            per_gpu = auto_jobs_per_gpu(peak, free_gpu_memory(devices[0]))
+            log(f"[auto] peak {peak / 2**30 if peak else float('nan'):.2f} GiB -> jobs_per_gpu {per_gpu}")
+        update_table(cfg)
+        if on_done is not None:
+            on_done(first, ok)
+    return per_gpu
+
+
+def _collect_finished(cfg, running, times, done_groups, failures, log, on_done) -> None:
+    """Each job of `running` that has ended leaves its slot with its time, its outcome (a baseline's frees or blocks
+    its group) and a refreshed table, so the next free slot can start another."""
+    for slot, (job, proc, f, path, t0) in list(running.items()):
+        if proc.poll() is None:
+            continue
+        f.close()
+        del running[slot]
+        times[job.label()] = time.perf_counter() - t0
+        ok = proc.returncode == 0
+        if job.kind == "baseline":
+            done_groups[job.group()] = ok
+        if not ok:
+            failures.append((job, f"exit {proc.returncode}; see {path}"))
+            log(f"[fail] {job.label()} (exit {proc.returncode}; see {path})")
+        else:
+            log(f"[done] {job.label()} in {times[job.label()]:.1f} s")
+        update_table(cfg)
+        if on_done is not None:
+            on_done(job, ok)
 
 
 def _run_submitit(cfg: SweepConfig, baselines: List[Job], supervised: List[Job], log=print) -> None:
