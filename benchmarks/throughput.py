@@ -84,7 +84,7 @@ class CardSampler:
 
 def sweep_config(scene: Path, output: Path, seeds: List[int], iters: int, n: int):
     """A sweep whose baselines are the jobs: one RGB-only training + evaluation per seed, n at a time per GPU."""
-    from reliable_depth.pipeline import TrainConfig
+    from reliable_depth.protocol.config import TrainConfig
     from reliable_depth.sweep import SceneSpec, SweepConfig
 
     return SweepConfig(

@@ -1,4 +1,4 @@
-"""Phase pipeline: the three-stage pipeline (reliable_depth.pipeline.run_pipeline) at full resolution, tau 0.18,
+"""Phase pipeline: the three-stage pipeline (reliable_depth.protocol.run.run_pipeline) at full resolution, tau 0.18,
 lambda 0.1, 3000 iterations per stage, after a warm-up training; then the mask rebuilt from cached renders and one
 global-supervision training (tau 1) for the end-to-end ratios. Keys: warmup_seconds, pipeline."""
 
