@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from reliable_depth.checkpoints import load_pipeline, read_run_config, run_checkpoint
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR, LIDAR_DIR, MASKS_DIR, RENDERS_DIR, Scene
+from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import (
     DataError,
     atomic_path,
@@ -35,6 +36,7 @@ from reliable_depth.io import (
     json_number,
     read_depth,
     read_json,
+    relative,
     write_json,
     write_mask,
     write_npy,
@@ -67,8 +69,8 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     folder = scene / RENDERS_DIR / file_hash(checkpoint)[:16]  # by content: a moved run keeps its renders
     ensure_writable_dir(folder / split, "render folder")
     record = {
-        "config": _relative(config_path, folder),
-        "checkpoint": _relative(checkpoint, folder),
+        "config": relative(config_path, folder),
+        "checkpoint": relative(checkpoint, folder),
         "step": int(step),
         "method": config.method_name,
         "scale": float(dataset.metadata["dataparser_scale"]),
@@ -95,13 +97,12 @@ def render_views(config_path: Path, split: str = "train") -> Tuple[Path, Dict]:
     return folder, record
 
 
-def _relative(path: Path, folder: Path) -> str:
-    """`path` relative to the folder of the record that stores it, so the record reads the same from any cwd."""
-    return os.path.relpath(os.path.abspath(path), os.path.abspath(folder))
-
-
 def _resolve(value: str, folder: Path) -> Path:
-    """A path stored by `_relative` (or an absolute one) as a path usable from the current directory."""
+    """A path stored by `relative` (or an absolute one) as a path usable from the current directory.
+
+    mask.json's paths are relative to the spelled folders (io.relative without resolve): this textual join is
+    their inverse even where a folder on the way is a symbolic link.
+    """
     return Path(os.path.normpath(Path(folder) / value))
 
 
@@ -216,10 +217,10 @@ def build_mask(
         "overall_fraction": float(sum(m.sum() for m in masks) / total),
         "low_fraction": float(sum(counts) / total),
         "n_pixels": int(total),
-        "checkpoint": _relative(_resolve(record["checkpoint"], folder), out),
-        "config": _relative(config_path, out),
+        "checkpoint": relative(_resolve(record["checkpoint"], folder), out),
+        "config": relative(config_path, out),
         "step": record["step"],
-        "renders": _relative(folder, out),
+        "renders": relative(folder, out),
         "paths_relative_to": "this file's folder",
         "files": {f"{s}.png": file_hash(out / f"{s}.png") for s in stems},
         **({"key": key} if key is not None else {}),
@@ -248,14 +249,11 @@ def check_taus(taus, flag: str = "--taus") -> None:
             raise DataError(f"{flag}: {tau!r} is not a threshold in (0, 1]")
 
 
-def _error_stats(err: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
+def _error_stats(err: np.ndarray, gt: np.ndarray) -> Dict[str, Optional[float]]:
+    """depth_errors with None (JSON's null) for a side of the mask with no scored pixel."""
     if err.size == 0:
         return {"mae": None, "abs_rel": None, "rmse": None}
-    return {
-        "mae": float(np.abs(err).mean()),
-        "abs_rel": float((np.abs(err) / gt).mean()),
-        "rmse": float(np.sqrt((err**2).mean())),
-    }
+    return depth_errors(err, gt)
 
 
 def split_stats(masks: List[np.ndarray], prior: List[np.ndarray], lidar: List[np.ndarray]) -> Dict:
@@ -273,7 +271,7 @@ def split_stats(masks: List[np.ndarray], prior: List[np.ndarray], lidar: List[np
         for sel, errs, gts, fr in ((valid & m, err_in, gt_in, frame_in), (valid & ~m, err_out, gt_out, frame_out)):
             errs.append(e[sel])
             gts.append(g[sel].astype(np.float64))
-            fr.append(np.abs(e[sel]).mean() if sel.any() else np.nan)
+            fr.append(depth_errors(errs[-1], gts[-1])["mae"])  # NaN where the frame has no pixel on this side
     e_in, e_out = np.concatenate(err_in), np.concatenate(err_out)
     g_in, g_out = np.concatenate(gt_in), np.concatenate(gt_out)
     n_valid = len(e_in) + len(e_out)
