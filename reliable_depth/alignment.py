@@ -25,6 +25,7 @@ from reliable_depth.data.scene import CLIPPED_DIR, LIDAR_DIR
 from reliable_depth.data.scene import DEFAULT_ALIGNED_DIR as ALIGNED_DIR
 from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import DataError, ensure_writable_dir, json_number, read_depth, write_json, write_mask, write_npy
+from reliable_depth.paper import MAX_DEPTH
 from reliable_depth.prior import PRIORS_DIR, load_prior_record, prior_key, scene_images
 
 Space = Literal["depth", "disparity"]
@@ -34,7 +35,7 @@ MIN_FIT_ANCHORS = 10
 
 
 def check_fit_args(
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
     num_anchors: Optional[int] = None,
     space: Optional[str] = None,
     fit: str = "lsq",
@@ -360,7 +361,7 @@ def align_scene(
     prior: Optional[str] = None,
     space: Optional[Space] = None,
     fit: Fit = "lsq",
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
     num_anchors: Optional[int] = None,
     seed: int = 0,
     output: str = ALIGNED_DIR,
@@ -529,7 +530,7 @@ def anchor_density(
     fit: Fit = "lsq",
     counts: Tuple[Optional[int], ...] = DENSITY_COUNTS,
     seeds: Tuple[int, ...] = (0, 1, 2),
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
     anchors_dir: str = LIDAR_DIR,
 ) -> List[Dict]:
     """The paper's anchor-density table: fit on N random anchors per frame, score MAE on all valid LiDAR pixels."""
@@ -573,7 +574,7 @@ def prior_quality(
     fit: Fit = "lsq",
     holdout: float = 0.2,
     seed: int = 0,
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
     anchors_dir: str = LIDAR_DIR,
 ) -> Dict:
     """Aligned-prior error vs LiDAR per frame: fitted on all anchors (scored on them), and fitted on a random

@@ -10,6 +10,7 @@ import numpy as np
 
 from reliable_depth.data.scene import MASKS_DIR
 from reliable_depth.io import atomic_path
+from reliable_depth.paper import MAX_DEPTH
 from reliable_depth.results import aggregate, same
 
 
@@ -28,7 +29,7 @@ def save_figure(fig, path: Path) -> None:
     pyplot().close(fig)
 
 
-def depth_scatter(pred: np.ndarray, gt: np.ndarray, path: Path, title: str, max_depth: float = 80.0) -> None:
+def depth_scatter(pred: np.ndarray, gt: np.ndarray, path: Path, title: str, max_depth: float = MAX_DEPTH) -> None:
     """2-D histogram of prior vs LiDAR depth over all valid pixels, with the identity line."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 5))
@@ -46,7 +47,7 @@ def depth_panels(
     prior: List[np.ndarray],
     names,
     path: Path,
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
 ) -> None:
     """Rows of image | LiDAR depth | aligned prior, one colour scale (inverse depth, near = bright)."""
     plt = pyplot()

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from typing_extensions import Annotated
 
 from reliable_depth.io import DataError, ensure_writable_dir, write_image, write_json, write_npy, write_ply_points
+from reliable_depth.paper import MAX_DEPTH
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -133,7 +134,7 @@ class KittiFragment(SplitSpec):
         )
 
 
-def check_scene_settings(downscale, voxel_size, max_points, far_points_per_frame, max_depth: float = 80.0) -> None:
+def check_scene_settings(downscale, voxel_size, max_points, far_points_per_frame, max_depth: float = MAX_DEPTH) -> None:
     _check_int("--downscale", downscale, 1)
     _check_number("--voxel-size", voxel_size, 0.0, strict=False)
     _check_int("--max-points", max_points, 1)
@@ -319,7 +320,7 @@ def prepare_kitti(
     downscale: int = 1,
     voxel_size: float = 0.1,
     max_points: int = 300_000,
-    max_depth: float = 80.0,
+    max_depth: float = MAX_DEPTH,
     far_points_per_frame: int = 400,
     seed: int = 0,
 ) -> Dict:

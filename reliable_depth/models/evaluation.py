@@ -19,10 +19,10 @@ from torch import Tensor, nn
 
 from reliable_depth.depth_metrics import depth_errors
 from reliable_depth.io import file_hash, write_image
+from reliable_depth.paper import MAX_DEPTH
 
 ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
 ALEXNET_SHA256_PREFIX = "7be5be79"
-MAX_EVAL_DEPTH = 80.0
 
 
 @lru_cache(maxsize=1)
@@ -83,7 +83,7 @@ def offline_lpips() -> Iterator[None]:
         lpip_module.LearnedPerceptualImagePatchSimilarity = original  # type: ignore[misc]
 
 
-def depth_metrics(pred: Tensor, gt: Optional[Tensor], max_depth: float = MAX_EVAL_DEPTH) -> Dict[str, float]:
+def depth_metrics(pred: Tensor, gt: Optional[Tensor], max_depth: float = MAX_DEPTH) -> Dict[str, float]:
     """AbsRel, RMSE and MAE in metres over pixels with ground truth in (0, max_depth]; NaN when there are none.
 
     Both inputs are metric depth maps of the same shape. The keys are the same whatever the data.

@@ -201,8 +201,8 @@ def _rgb_result_stage(base: At, rgb: Dict, rgb_eval: Dict, record: Dict, base_di
 def _group_mask_stages(base: At, masks_for_group, method: str, rgb: Dict, depth_dir) -> None:
     """The masks of the jobs sharing this baseline, built by it up front so that parallel jobs never write one."""
     for tau, kind, seed in masks_for_group:
-        stage = f"mask_{kind}_tau{tau:g}" + (f"_seed{seed}" if kind == "random" else "")
-        mask_stage(base, stage, MaskConfig(tau=tau, kind=kind, seed=seed), method, rgb, depth_dir)
+        cfg = MaskConfig(tau=tau, kind=kind, seed=seed)
+        mask_stage(base, f"mask_{cfg.label()}", cfg, method, rgb, depth_dir)
 
 
 def run_pipeline(cfg: PipelineConfig, log: Log = print) -> Dict:
