@@ -174,8 +174,9 @@ def build_mask(
 
     Arguments, the run's config and checkpoint and the output folders are checked before the model is loaded.
     mask.json stores its config, checkpoint and renders paths relative to its own folder (`mask_record` resolves
-    them), the content hash of each mask PNG (files) and, when given, the protocol's stage `key` (jobs that share
-    the mask folder take it as built when both still match)."""
+    them), the content hash of each mask PNG (files) and, when given, the protocol's stage `key`: a description for
+    its readers. Whether a mask folder is built is the mask stage's graph record's to say (the folder's own
+    manifest.json, protocol.graph.run_stage's `share`), never mask.json's."""
     check_taus((tau,), "--tau")
     if kind not in ("low", "high", "random", "dim"):
         raise DataError(f"--kind must be low, high, random or dim, got {kind!r}")

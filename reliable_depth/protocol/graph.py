@@ -125,11 +125,53 @@ class Roots:
 
 @dataclass
 class Job:
-    """What a stage's build function is told: its key and the recorded outputs that changed (empty: a first or a
-    changed-input run)."""
+    """What a stage's build function is told: its key, the recorded outputs that changed (empty: a first or a
+    changed-input run), the stage's previous record (None: a first run; what its outputs were made from, e.g. the
+    hash of every file read) and, for a stage whose outputs are shared between run folders (`run_stage`'s `share`),
+    the record of this key found current in the shared folder (its outputs are there: take them instead of
+    building)."""
 
     key: str
     stale: List[Path]
+    previous: Optional[Dict] = None
+    found: Optional[Dict] = None
+
+
+def stage_key(kind: str, settings: Any, inputs: Mapping[str, str], upstream: Mapping[str, str]) -> str:
+    """A stage's key: sha256 of its kind, its settings (plain), the content hash of every file it reads (by label)
+    and its upstream stages' digests. The one derivation: the key of a run folder's record, of a shared folder's
+    record (`share`) and the one a training folder's train_key.json names (Job.key) are all this."""
+    return digest({"stage": kind, "settings": settings, "reads": dict(inputs), "upstream": dict(upstream)})
+
+
+def changed_outputs(record: Dict, roots: Roots) -> List[Path]:
+    """The recorded output files of `record` that are missing or no longer have their recorded hash: a record holds
+    its outputs only while this is empty."""
+    stale = []
+    for label, sha in record["files"].items():
+        path = roots.path(label)
+        if not path.is_file() or file_hash(path) != sha:
+            stale.append(path)
+    return stale
+
+
+def recorded_below(record: Optional[Dict], roots: Roots, folder: Path) -> Dict[str, str]:
+    """{path relative to `folder`: sha256} of the recorded output files of `record` that lie below `folder` (the
+    place a training's checkpoint has in its model folder, wherever that folder was moved since)."""
+    out: Dict[str, str] = {}
+    for label, sha in (record or {}).get("files", {}).items():
+        try:
+            out[str(roots.path(label).resolve().relative_to(Path(folder).resolve()))] = sha
+        except ValueError:
+            continue
+    return out
+
+
+def holds(folder: Path, files: Mapping[str, str]) -> bool:
+    """`folder` holds every file of `files` ({relative path: sha256}, from `recorded_below`) with its hash."""
+    return bool(files) and all(
+        (Path(folder) / rel).is_file() and file_hash(Path(folder) / rel) == sha for rel, sha in files.items()
+    )
 
 
 def run_stage(
@@ -142,6 +184,7 @@ def run_stage(
     upstream: Iterable[Dict] = (),
     log: Log = print,
     kind: Optional[str] = None,
+    share: Optional[Callable[[str], Path]] = None,
 ) -> Dict:
     """Run `build` unless `records` holds this stage with the same key and unchanged outputs; returns its output
     values with "stage", "key", "digest" and "at" (the records' folder) added; downstream stages pass it as
@@ -150,11 +193,17 @@ def run_stage(
     `build(job)` returns (values, output paths: files or folders, inside the run folder or the scene). `kind`
     (default: the stage's name) is what the key names: stages of one kind with the same settings and inputs (a
     sweep baseline's masks and its jobs' mask stage) have one key, so they find each other's outputs.
+
+    `share(key)`: the folder of the scene where this key's outputs lie for every run folder that builds them (a mask
+    folder, named by the key). Its own manifest holds the stage's record under `kind` (put there when the stage is
+    built, or found current here without it: an older folder); a run folder without a current record of its own is
+    told of that record when it is current (`Job.found`), so parallel jobs of a sweep and separate runs of one
+    setting take the outputs through the graph, not through a side file of the folder.
     """
     settings = to_plain(settings)  # once: the key and the record take the same plain copy
     inputs = {label: file_hash(p) for label, p in sorted((reads or {}).items())}
     up = {u["stage"]: u["digest"] for u in upstream}
-    key = digest({"stage": kind or stage, "settings": settings, "reads": inputs, "upstream": up})
+    key = stage_key(kind or stage, settings, inputs, up)
     record = records.get(stage)
     stale: List[Path] = []
     if record is None:
@@ -162,12 +211,11 @@ def run_stage(
     elif record["key"] != key:
         why = _what_changed(record, settings, inputs, up)
     else:
-        for label, sha in record["files"].items():
-            path = roots.path(label)
-            if not path.is_file() or file_hash(path) != sha:
-                stale.append(path)
+        stale = changed_outputs(record, roots)
         if not stale:
             log(f"[skip] {stage}: done ({record['seconds']:.1f} s, key {key[:12]})")
+            if share is not None and records.writable:
+                _share(Path(share(key)), kind or stage, record, roots, found=False)
             return {**record["outputs"], "stage": stage, "key": key, "digest": record["digest"], "at": records.folder}
         why = f"outputs changed: {roots.label(stale[0])}" + (f" and {len(stale) - 1} more" if len(stale) > 1 else "")
     if not records.writable:
@@ -176,9 +224,12 @@ def run_stage(
             f"{records.folder}"
         )
     log(f"[run ] {stage} ({why})")
+    found = None
+    if share is not None and not stale:  # changed outputs of its own are the shared folder's too: built again
+        found = _shared_record(Path(share(key)), kind or stage, key, roots)
     t = time.perf_counter()
     try:
-        values, paths = build(Job(key, stale))
+        values, paths = build(Job(key, stale, record, found))
     except OSError as err:
         if err.errno not in READ_ONLY:
             raise
@@ -198,8 +249,37 @@ def run_stage(
         "seconds": seconds,
     }
     records.put(stage, new)
+    if share is not None:
+        _share(
+            Path(share(key)), kind or stage, new, roots, found=found is not None and found["digest"] == new["digest"]
+        )
     log(f"[done] {stage} in {seconds:.1f} s")
     return {**values, "stage": stage, "key": key, "digest": new["digest"], "at": records.folder}
+
+
+def _shared_record(folder: Path, kind: str, key: str, roots: Roots) -> Optional[Dict]:
+    """The record of `kind` in a shared output folder's manifest when it has `key` and its outputs are unchanged."""
+    try:
+        record = Records(folder, writable=False).get(kind) if (folder / "manifest.json").is_file() else None
+    except DataError:
+        return None  # a damaged shared record: the stage builds and writes it again
+    if record is None or record["key"] != key or changed_outputs(record, roots):
+        return None
+    return record
+
+
+def _share(folder: Path, kind: str, record: Dict, roots: Roots, found: bool) -> None:
+    """Put `record` into the shared output folder's manifest (unless it is there already, `found`, or current): its
+    files must be the scene's (another run folder resolves them against its own run folder)."""
+    if found or not folder.is_dir() or _shared_record(folder, kind, record["key"], roots) is not None:
+        return
+    if not all(label.startswith("scene:") for label in record["files"]):
+        raise DataError(f"{folder}: a shared output folder's record names files outside the scene")
+    try:
+        Records(folder).put(kind, record)
+    except OSError as err:
+        if err.errno not in READ_ONLY:
+            raise  # a read-only scene: the shared record is not written (its run folders' own records hold it)
 
 
 def output(record: Dict, name: str) -> Path:

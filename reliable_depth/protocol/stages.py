@@ -20,7 +20,17 @@ from reliable_depth.protocol.config import (
     TrainConfig,
     ValidationConfig,
 )
-from reliable_depth.protocol.graph import Job, Log, Records, Roots, labelled, output, run_stage
+from reliable_depth.protocol.graph import (
+    Job,
+    Log,
+    Records,
+    Roots,
+    canonical,
+    labelled,
+    output,
+    recorded_below,
+    run_stage,
+)
 from reliable_depth.protocol.training import TIMING_FILE, evaluate, train, trainer_config
 
 
@@ -32,9 +42,9 @@ class At:
     records: Records
     log: Log = print
 
-    def run(self, stage: str, build, settings=None, reads=None, upstream=(), kind=None) -> Dict:
+    def run(self, stage: str, build, settings=None, reads=None, upstream=(), kind=None, share=None) -> Dict:
         roots = Roots(self.records.folder, self.scene.root)
-        return run_stage(self.records, roots, stage, build, settings, reads, upstream, self.log, kind)
+        return run_stage(self.records, roots, stage, build, settings, reads, upstream, self.log, kind, share)
 
     def rel(self, path: Path) -> str:
         """A path as the records store it: relative to their folder (the run folder can move)."""
@@ -83,17 +93,31 @@ def prior_stage(at: At, cfg: PriorConfig, device: str) -> Dict:
             if bad:
                 raise DataError(f"{bad[0]}: precomputed map missing or changed; rerun `reliable-depth prior` for it")
         else:
-            for m in job.stale:  # recomputed below (run_prior computes the maps that are not there)
+            # Recomputed below (run_prior computes the maps that are not there).
+            for m in job.stale + _changed_since(job, identity, reads, folder):
                 m.unlink(missing_ok=True)
             if reusable_prior_key(root, name, identity) is None or not all(m.is_file() for m in maps):
                 # The same network's maps of unchanged images are kept (run_prior keys each map on its image's
-                # sha1); only another network's folder is overwritten.
+                # sha1 in prior.json, its own record for the `prior` command; the graph's record, above, decides
+                # first); only another network's folder is overwritten.
                 other = (folder / "prior.json").exists() and not same_network(root, name, identity)
                 at.log(f"       prior: {cfg.backend} into {folder}")
                 run_prior(root, cfg.setup(device), name, overwrite=other)
         return {"name": name, "sense": read_json(folder / "prior.json")["sense"]}, maps
 
-    return at.run("prior", build, settings=identity, reads=labelled(root, images, "scene:"))
+    reads = labelled(root, images, "scene:")
+    return at.run("prior", build, settings=identity, reads=reads)
+
+
+def _changed_since(job: Job, identity: Dict, reads: Dict[str, Path], folder: Path) -> List[Path]:
+    """The maps (in `folder`) of the images whose content differs from what the prior stage's previous record read
+    with the same network: the graph's record of the image hashes, not prior.json's per-image sha1, decides which
+    maps are made again (a first run has no record: prior.json's keys decide)."""
+    previous = job.previous
+    if previous is None or canonical(previous.get("settings")) != canonical(identity):
+        return []
+    before = previous.get("reads", {})
+    return [folder / f"{p.stem}.npy" for label, p in reads.items() if before.get(label) != file_hash(p)]
 
 
 def _network(cfg: PriorConfig) -> Dict:
@@ -177,7 +201,9 @@ def train_stage(
     def build(job: Job):
         timing = Path(config.get_base_dir()) / TIMING_FILE
         before = timing.read_bytes() if job.stale and timing.is_file() else None
-        config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale)
+        roots = Roots(at.records.folder, scene.root)
+        recorded = (job.previous["key"], recorded_below(job.previous, roots, out_dir)) if job.previous else None
+        config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale, recorded)
         ckpt = checkpoints.final(config_path, cfg.iters)
         if not ckpt.exists():
             raise RuntimeError(f"{ckpt}: training ended without its final checkpoint")
@@ -255,8 +281,9 @@ def mask_name(method: str, cfg: MaskConfig, key: str) -> str:
 def mask_stage(at: At, stage: str, cfg: MaskConfig, method: str, rgb: Dict, depth_dir: str) -> Dict:
     """Stage 5: the fixed mask from the RGB-only checkpoint's training-view renders, SCENE/masks/<name>-<key>/.
 
-    Jobs of a sweep share a mask folder: one whose mask.json records this key and whose files still have their
-    recorded hashes is taken as built."""
+    Jobs of a sweep (and runs of one setting) share a mask folder: its manifest.json holds the stage's graph record
+    (`run_stage`'s `share`), and a record there of this key whose files still have their recorded hashes is taken as
+    built. mask.json is the mask's description (fractions, the run it was cut from), never consulted for that."""
     from reliable_depth.masks import build_mask
 
     scene = at.scene
@@ -271,20 +298,21 @@ def mask_stage(at: At, stage: str, cfg: MaskConfig, method: str, rgb: Dict, dept
         name = mask_name(method, cfg, job.key)
         folder = scene.mask_dir(name)
         files = scene.per_view(folder, "train", ".png")
-        meta = read_json(folder / "mask.json") if (folder / "mask.json").is_file() else {}
-        if job.stale or meta.get("key") != job.key or meta.get("files") != _hashes(files):
-            rgb_config = output(rgb, "config")
-            meta = build_mask(rgb_config, float(cfg.tau), name, cfg.kind, cfg.seed, prior_dir=depth_dir, key=job.key)
+        if job.found is not None and (folder / "mask.json").is_file():  # built by another run (its record)
+            checkpoints.pin(ckpt, f"mask {name}")
+            at.log(f"       mask {name}: built by another run (its record in {folder / 'manifest.json'})")
+            return job.found["outputs"], files
+        rgb_config = output(rgb, "config")
+        meta = build_mask(rgb_config, float(cfg.tau), name, cfg.kind, cfg.seed, prior_dir=depth_dir, key=job.key)
         checkpoints.pin(ckpt, f"mask {name}")
         at.log(f"       mask {name}: {meta['overall_fraction']:.1%} of training pixels")
         values = {"name": name, "fraction": meta["overall_fraction"], "tau": float(cfg.tau), "kind": cfg.kind}
         return values, files
 
-    return at.run(stage, build, settings=settings, reads=reads, upstream=[rgb], kind="mask")
+    def share(key: str) -> Path:
+        return scene.mask_dir(mask_name(method, cfg, key))
 
-
-def _hashes(files: List[Path]) -> Optional[Dict[str, str]]:
-    return {f.name: file_hash(f) for f in files} if all(f.is_file() for f in files) else None
+    return at.run(stage, build, settings=settings, reads=reads, upstream=[rgb], kind="mask", share=share)
 
 
 def auto_tau_stage(at: At, cfg: ValidationConfig, rgb: Dict, depth_dir: str) -> Dict:

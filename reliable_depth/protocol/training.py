@@ -8,14 +8,22 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Dict, Iterator, List, Optional
+from typing import Any, Dict, Iterator, List, Optional, Tuple
 
 from reliable_depth import checkpoints
 from reliable_depth.io import DataError, code_identity, read_json, write_json
 from reliable_depth.protocol.config import TrainConfig
-from reliable_depth.protocol.graph import Log
+from reliable_depth.protocol.graph import Log, holds
 
 TRAIN_KEY_FILE = "train_key.json"
+"""A model folder's claim: the stage key of the training that writes it. It must stay a file of the folder: the graph
+records a training only when it finishes, and a half-finished one (killed, with checkpoints) must resume only under
+its own key. Its key is the graph's (`run_stage`'s Job.key), and `_folder_key` reads it after the graph's record:
+a folder that holds the recorded training's checkpoint with its recorded hash is that record's key's, whatever the
+file says (a deleted or edited train_key.json is written again from the record)."""
+Recorded = Optional[Tuple[str, Dict[str, str]]]
+"""The training stage's previous graph record, as `_folder_key` reads it: (its key, {output file relative to the model
+folder: sha256}) (graph.recorded_below)."""
 TIMING_FILE = "timing.json"
 
 
@@ -107,13 +115,13 @@ STALE = ".stale-"
 """A model folder trained under another key is set aside as <folder>.stale-<its key[:10]>."""
 
 
-def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2) -> None:
+def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2, recorded: Recorded = None) -> None:
     """out_dir is this key's: a folder trained under another key is set aside to out_dir.stale-<its key>; a folder
     this key set aside earlier comes back (its training resumes instead of starting over); beyond the newest
-    `keep_stale` set-aside folders, the older ones are deleted."""
+    `keep_stale` set-aside folders, the older ones are deleted. Whose a folder is: `_folder_key`."""
     key_file = out_dir / TRAIN_KEY_FILE
     if out_dir.exists() and any(out_dir.iterdir()):
-        old = _folder_key(out_dir)
+        old = _folder_key(out_dir, recorded)
         if old != key:
             stale = out_dir.with_name(f"{out_dir.name}{STALE}{old[:10]}")
             if stale.exists():  # an older set-aside of the same key: this one went further
@@ -122,7 +130,7 @@ def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2) -> None:
             os.utime(stale)  # its time is when it was set aside: the newest set-aside are kept
             log(f"       {out_dir} held a training of another key ({old[:10]}); moved to {stale.name}")
     mine = out_dir.with_name(f"{out_dir.name}{STALE}{key[:10]}")
-    if not (out_dir.exists() and any(out_dir.iterdir())) and mine.is_dir() and _folder_key(mine) == key:
+    if not (out_dir.exists() and any(out_dir.iterdir())) and mine.is_dir() and _folder_key(mine, recorded) == key:
         if out_dir.exists():
             out_dir.rmdir()
         os.replace(mine, out_dir)
@@ -131,12 +139,20 @@ def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2) -> None:
     write_json(key_file, {"key": key})
 
 
-def _folder_key(folder: Path) -> str:
+def _folder_key(folder: Path, recorded: Recorded = None) -> str:
+    """The key of the training `folder` holds: the graph record's (`recorded`) when the folder holds its recorded
+    checkpoint with its recorded hash (train_key.json is then written again from it if it says otherwise); else
+    train_key.json's (a half-finished training: the graph has no record of it yet); else "unkeyed"."""
     path = folder / TRAIN_KEY_FILE
     try:
-        return str(read_json(path).get("key", "unkeyed")) if path.exists() else "unkeyed"
-    except DataError:
-        return "unkeyed"
+        written = str(read_json(path).get("key", "unkeyed")) if path.exists() else "unkeyed"
+    except (DataError, AttributeError):
+        written = "unkeyed"
+    if recorded is not None and holds(folder, recorded[1]):
+        if written != recorded[0]:
+            write_json(path, {"key": recorded[0]})
+        return recorded[0]
+    return written
 
 
 def stale_folders(out_dir: Path) -> List[Path]:
@@ -170,7 +186,9 @@ def clean(run: Path) -> List[Path]:
     return removed
 
 
-def train(config, key: str, stale: List[Path] = (), log: Log = print, keep_stale: int = 2) -> Path:
+def train(
+    config, key: str, stale: List[Path] = (), log: Log = print, keep_stale: int = 2, recorded: Recorded = None
+) -> Path:
     """Train a TrainerConfig (from `trainer_config`), or resume the same key's run from its newest readable
     checkpoint; returns the run's config.yml.
 
@@ -178,6 +196,8 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print, keep_stale
     out_dir/train_key.json; `stale` are recorded checkpoints whose content changed since: they are set aside and the
     training resumes from the newest one left. config.yml is written without load_step, so ns-eval, ns-viewer and
     the protocol's loader take the newest checkpoint (the rotation may delete the one a resume started from).
+    `recorded`: the stage's previous graph record (`Recorded`), which says whose a model folder is before its
+    train_key.json does.
     """
     from nerfstudio.scripts.train import _set_random_seed
 
@@ -185,7 +205,7 @@ def train(config, key: str, stale: List[Path] = (), log: Log = print, keep_stale
 
     register_prebuilt_gsplat()
     out_dir = Path(config.output_dir) / config.experiment_name
-    _claim(out_dir, key, log, keep_stale)
+    _claim(out_dir, key, log, keep_stale, recorded)
     base = Path(config.get_base_dir())
     for path in stale:
         if path.is_file() and path.parent == base / checkpoints.MODELS_DIR:
