@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Callable, Dict, Optional, Tuple
 
 from reliable_depth.data.kitti import SplitSpec
-from reliable_depth.io import read_json, write_json
+from reliable_depth.io import DataError, read_json, write_json
 
 HELD_OUT_POSITIONS = (2, 7)
 """0-based positions among the 12 training views held out as validation views (the 3rd and 8th: each between two
@@ -53,15 +53,15 @@ def fold_scene(scene: Path, fold: int, out: Path) -> Path:
     with its offset), made from the prepared one by a copy."""
     meta = read_json(scene / "transforms.json")
     record = meta.get("reliable_depth", {})
-    test_every = record.get("split", {}).get("test_every", SPARSE["test_every"])
-    if not 0 <= fold < test_every:
-        raise SystemExit(f"fold {fold}: a fold is a test offset in 0 .. {test_every - 1}")
-    frames = sorted(set(meta["train_filenames"]) | set(meta["test_filenames"]))
-    test = frames[fold::test_every]
+    try:  # the data package's split rule: the offset's range (check_split) and which kept frames are tests (is_test)
+        spec = SplitSpec(**{**record.get("split", SPARSE), "test_offset": fold})
+    except DataError as err:
+        raise SystemExit(f"fold {fold}: {err}") from None
+    frames = sorted(set(meta["train_filenames"]) | set(meta["test_filenames"]))  # the kept frames, in frame order
+    test = [f for i, f in enumerate(frames) if spec.is_test(i)]
     split = {"train_filenames": [f for f in frames if f not in test], "val_filenames": test, "test_filenames": test}
     if "split" in record:
         # SplitSpec's own record: its field order (test_offset before between) is prepare-kitti's
-        spec = SplitSpec(**{**record["split"], "test_offset": fold})
         split["reliable_depth"] = {**record, "split": spec.record()}
     return _copy_scene(scene, out, split)
 
