@@ -77,15 +77,16 @@ def _kept(record: Dict, **extra) -> Dict:
     return {**{k: results[k] for k in KEEP if k in results}, **extra, "checkpoint_sha256": record["checkpoint_sha256"]}
 
 
-def between_metrics(folder: Path, images_dir: Optional[Path] = None) -> Dict:
+def between_metrics(folder: Path, images_dir: Optional[Path] = None, checkpoint: Optional[Path] = None) -> Dict:
     """The model's metrics on its scene's between frames (`frames`: how many), evaluated once per checkpoint
-    content; `images_dir`: also write the eval images there (a new evaluation only)."""
+    content; `images_dir`: also write the eval images there (a new evaluation only). `checkpoint`: the folder's
+    `checkpoint_of`, when the caller has it (each is a full checkpoint check)."""
     from reliable_depth.protocol.graph import file_hash
     from reliable_depth.protocol.training import evaluate
 
     folder = Path(folder)
     out = folder / BETWEEN_JSON
-    record = _current(out, file_hash(checkpoint_of(folder)))
+    record = _current(out, file_hash(checkpoint or checkpoint_of(folder)))
     record = record or evaluate(between_config(model_config(folder)), out, images_dir)
     frames = read_json(_scene(folder) / "transforms.json")["between_filenames"]
     return _kept(record, frames=len(frames))
@@ -106,14 +107,14 @@ def gaussian_count(checkpoint: Path) -> Optional[int]:
     return None if means is None else int(means.shape[0])
 
 
-def train_view_metrics(folder: Path) -> Dict:
+def train_view_metrics(folder: Path, checkpoint: Optional[Path] = None) -> Dict:
     """The model's image metrics on its own training views: nerfstudio's averaging over (camera, batch) pairs, as
-    ns-eval's over the test views, once per checkpoint content (TRAIN_JSON)."""
+    ns-eval's over the test views, once per checkpoint content (TRAIN_JSON). `checkpoint`: as in between_metrics."""
     from reliable_depth.checkpoints import load_pipeline
     from reliable_depth.protocol.graph import file_hash
 
     folder = Path(folder)
-    sha = file_hash(checkpoint_of(folder))
+    sha = file_hash(checkpoint or checkpoint_of(folder))
     record = _current(folder / TRAIN_JSON, sha)
     if record is None:
         _, pipeline, _, _ = load_pipeline(model_config(folder))
@@ -150,22 +151,24 @@ def mask_diagnostics(folder: Path) -> Dict:
     return {**out, "lidar_fraction_inside": stats["mask_fraction"], **{k: stats[k] for k in MASK_STATS}}
 
 
-def diagnostics(folder: Path, baseline: bool) -> Dict:
-    """The length study's diagnostics of one model (see the module's docstring)."""
+def diagnostics(folder: Path, baseline: bool, checkpoint: Optional[Path] = None) -> Dict:
+    """The length study's diagnostics of one model (see the module's docstring); `checkpoint`: as in
+    between_metrics."""
     from reliable_depth.protocol.graph import file_hash
 
-    checkpoint = checkpoint_of(folder)
+    checkpoint = checkpoint or checkpoint_of(folder)
     out: Dict = {"gaussians": gaussian_count(checkpoint), "checkpoint_sha256": file_hash(checkpoint)}
     if baseline:
-        out["train_views"] = train_view_metrics(folder)
+        out["train_views"] = train_view_metrics(folder, checkpoint)
     else:
         out["mask"] = mask_diagnostics(folder)
     return out
 
 
-def stale(record: Dict, folder: Path) -> bool:
-    """Whether a study record's extras are of another checkpoint than the model folder's current one."""
+def stale(record: Dict, folder: Path, checkpoint: Optional[Path] = None) -> bool:
+    """Whether a study record's extras are of another checkpoint than the model folder's current one (`checkpoint`:
+    as in between_metrics)."""
     from reliable_depth.protocol.graph import file_hash
 
-    sha = file_hash(checkpoint_of(folder))
+    sha = file_hash(checkpoint or checkpoint_of(folder))
     return any((record.get(k) or {}).get("checkpoint_sha256") != sha for k in ("between", "diagnostics") if k in record)

@@ -208,12 +208,13 @@ def add_extras(ctx: Context, book: StageFile, key: str, folder: Path, baseline: 
     if not wanted or not (folder / "result.json").exists():
         return
     try:
-        if all(name in job for name in wanted) and not extras.stale(job, folder):
+        checkpoint = extras.checkpoint_of(folder)  # once per job: each is a full checkpoint check
+        if all(name in job for name in wanted) and not extras.stale(job, folder, checkpoint):
             return
         if "between" in wanted:
-            job["between"] = extras.between_metrics(folder)
+            job["between"] = extras.between_metrics(folder, checkpoint=checkpoint)
         if "diagnostics" in wanted:
-            job["diagnostics"] = extras.diagnostics(folder, baseline)
+            job["diagnostics"] = extras.diagnostics(folder, baseline, checkpoint)
     except Exception as err:  # noqa: BLE001 - an extra must not cost the call its other jobs
         print(f"[extra] {key}: {type(err).__name__}: {err} (tried again by the next call)")
     book.dirty = True
