@@ -20,7 +20,7 @@ import pytest
 from reliable_depth.data.scene import Scene
 from reliable_depth.io import file_hash, sha1_file, write_json
 from reliable_depth.protocol.config import PipelineConfig, PriorConfig, SupervisionConfig, TrainConfig
-from reliable_depth.protocol.graph import Records
+from reliable_depth.protocol.graph import Records, digest
 from reliable_depth.protocol.run import run_pipeline
 from reliable_depth.protocol.stages import At, prior_stage
 
@@ -162,6 +162,28 @@ def test_a_deleted_or_edited_train_key_does_not_retrain_or_swap_a_finished_train
     assert f"moved to model.stale-{second[:10]}" in text and "taken back" in text and "resuming" not in text
     assert file_hash(final_masked_checkpoint(copy)) == first_sha
     assert stages(copy)["train_masked"]["key"] == first
+
+
+def test_a_half_finished_training_whose_train_key_was_edited_is_not_resumed_by_another_key(copy):
+    """A half-finished supervised training (its final checkpoint gone, the graph's record of it not yet written) whose
+    train_key.json was edited to name the key of another lambda: the key is not what the file's own basis (the
+    settings, inputs and upstream it is the digest of, graph.key_basis) derives, so it is no claim; that lambda's
+    training sets the folder aside and starts afresh instead of resuming checkpoints of other settings. (Old code:
+    the key was taken as written and the other lambda resumed this training's step-8 checkpoint.)"""
+    record = stages(copy)["train_masked"]
+    basis = {"stage": "train_masked", **{k: record[k] for k in ("settings", "reads", "upstream")}}
+    assert digest(basis) == record["key"]
+    other = digest({**basis, "settings": {**basis["settings"], "lam": 0.1}})
+    final_masked_checkpoint(copy).unlink()
+    forget(copy, "train_masked")
+    write_json(masked_model(copy) / "train_key.json", {"key": other, "basis": basis})
+    text = rerun(copy, lam=0.1)
+    assert "moved to model.stale-unkeyed" in text and "resuming" not in text
+    assert stages(copy)["train_masked"]["key"] == other
+    from reliable_depth.protocol.graph import checked_key  # (new with this check)
+
+    claim = json.loads((masked_model(copy) / "train_key.json").read_text())
+    assert checked_key(claim) == other and claim["basis"]["settings"]["lam"] == 0.1  # written with its basis
 
 
 @pytest.fixture()

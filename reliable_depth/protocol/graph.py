@@ -135,13 +135,30 @@ class Job:
     stale: List[Path]
     previous: Optional[Dict] = None
     found: Optional[Dict] = None
+    basis: Optional[Dict] = None
+    """What the key is the digest of (`key_basis`): a side file that names the key carries it (`checked_key`)."""
 
 
-def stage_key(kind: str, settings: Any, inputs: Mapping[str, str], upstream: Mapping[str, str]) -> str:
-    """A stage's key: sha256 of its kind, its settings (plain), the content hash of every file it reads (by label)
-    and its upstream stages' digests. The one derivation: the key of a run folder's record, of a shared folder's
-    record (`share`) and the one a training folder's train_key.json names (Job.key) are all this."""
-    return digest({"stage": kind, "settings": settings, "reads": dict(inputs), "upstream": dict(upstream)})
+def key_basis(kind: str, settings: Any, inputs: Mapping[str, str], upstream: Mapping[str, str]) -> Dict:
+    """What a stage's key is the sha256 of: its kind, its settings (plain), the content hash of every file it reads
+    (by label) and its upstream stages' digests."""
+    return {"stage": kind, "settings": settings, "reads": dict(inputs), "upstream": dict(upstream)}
+
+
+def stage_key(basis: Dict) -> str:
+    """A stage's key (of `key_basis`). The one derivation: the key of a run folder's record, of a shared folder's
+    record (`share`) and the one a training folder's train_key.json names (`checked_key`) are all this."""
+    return digest(basis)
+
+
+def checked_key(claim: Any) -> Optional[str]:
+    """The key a side file's claim ({"key", "basis"}, written from a Job) names, if its basis derives it; a claim
+    without a basis (written before claims carried one) names its key as it stands; None: not a claim of a key."""
+    if not isinstance(claim, dict) or not isinstance(claim.get("key"), str):
+        return None
+    if "basis" in claim and (not isinstance(claim["basis"], dict) or stage_key(claim["basis"]) != claim["key"]):
+        return None
+    return claim["key"]
 
 
 def changed_outputs(record: Dict, roots: Roots) -> List[Path]:
@@ -203,7 +220,8 @@ def run_stage(
     settings = to_plain(settings)  # once: the key and the record take the same plain copy
     inputs = {label: file_hash(p) for label, p in sorted((reads or {}).items())}
     up = {u["stage"]: u["digest"] for u in upstream}
-    key = stage_key(kind or stage, settings, inputs, up)
+    basis = key_basis(kind or stage, settings, inputs, up)
+    key = stage_key(basis)
     record = records.get(stage)
     stale: List[Path] = []
     if record is None:
@@ -229,7 +247,7 @@ def run_stage(
         found = _shared_record(Path(share(key)), kind or stage, key, roots)
     t = time.perf_counter()
     try:
-        values, paths = build(Job(key, stale, record, found))
+        values, paths = build(Job(key, stale, record, found, basis))
     except OSError as err:
         if err.errno not in READ_ONLY:
             raise

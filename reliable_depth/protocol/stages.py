@@ -203,7 +203,7 @@ def train_stage(
         before = timing.read_bytes() if job.stale and timing.is_file() else None
         roots = Roots(at.records.folder, scene.root)
         recorded = (job.previous["key"], recorded_below(job.previous, roots, out_dir)) if job.previous else None
-        config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale, recorded)
+        config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale, recorded, job.basis)
         ckpt = checkpoints.final(config_path, cfg.iters)
         if not ckpt.exists():
             raise RuntimeError(f"{ckpt}: training ended without its final checkpoint")

@@ -13,14 +13,15 @@ from typing import Any, Dict, Iterator, List, Optional, Tuple
 from reliable_depth import checkpoints
 from reliable_depth.io import DataError, code_identity, read_json, write_json
 from reliable_depth.protocol.config import TrainConfig
-from reliable_depth.protocol.graph import Log, holds
+from reliable_depth.protocol.graph import Log, checked_key, holds
 
 TRAIN_KEY_FILE = "train_key.json"
 """A model folder's claim: the stage key of the training that writes it. It must stay a file of the folder: the graph
 records a training only when it finishes, and a half-finished one (killed, with checkpoints) must resume only under
-its own key. Its key is the graph's (`run_stage`'s Job.key), and `_folder_key` reads it after the graph's record:
-a folder that holds the recorded training's checkpoint with its recorded hash is that record's key's, whatever the
-file says (a deleted or edited train_key.json is written again from the record)."""
+its own key. It is the graph's key with what it is the digest of (Job.key and Job.basis; graph.checked_key: a key its
+basis does not derive is no claim), and `_folder_key` reads it after the graph's record: a folder that holds the
+recorded training's checkpoint with its recorded hash is that record's key's, whatever the file says (a deleted or
+edited train_key.json is written again from the record)."""
 Recorded = Optional[Tuple[str, Dict[str, str]]]
 """The training stage's previous graph record, as `_folder_key` reads it: (its key, {output file relative to the model
 folder: sha256}) (graph.recorded_below)."""
@@ -115,10 +116,13 @@ STALE = ".stale-"
 """A model folder trained under another key is set aside as <folder>.stale-<its key[:10]>."""
 
 
-def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2, recorded: Recorded = None) -> None:
+def _claim(
+    out_dir: Path, key: str, log: Log, keep_stale: int = 2, recorded: Recorded = None, basis: Optional[Dict] = None
+) -> None:
     """out_dir is this key's: a folder trained under another key is set aside to out_dir.stale-<its key>; a folder
     this key set aside earlier comes back (its training resumes instead of starting over); beyond the newest
-    `keep_stale` set-aside folders, the older ones are deleted. Whose a folder is: `_folder_key`."""
+    `keep_stale` set-aside folders, the older ones are deleted. Whose a folder is: `_folder_key`; `basis`: what the
+    key is the digest of (graph.Job.basis), kept with it."""
     key_file = out_dir / TRAIN_KEY_FILE
     if out_dir.exists() and any(out_dir.iterdir()):
         old = _folder_key(out_dir, recorded)
@@ -136,7 +140,7 @@ def _claim(out_dir: Path, key: str, log: Log, keep_stale: int = 2, recorded: Rec
         os.replace(mine, out_dir)
         log(f"       {mine.name} is a training of this key: taken back, it resumes from its newest checkpoint")
     _prune_stale(out_dir, keep_stale, log)
-    write_json(key_file, {"key": key})
+    write_json(key_file, {"key": key, **({"basis": basis} if basis is not None else {})})
 
 
 def _folder_key(folder: Path, recorded: Recorded = None) -> str:
@@ -145,8 +149,8 @@ def _folder_key(folder: Path, recorded: Recorded = None) -> str:
     train_key.json's (a half-finished training: the graph has no record of it yet); else "unkeyed"."""
     path = folder / TRAIN_KEY_FILE
     try:
-        written = str(read_json(path).get("key", "unkeyed")) if path.exists() else "unkeyed"
-    except (DataError, AttributeError):
+        written = (checked_key(read_json(path)) if path.exists() else None) or "unkeyed"
+    except DataError:
         written = "unkeyed"
     if recorded is not None and holds(folder, recorded[1]):
         if written != recorded[0]:
@@ -187,7 +191,13 @@ def clean(run: Path) -> List[Path]:
 
 
 def train(
-    config, key: str, stale: List[Path] = (), log: Log = print, keep_stale: int = 2, recorded: Recorded = None
+    config,
+    key: str,
+    stale: List[Path] = (),
+    log: Log = print,
+    keep_stale: int = 2,
+    recorded: Recorded = None,
+    basis: Optional[Dict] = None,
 ) -> Path:
     """Train a TrainerConfig (from `trainer_config`), or resume the same key's run from its newest readable
     checkpoint; returns the run's config.yml.
@@ -197,7 +207,7 @@ def train(
     training resumes from the newest one left. config.yml is written without load_step, so ns-eval, ns-viewer and
     the protocol's loader take the newest checkpoint (the rotation may delete the one a resume started from).
     `recorded`: the stage's previous graph record (`Recorded`), which says whose a model folder is before its
-    train_key.json does.
+    train_key.json does; `basis`: what `key` is the digest of (graph.Job.basis), kept in train_key.json with it.
     """
     from nerfstudio.scripts.train import _set_random_seed
 
@@ -205,7 +215,7 @@ def train(
 
     register_prebuilt_gsplat()
     out_dir = Path(config.output_dir) / config.experiment_name
-    _claim(out_dir, key, log, keep_stale, recorded)
+    _claim(out_dir, key, log, keep_stale, recorded, basis)
     base = Path(config.get_base_dir())
     for path in stale:
         if path.is_file() and path.parent == base / checkpoints.MODELS_DIR:
