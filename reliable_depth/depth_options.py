@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 from reliable_depth.io import DataError
 from reliable_depth.paper import MAX_DEPTH
@@ -73,7 +73,7 @@ class DepthModelOptions(DepthLossOptions):
     """Ground-truth depths beyond this many metres are left out of the depth metrics (KITTI's 80 m)."""
 
 
-def check_depth_loss_options(cfg: DepthLossOptions, ray_batches: bool) -> None:
+def check_depth_loss_options(cfg: DepthLossOptions, ray_batches: bool, depth_lambda: Optional[float] = None) -> None:
     """Reject option values the model cannot honour, naming the flag (`DataError`)."""
     allowed = RAY_BATCH_FORMS if ray_batches else POINTWISE_FORMS + CORRELATION_FORMS
     if cfg.depth_loss not in allowed:
@@ -83,7 +83,8 @@ def check_depth_loss_options(cfg: DepthLossOptions, ray_batches: bool) -> None:
         raise DataError(f"--pipeline.model.depth-trim {cfg.depth_trim}: must be in [0, 1)")
     if cfg.depth_lambda_schedule not in ("constant", "exponential"):
         raise DataError(f"--pipeline.model.depth-lambda-schedule {cfg.depth_lambda_schedule}: constant or exponential")
-    if cfg.depth_lambda_schedule == "exponential" and getattr(cfg, "depth_lambda", 0) > 0:
+    lam = getattr(cfg, "depth_lambda", 0) if depth_lambda is None else depth_lambda  # a model config has its own
+    if cfg.depth_lambda_schedule == "exponential" and lam > 0:
         if not cfg.depth_lambda_final > 0:
             raise DataError(
                 f"--pipeline.model.depth-lambda-final {cfg.depth_lambda_final}: the exponential schedule needs > 0"

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Dict, List, Literal, Optional, Tuple, Union
 
 from reliable_depth.data.scene import LIDAR_DIR
-from reliable_depth.depth_options import DepthLossOptions, DepthModelOptions, check_depth_loss_options
+from reliable_depth.depth_options import DepthLossOptions, check_depth_loss_options
 from reliable_depth.io import DataError
 from reliable_depth.paper import MAX_DEPTH, PAPER_TAU, VALIDATION_TAUS
 
@@ -342,6 +342,11 @@ class TrainConfig:
         """The option blocks this training's method reads (the other method's block does not change it)."""
         return [self.data, self.splatfacto if self.method == "splatfacto-masked" else self.mipnerf360]
 
+    def apply_options(self, config) -> None:
+        """Set the set fields of this method's option blocks on its TrainerConfig."""
+        for block in self.method_options():
+            block.apply(config)
+
     def key_settings(self) -> Dict[str, Any]:
         """What identifies the trained model: every field but how often it saves and how many set-aside trainings it
         keeps, with the option blocks as the {dotted TrainerConfig path: value} they set. That is the form the keys
@@ -395,9 +400,7 @@ def check_depth(depth: DepthLossOptions, lam: float, method: str, where: str) ->
     """Depth settings checked as `method`'s model checks them at its setup, so a bad value stops a run before its
     first stage."""
     try:
-        check_depth_loss_options(
-            DepthModelOptions(**vars(depth), depth_lambda=lam), ray_batches=method == "mipnerf360-masked"
-        )
+        check_depth_loss_options(depth, ray_batches=method == "mipnerf360-masked", depth_lambda=lam)
     except DataError as err:
         raise DataError(f"{where}: {err}") from None
 

@@ -79,8 +79,7 @@ def trainer_config(
     for name, value in (model or {}).items():
         setattr(model_config, name, value)
     model_config.depth_lambda = 0.0 if lam is None else lam
-    for block in train.method_options():
-        block.apply(config)
+    train.apply_options(config)
     return config
 
 
