@@ -1,6 +1,8 @@
 """CPU cost of one splatfacto-masked training step, old (a commit's tree) against new (this checkout), in one run.
 
-    python -m benchmarks cpu_step --out docs/results [--phases profile,steps,train] [--old b81a42b] [--repeats 3]
+    python -m benchmarks cpu_step [PHASE ...] --out docs/results [--old 7f8b243] [--new COMMIT] [--repeats 3]
+
+(`--phases profile,steps,train` names the phases the same way; without any, those three run.)
 
 The step is what `ns-train splatfacto-masked --machine.device-type cpu` runs for the recommended recipe
 (configs/recommended.yaml: inverse-L1 depth term at lambda 0.1, global mask) on the bundled KITTI frames
@@ -9,7 +11,7 @@ pipeline and sweeps build it: nerfstudio's Trainer, its datamanager, callbacks (
 Scenes: 621x187 (downscale 1) and 310x93 (downscale 2); inits: Splatfacto's random init with 10,000 Gaussians and
 the LiDAR seed points (60,000).
 
-Phases (each writes OUT/cpu_step_<phase>.json; `--phases` picks them):
+Phases (each writes OUT/cpu_step_<phase>.json; `--tables` prints the Markdown tables of OUT's JSON and runs none):
 
 - profile: seconds of each part of a step (projection, SH, tiling/sort, compositing forward and backward, RGB loss
   with SSIM, depth term, optimizer, densification's bookkeeping), each timed alone on the inputs of a real step of
@@ -26,18 +28,25 @@ Phases (each writes OUT/cpu_step_<phase>.json; `--phases` picks them):
   the new side trained twice, on the scene as is and on a copy whose first camera is moved by `--nudge` metres
   (1e-6: about one float32 ulp of its position); the bound on any same-seed comparison of two kernels that are not
   bit-identical.
+- long: per seed, old and new trainings of the recipe taking turns of `--chunk` steps (old: its first
+  `--old-steps`), each side's end state profiled.
+- jobs: trainings per hour of the recipe for each layout JOBSxTHREADS of `--layouts` (the new side).
 
-The old tree is `git archive`d from the main checkout into a temp dir and run with PYTHONPATH pointing at it; every
-worker is this file run in a subprocess (`--worker JSON`), so both sides time the same code around their
-rasterizer. Machine load is recorded with each cell.
+Each side runs its own code end to end: a side's tree is this checkout (new, unless `--new COMMIT`) or a detached
+`git worktree` of the commit, and each of its workers is `python -m benchmarks.cpu_step --worker JOB` run with cwd
+and PYTHONPATH that tree (the job as JSON; the record is the last line of stdout; the `long` worker takes its
+chunks on stdin). A commit is a side only if its own benchmarks/cpu_step.py has a worker for the phase: the
+protocol dates from 4fcc2d6 (profile, steps, train; trajectory from a63d579, sensitivity 4bdd684, long 57719f9,
+jobs 3279354), so b81a42b, the old side of the first records in docs/results (run by an earlier driver that ran
+this file against the old tree's package), is no longer one. Machine load is recorded with each cell.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
+import re
 import resource
 import statistics
 import subprocess
@@ -47,10 +56,16 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from benchmarks.common import run_iteration, spawn_worker
+from benchmarks.common import run_iteration
+from benchmarks.registry import Phase
 
 REPO = Path(__file__).resolve().parents[1]
-OLD_COMMIT = "b81a42b"
+OLD_COMMIT = "7f8b243"
+WORKER_SINCE = {
+    "profile": "4fcc2d6", "steps": "4fcc2d6", "train": "4fcc2d6", "trajectory": "a63d579", "sensitivity": "4bdd684",
+    "long": "57719f9", "jobs": "3279354",
+}  # fmt: skip
+"""The oldest commit whose benchmarks/cpu_step.py has a worker for each phase (the worker protocol: 4fcc2d6)."""
 SIZES = {"621x187": 1, "310x93": 2}
 FIRST_STEP = 101
 """Timed steps start here: past the first refinement (step 100) and with the full SH degree (3 from step 99 of a
@@ -97,55 +112,13 @@ def nudged_scene(scene: Path, metres: float) -> Path:
     return out
 
 
-def _overrides(full_res: bool) -> dict:
-    """The trees before the typed option blocks (dotted TrainerConfig paths)."""
-    overrides = {"pipeline.datamanager.dataparser.max_seed_points": 0}
-    if full_res:
-        overrides["pipeline.model.num_downscales"] = 0  # time the full resolution from the first step
-    return overrides
-
-
-def _old_settings(scene: Path, init: str, iters: int, seed: int, full_res: bool, loss: str = "inverse-l1"):
-    """The recipe's training in the old tree's API (b81a42b: `reliable_depth.pipeline.TrainSettings`)."""
-    from reliable_depth.pipeline import TrainSettings
-
-    kind, n = INITS[init]
-    return TrainSettings(
-        method="splatfacto-masked", scene=scene, iters=iters, depth_lambda=0.1, mask_name=None, seed=seed,
-        init=kind, random_points=n, model={"depth_loss": loss}, overrides=_overrides(full_res),
-        device="cpu", save_every=10**9,
-    )  # fmt: skip
-
-
-def _old_training_config(scene: Path, init: str, iters: int, out: Path, seed: int, full_res: bool, loss: str):
-    """`training_config` in the old trees' APIs: the protocol with dotted overrides and `model_options` (7f8b243 ..
-    37e5f7e), or b81a42b's `reliable_depth.pipeline`."""
-    try:
-        from reliable_depth.protocol.config import TrainConfig, model_options
-        from reliable_depth.protocol.training import trainer_config
-    except ImportError:
-        from reliable_depth.pipeline import trainer_config
-
-        return trainer_config(_old_settings(scene, init, iters, seed, full_res, loss), out)
-    kind, n = INITS[init]
-    train = TrainConfig(
-        iters=iters, seed=seed, init=kind, random_points=n, overrides=_overrides(full_res), device="cpu",
-        save_every=10**9,
-    )  # fmt: skip
-    model = model_options(train.method, {"depth_loss": loss})
-    return trainer_config(train, scene, out, "cpu", 0.1, model, None, "depth_prior")
-
-
 def training_config(
     scene: Path, init: str, iters: int, out: Path, seed: int = 0, full_res: bool = True, loss: str = "inverse-l1"
 ):
-    """The recipe's TrainerConfig through the protocol's own builder (this tree's `reliable_depth.protocol`, or an
-    old tree's API)."""
-    try:
-        from reliable_depth.protocol.config import DataOptions, SplatfactoOptions, SupervisionConfig, TrainConfig
-        from reliable_depth.protocol.training import trainer_config
-    except ImportError:
-        return _old_training_config(scene, init, iters, out, seed, full_res, loss)
+    """The recipe's TrainerConfig through the protocol's own builder."""
+    from reliable_depth.protocol.config import DataOptions, SplatfactoOptions, SupervisionConfig, TrainConfig
+    from reliable_depth.protocol.training import trainer_config
+
     kind, n = INITS[init]
     train = TrainConfig(
         iters=iters, seed=seed, init=kind, random_points=n, device="cpu", save_every=10**9,
@@ -224,10 +197,6 @@ def worker_profile(job: dict) -> dict:
 def profile_parts(trainer, step: int, repeats: int) -> dict:
     """Each part of a step timed alone on the inputs of step `step` of this trainer (it steps the optimizer, so the
     training's state moves on: call it after the steps that count)."""
-    import torch
-
-    import reliable_depth.rasterizer as R
-
     pipeline, model = trainer.pipeline, trainer.pipeline.model
     whole = _timed(lambda: run_iteration(trainer, step), repeats)
 
@@ -236,68 +205,100 @@ def profile_parts(trainer, step: int, repeats: int) -> dict:
     parts["whole_step"] = whole
     parts["datamanager_next_train"] = _timed(lambda: pipeline.datamanager.next_train(step), repeats)
     parts["get_gt_img_x2"] = _timed(lambda: [model.get_gt_img(batch["image"]) for _ in range(2)], repeats)
+    x = _raster_inputs(model, camera)
+    parts.update(_projection_parts(x, repeats))
+    parts.update(_tiling_composite_parts(x, repeats))
+    parts.update(_loss_parts(model, camera, batch, repeats))
+    parts.update(_update_parts(trainer, camera, batch, step, repeats))
+    parts["gaussians"] = int(model.num_points)
+    parts["sh_degree"] = x.sh_degree
+    return parts
 
-    # Inputs of the rasterization as get_outputs builds them.
+
+def _leaf(t):
+    """A detached copy of `t` that collects its own gradient."""
+    return t.detach().clone().requires_grad_()
+
+
+def _raster_inputs(model, camera):
+    """The rasterization's inputs as Splatfacto's get_outputs builds them (the Gaussians as fresh leaves)."""
+    from types import SimpleNamespace
+
+    import torch
     from nerfstudio.models.splatfacto import get_viewmat
+
+    import reliable_depth.rasterizer as R
 
     g = model.gauss_params
     viewmat = get_viewmat(model.camera_optimizer.apply_to_camera(camera)).detach()
     K = camera.get_intrinsics_matrices()
-    W, H = int(camera.width.item()), int(camera.height.item())
-    sh_degree = min(model.step // model.config.sh_degree_interval, model.config.sh_degree)
+    means, quats, scales_raw, op_raw = (_leaf(g[k]) for k in ("means", "quats", "scales", "opacities"))
+    coeffs = _leaf(torch.cat((g["features_dc"][:, None, :], g["features_rest"]), dim=1))
+    return SimpleNamespace(
+        viewmat=viewmat, K=K, W=int(camera.width.item()), H=int(camera.height.item()), means=means, quats=quats,
+        scales_raw=scales_raw, op_raw=op_raw, coeffs=coeffs,
+        sh_degree=min(model.step // model.config.sh_degree_interval, model.config.sh_degree),
+        # the compiled kernels, or None where they do not build or cover the call here: the torch pieces then
+        compiled=R._compiled_module(means, quats, scales_raw, viewmat, K, coeffs, "pinhole", 3),
+    )  # fmt: skip
 
-    def leaf(t):
-        return t.detach().clone().requires_grad_()
 
-    means, quats, scales_raw, op_raw = (leaf(g[k]) for k in ("means", "quats", "scales", "opacities"))
-    coeffs = leaf(torch.cat((g["features_dc"][:, None, :], g["features_rest"]), dim=1))
+def _projection_parts(x, repeats: int) -> dict:
+    """Projection and SH colours, forward and forward + backward; their detached outputs go onto `x`."""
+    import torch
 
-    # The compiled kernels where this tree has them (new), else the torch pieces (old).
-    compiled = R._compiled_module(means, quats, scales_raw, viewmat, K, coeffs, "pinhole", 3) if hasattr(
-        R, "_compiled_module"
-    ) else None  # fmt: skip
+    import reliable_depth.rasterizer as R
+
+    compiled, viewmat, K, W, H, means = x.compiled, x.viewmat, x.K, x.W, x.H, x.means
 
     def projection():
-        scales = torch.exp(scales_raw)
+        scales = torch.exp(x.scales_raw)
         if compiled is not None:
-            return R.Project.apply(means, quats, scales, viewmat, K, W, H, 0.3, 0.01, 1e10, False, compiled)
-        covars, _ = R._quat_scale_to_covar_preci(quats, scales, compute_covar=True, compute_preci=False, triu=False)
+            return R.Project.apply(means, x.quats, scales, viewmat, K, W, H, 0.3, 0.01, 1e10, False, compiled)
+        covars, _ = R._quat_scale_to_covar_preci(x.quats, scales, compute_covar=True, compute_preci=False, triu=False)
         return R._fully_fused_projection(means, covars, viewmat, K, W, H, eps2d=0.3, near_plane=0.01, far_plane=1e10)
 
     def projection_fb():
         radii, means2d, depths, conics, _ = projection()
         (means2d.sum() + depths.sum() + conics.sum()).backward()
 
-    parts["projection_fwd"] = _timed(projection, repeats)
-    parts["projection_fwd_bwd"] = _timed(projection_fb, repeats)
-    radii, means2d, depths, conics, _ = (t.detach() if t is not None else None for t in projection())
-    radii = radii.int()
-
     def sh():
         if compiled is not None:
             campos = torch.inverse(viewmat)[:, :3, 3]
-            return R.SHColors.apply((sh_degree + 1) ** 2, coeffs, means, campos, compiled)
+            return R.SHColors.apply((x.sh_degree + 1) ** 2, x.coeffs, means, campos, compiled)
         campos = torch.inverse(viewmat)[:, None, :3, 3]
-        shs = coeffs[None, :, : (sh_degree + 1) ** 2, :]
-        colors = R._spherical_harmonics(sh_degree, means[None] - campos, shs)
+        shs = x.coeffs[None, :, : (x.sh_degree + 1) ** 2, :]
+        colors = R._spherical_harmonics(x.sh_degree, means[None] - campos, shs)
         return torch.clamp_min(colors + 0.5, 0.0)
 
+    parts = {"projection_fwd": _timed(projection, repeats), "projection_fwd_bwd": _timed(projection_fb, repeats)}
+    x.radii, x.means2d, x.depths, x.conics, _ = (t.detach() if t is not None else None for t in projection())
+    x.radii = x.radii.int()
     parts["sh_fwd"] = _timed(sh, repeats)
     parts["sh_fwd_bwd"] = _timed(lambda: sh().sum().backward(), repeats)
-    colors = torch.cat([sh().detach(), depths[..., None]], -1)[0]
-    opac = torch.sigmoid(op_raw).squeeze(-1).detach()
+    x.colors = torch.cat([sh().detach(), x.depths[..., None]], -1)[0]
+    x.opac = torch.sigmoid(x.op_raw).squeeze(-1).detach()
+    return parts
+
+
+def _tiling_composite_parts(x, repeats: int) -> dict:
+    """Tile intersection and sort, and the compositing forward and forward + backward (tiling included)."""
+    import torch
+
+    import reliable_depth.rasterizer as R
+
+    W, H, radii, means2d, depths, conics = x.W, x.H, x.radii, x.means2d, x.depths, x.conics
     tw, th = (W + 15) // 16, (H + 15) // 16
 
     def tiling():
-        if compiled is not None:
-            half = R.footprint(conics[0], opac, radii[0])
-            return compiled.intersect_tiles(means2d[0], half, depths[0], 16, tw, th)
-        tile_ids, gids = R.intersect_tiles(means2d[0], R.footprint(conics[0], opac, radii[0]), depths[0], 16, tw, th)
+        if x.compiled is not None:
+            half = R.footprint(conics[0], x.opac, radii[0])
+            return x.compiled.intersect_tiles(means2d[0], half, depths[0], 16, tw, th)
+        tile_ids, gids = R.intersect_tiles(means2d[0], R.footprint(conics[0], x.opac, radii[0]), depths[0], 16, tw, th)
         return torch.bincount(tile_ids, minlength=tw * th), gids
 
-    parts["tiling_sort"] = _timed(tiling, repeats)
-    parts["intersections"] = int(tiling()[1].numel())
-    m2, co, cl, op = (leaf(t) for t in (means2d[0], conics[0], colors, opac))
+    parts = {"tiling_sort": _timed(tiling, repeats), "intersections": int(tiling()[1].numel())}
+    m2, co, cl, op = (_leaf(t) for t in (means2d[0], conics[0], x.colors, x.opac))
 
     def composite():
         return R.composite_tiles(m2, co, cl, op, radii[0], depths[0], W, H, 16)
@@ -305,10 +306,15 @@ def profile_parts(trainer, step: int, repeats: int) -> dict:
     parts["composite_fwd_incl_tiling"] = _timed(composite, repeats)
     v_c, v_a = torch.rand(H, W, 4), torch.rand(H, W, 1)
     parts["composite_fwd_bwd_incl_tiling"] = _timed(lambda: torch.autograd.backward(composite(), (v_c, v_a)), repeats)
+    return parts
 
-    # The loss on a render of the right size: RGB L1 + SSIM (Splatfacto's), the depth term.
+
+def _loss_parts(model, camera, batch, repeats: int) -> dict:
+    """The loss on a render of the right size: RGB L1 + SSIM (Splatfacto's) and the depth term."""
+    import torch
+
     outputs = model.get_outputs(camera)
-    pred = leaf(outputs["rgb"])
+    pred = _leaf(outputs["rgb"])
     gt = model.get_gt_img(batch["image"])
 
     def rgb_loss():
@@ -316,22 +322,25 @@ def profile_parts(trainer, step: int, repeats: int) -> dict:
         sim = 1 - model.ssim(gt.permute(2, 0, 1)[None], pred.permute(2, 0, 1)[None])
         return (1 - model.config.ssim_lambda) * l1 + model.config.ssim_lambda * sim
 
-    parts["rgb_loss_fwd"] = _timed(rgb_loss, repeats)
-    parts["rgb_loss_fwd_bwd"] = _timed(lambda: rgb_loss().backward(), repeats)
-    out_d = {
-        "accumulated_depth": leaf(outputs["accumulated_depth"]),
-        "accumulation": leaf(outputs["accumulation"]),
+    out_d = {"accumulated_depth": _leaf(outputs["accumulated_depth"]), "accumulation": _leaf(outputs["accumulation"])}
+    return {
+        "rgb_loss_fwd": _timed(rgb_loss, repeats),
+        "rgb_loss_fwd_bwd": _timed(lambda: rgb_loss().backward(), repeats),
+        "depth_term_fwd_bwd": _timed(lambda: model.depth_loss(out_d, batch).backward(), repeats),
     }
-    parts["depth_term_fwd_bwd"] = _timed(lambda: model.depth_loss(out_d, batch).backward(), repeats)
 
-    # The model's own forward + loss + backward (no optimizer, no callbacks): what autograd's glue adds on top.
+
+def _update_parts(trainer, camera, batch, step: int, repeats: int) -> dict:
+    """The model's own forward + loss + backward (what autograd's glue adds on top), the optimizer, densification."""
+    model = trainer.pipeline.model
+
     def model_fb():
         model.train()
         o = model.get_outputs(camera)
         losses = model.get_loss_dict(o, batch, model.get_metrics_dict(o, batch))
         sum(losses.values()).backward()
 
-    parts["model_fwd_loss_bwd"] = _timed(model_fb, repeats)
+    parts = {"model_fwd_loss_bwd": _timed(model_fb, repeats)}
     optimizers = trainer.optimizers
     parts["optimizer_step"] = _timed(optimizers.optimizer_step_all, repeats)
     parts["zero_grad"] = _timed(optimizers.zero_grad_all, repeats)
@@ -347,8 +356,6 @@ def profile_parts(trainer, step: int, repeats: int) -> dict:
                                  model.info, packed=False)  # fmt: skip
 
     parts["densification_bookkeeping"] = _timed(post_backward, repeats)
-    parts["gaussians"] = int(model.num_points)
-    parts["sh_degree"] = sh_degree
     return parts
 
 
@@ -441,18 +448,14 @@ def _quiet(*_args) -> None:
 
 
 def worker_train(job: dict) -> dict:
+    """One whole training of the recipe through the protocol, then its evaluation (ns-eval's computation)."""
+    from reliable_depth.protocol.training import evaluate, train
+
     scene, init, iters, seed = Path(job["scene"]), job["init"], job["iters"], job.get("seed", 0)
     out = Path(job["tmp"]) / "train"
     t = time.perf_counter()
-    try:
-        from reliable_depth.protocol.training import evaluate, train
-
-        loss = job.get("loss", "inverse-l1")
-        config = train(training_config(scene, init, iters, out, seed, False, loss), "cpu_step", log=_quiet)
-    except ImportError:  # the old tree: train(TrainSettings, folder)
-        from reliable_depth.pipeline import evaluate, train
-
-        config = train(_old_settings(scene, init, iters, seed, full_res=False), out, log=_quiet)
+    loss = job.get("loss", "inverse-l1")
+    config = train(training_config(scene, init, iters, out, seed, False, loss), "cpu_step", log=_quiet)
     seconds = time.perf_counter() - t
     record = evaluate(config, out / "eval.json")
     timing = json.loads((config.parent / "timing.json").read_text())
@@ -465,17 +468,21 @@ def worker_train(job: dict) -> dict:
     }
 
 
+WORKERS = {
+    "steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train,
+    "jobs": worker_train, "trajectory": worker_trajectory, "long": worker_long,
+}  # fmt: skip
+"""The worker of each phase; a commit's phases are the `"name": worker_...` entries of its benchmarks/cpu_step.py."""
+
+
 def worker(job: dict) -> dict:
+    """One job of one side: its phase's record with the side, the load around it and the package that ran it."""
     import torch
 
     import reliable_depth
 
     start = os.getloadavg()
-    fn = {"steps": worker_steps, "profile": worker_profile, "train": worker_train, "sensitivity": worker_train,
-          "jobs": worker_train,
-          "trajectory": worker_trajectory, "long": worker_long}  # fmt: skip
-    fn = fn[job["phase"]]
-    rec = fn(job)
+    rec = WORKERS[job["phase"]](job)
     rec.update(
         side=job["side"], size=job["size"], init=job["init"], load_average_before=start,
         load_average_after=os.getloadavg(), reliable_depth=str(Path(reliable_depth.__file__).parent),
@@ -499,9 +506,21 @@ def commit_tree(commit: str, where: Path) -> Path:
 old_tree = commit_tree  # the name benchmarks.kernel_check imports
 
 
+def worker_phases(commit: str) -> Optional[set]:
+    """The phases the cpu_step worker of `commit` runs; None where the commit has no benchmarks/cpu_step.py."""
+    show = ["git", "-C", str(REPO), "show", f"{commit}:benchmarks/cpu_step.py"]
+    proc = subprocess.run(show, capture_output=True, text=True)
+    return set(re.findall(r'"(\w+)": worker_\w+', proc.stdout)) if proc.returncode == 0 else None
+
+
+def worker_cmd(job: dict) -> list:
+    """The worker protocol: the side's own `benchmarks.cpu_step --worker JOB` (run with _worker_env, cwd its tree)."""
+    return [sys.executable, "-m", "benchmarks.cpu_step", "--worker", json.dumps(job)]
+
+
 def _worker_env(tree: Path, threads: Optional[int] = None) -> dict:
-    """The side's tree first on the path; with `threads`, OMP_NUM_THREADS (torch's and the kernels' threads)."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(REPO)]))
+    """The side's tree alone on the path; with `threads`, OMP_NUM_THREADS (torch's and the kernels' threads)."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
     if threads:
         env.update(OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
     return env
@@ -525,9 +544,8 @@ def lockstep(jobs: dict, trees: dict, limits: dict, chunk: int, work: Path, thre
         tmp = Path(tempfile.mkdtemp(dir=work))
         logs[side] = open(tmp / "worker.log", "w")  # noqa: SIM115 - closed below
         procs[side] = subprocess.Popen(
-            [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(dict(job, tmp=str(tmp)))],
-            env=_worker_env(trees[side], threads), cwd=tmp, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=logs[side], text=True,
+            worker_cmd(dict(job, tmp=str(tmp))), env=_worker_env(trees[side], threads), cwd=trees[side],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logs[side], text=True,
         )  # fmt: skip
     for proc in procs.values():
         _await(proc)
@@ -554,7 +572,14 @@ def lockstep(jobs: dict, trees: dict, limits: dict, chunk: int, work: Path, thre
 
 
 def spawn(job: dict, tree: Path) -> dict:
-    return spawn_worker(Path(__file__), job, tree, f"{job['phase']} {job['side']}")
+    """One job of one side in a fresh process of that side's own worker: its record (its last line of stdout)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = subprocess.run(
+            worker_cmd(dict(job, tmp=tmp)), env=_worker_env(tree), cwd=tree, capture_output=True, text=True
+        )
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker {job['phase']} {job['side']} ({tree}) failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def machine() -> dict:
@@ -667,98 +692,175 @@ def jobs_table(recs: list) -> list:
 
 def tables(out: Path) -> str:
     """Markdown tables of the phases' JSON in OUT (what docs/benchmarks.md quotes)."""
-    lines = []
-    recs = _records(out, "profile")
-    if recs:
-        lines += _head(
-            ["ms (median wall)"] + [f"{r['side']} {r['size']} {r['init']}" for r in recs], "l" + "r" * len(recs)
-        )
-        for key, label in PROFILE_ROWS:
-            cells = [f"{1000 * r[key]['wall']:.1f}" if key in r else "" for r in recs]
-            lines.append(f"| {label} | " + " | ".join(cells) + " |")
-        lines += ["| intersections | " + " | ".join(str(r["intersections"]) for r in recs) + " |", ""]
-    recs = _records(out, "steps")
-    if recs:
-        cols = ["size", "init", "old s / step", "new s / step", "speed-up", "old / new peak RSS (MiB)", "load avg"]
-        lines += _head(cols, "llrrrrl")
-        cells = sorted({(r["size"], r["init"]) for r in recs}, key=lambda c: (-int(c[0].split("x")[0]), c[1]))
-        for size, init in cells:
-            side = {
-                s: [r for r in recs if (r["size"], r["init"], r["side"]) == (size, init, s)] for s in ("old", "new")
-            }
-            if not side["old"] or not side["new"]:
-                continue
-            med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"]) for s in side}
-            rss = {s: max(r["peak_rss_mib"] for r in side[s]) for s in side}
-            load = [round(r["load_average_before"][0], 1) for r in side["old"] + side["new"]]
-            lines.append(
-                f"| {size} | {init} | {med['old']:.3f} | {med['new']:.3f} | {med['old'] / med['new']:.1f}x | "
-                f"{rss['old']:.0f} / {rss['new']:.0f} | {min(load)}-{max(load)} |"
-            )
-        lines.append("")
-    recs = _records(out, "train")
-    if recs:
-        lines += _head(
-            ["seed", "side", "seconds (train + save)", "test PSNR", "test SSIM", "peak RSS (MiB)", "load avg"],
-            "rlrrrrl",
-        )
-        for r in recs:
-            lines.append(
-                f"| {r.get('seed', 0)} | {r['side']} | {r['seconds_train_and_save']:.1f} | {r['psnr']:.3f} | "
-                f"{r['ssim']:.4f} | {r['peak_rss_mib']:.0f} | {r['load_average_before'][0]:.1f} |"
-            )
-        psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
-        diffs = [psnr[(s, "new")] - psnr[(s, "old")] for s, side in psnr if side == "new" and (s, "old") in psnr]
-        if diffs:
-            lines.append(
-                f"\nnew - old test PSNR per seed: {', '.join(f'{d:+.3f}' for d in diffs)} "
-                f"(mean {sum(diffs) / len(diffs):+.3f} dB over {len(diffs)} seed(s))"
-            )
-    recs = _records(out, "trajectory")
-    if recs:
-        lines += ["", *_head(["round", "side", "steps", "s / step (median)", "s / step at full resolution (median)",
-                              "seconds (all steps)", "Gaussians at the end", "load avg"], "rlrrrrrl")]  # fmt: skip
-        for r in recs:
-            lines.append(
-                f"| {r.get('round', 0)} | {r['side']} | {len(r['seconds_all'])} | "
-                f"{statistics.median(r['seconds_all']):.4f} | {r['median_full_resolution']:.4f} "
-                f"({r['full_resolution_steps']} steps) | {r['seconds_total']:.1f} | {r['gaussians'][-1]} | "
-                f"{r['load_average_before'][0]:.1f} |"
-            )
-        side = {s: [r for r in recs if r["side"] == s] for s in ("old", "new")}
-        if side["old"] and side["new"]:  # every round's steps of a window pooled
-            steps = min(len(r["seconds_all"]) for r in recs)
-            lines += ["", *_head(["steps", "old s / step", "new s / step", "speed-up", "downscale (new)"], "lrrrl")]
-            for a in [*range(0, steps, 100), None]:
-                cut = slice(a, a + 100) if a is not None else slice(0, steps)
-                med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"][cut]) for s in side}
-                ds = sorted({d for r in side["new"] for d in r["downscale"][cut]})
-                label = f"{a}-{a + 99}" if a is not None else "all"
-                lines.append(
-                    f"| {label} | {med['old']:.4f} | {med['new']:.4f} | {med['old'] / med['new']:.1f}x | {ds} |"
-                )
-            total = {s: statistics.median(r["seconds_total"] for r in side[s]) for s in side}
-            lines.append(f"\nwhole training (median over rounds): old {total['old']:.1f} s, new {total['new']:.1f} s, "
-                         f"{total['old'] / total['new']:.1f}x")  # fmt: skip
+    lines = _profile_lines(_records(out, "profile")) + _steps_lines(_records(out, "steps"))
+    lines += _train_lines(_records(out, "train")) + _trajectory_lines(_records(out, "trajectory"))
     lines += long_tables(_records(out, "long")) + jobs_table(_records(out, "jobs"))
-    recs = _records(out, "sensitivity")
-    if recs:
-        lines += ["", *_head(["seed", "as is: test PSNR", "first camera nudged: test PSNR", "difference (dB)"], "rrrr")]
-        psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
-        for seed in sorted({s for s, _ in psnr}):
-            a, b = psnr.get((seed, "new")), psnr.get((seed, "nudged"))
-            if a is not None and b is not None:
-                lines.append(f"| {seed} | {a:.3f} | {b:.3f} | {b - a:+.3f} |")
-    return "\n".join(lines)
+    return "\n".join(lines + _sensitivity_lines(_records(out, "sensitivity")))
 
 
-def run_long(args, trees: dict, sides: list) -> None:
+def _profile_lines(recs: list) -> list:
+    """The `profile` phase: ms of each part, one column per side, size and init."""
+    if not recs:
+        return []
+    lines = _head(["ms (median wall)"] + [f"{r['side']} {r['size']} {r['init']}" for r in recs], "l" + "r" * len(recs))
+    for key, label in PROFILE_ROWS:
+        cells = [f"{1000 * r[key]['wall']:.1f}" if key in r else "" for r in recs]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + ["| intersections | " + " | ".join(str(r["intersections"]) for r in recs) + " |", ""]
+
+
+def _steps_lines(recs: list) -> list:
+    """The `steps` phase: old and new seconds per step (every round's timed steps pooled) and peak RSS per cell."""
+    if not recs:
+        return []
+    cols = ["size", "init", "old s / step", "new s / step", "speed-up", "old / new peak RSS (MiB)", "load avg"]
+    lines = _head(cols, "llrrrrl")
+    cells = sorted({(r["size"], r["init"]) for r in recs}, key=lambda c: (-int(c[0].split("x")[0]), c[1]))
+    for size, init in cells:
+        side = {s: [r for r in recs if (r["size"], r["init"], r["side"]) == (size, init, s)] for s in ("old", "new")}
+        if not side["old"] or not side["new"]:
+            continue
+        med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"]) for s in side}
+        rss = {s: max(r["peak_rss_mib"] for r in side[s]) for s in side}
+        load = [round(r["load_average_before"][0], 1) for r in side["old"] + side["new"]]
+        lines.append(
+            f"| {size} | {init} | {med['old']:.3f} | {med['new']:.3f} | {med['old'] / med['new']:.1f}x | "
+            f"{rss['old']:.0f} / {rss['new']:.0f} | {min(load)}-{max(load)} |"
+        )
+    return lines + [""]
+
+
+def _train_lines(recs: list) -> list:
+    """The `train` phase: each training's seconds and test metrics, and new - old PSNR per seed."""
+    if not recs:
+        return []
+    cols = ["seed", "side", "seconds (train + save)", "test PSNR", "test SSIM", "peak RSS (MiB)", "load avg"]
+    lines = _head(cols, "rlrrrrl")
+    for r in recs:
+        lines.append(
+            f"| {r.get('seed', 0)} | {r['side']} | {r['seconds_train_and_save']:.1f} | {r['psnr']:.3f} | "
+            f"{r['ssim']:.4f} | {r['peak_rss_mib']:.0f} | {r['load_average_before'][0]:.1f} |"
+        )
+    psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
+    diffs = [psnr[(s, "new")] - psnr[(s, "old")] for s, side in psnr if side == "new" and (s, "old") in psnr]
+    if diffs:
+        lines.append(
+            f"\nnew - old test PSNR per seed: {', '.join(f'{d:+.3f}' for d in diffs)} "
+            f"(mean {sum(diffs) / len(diffs):+.3f} dB over {len(diffs)} seed(s))"
+        )
+    return lines
+
+
+def _trajectory_lines(recs: list) -> list:
+    """The `trajectory` phase: per record its step times, then old against new per 100-step window."""
+    if not recs:
+        return []
+    lines = ["", *_head(["round", "side", "steps", "s / step (median)", "s / step at full resolution (median)",
+                         "seconds (all steps)", "Gaussians at the end", "load avg"], "rlrrrrrl")]  # fmt: skip
+    for r in recs:
+        lines.append(
+            f"| {r.get('round', 0)} | {r['side']} | {len(r['seconds_all'])} | "
+            f"{statistics.median(r['seconds_all']):.4f} | {r['median_full_resolution']:.4f} "
+            f"({r['full_resolution_steps']} steps) | {r['seconds_total']:.1f} | {r['gaussians'][-1]} | "
+            f"{r['load_average_before'][0]:.1f} |"
+        )
+    side = {s: [r for r in recs if r["side"] == s] for s in ("old", "new")}
+    if not side["old"] or not side["new"]:
+        return lines
+    steps = min(len(r["seconds_all"]) for r in recs)  # every round's steps of a window pooled
+    lines += ["", *_head(["steps", "old s / step", "new s / step", "speed-up", "downscale (new)"], "lrrrl")]
+    for a in [*range(0, steps, 100), None]:
+        cut = slice(a, a + 100) if a is not None else slice(0, steps)
+        med = {s: statistics.median(x for r in side[s] for x in r["seconds_all"][cut]) for s in side}
+        ds = sorted({d for r in side["new"] for d in r["downscale"][cut]})
+        label = f"{a}-{a + 99}" if a is not None else "all"
+        lines.append(f"| {label} | {med['old']:.4f} | {med['new']:.4f} | {med['old'] / med['new']:.1f}x | {ds} |")
+    total = {s: statistics.median(r["seconds_total"] for r in side[s]) for s in side}
+    lines.append(f"\nwhole training (median over rounds): old {total['old']:.1f} s, new {total['new']:.1f} s, "
+                 f"{total['old'] / total['new']:.1f}x")  # fmt: skip
+    return lines
+
+
+def _sensitivity_lines(recs: list) -> list:
+    """The `sensitivity` phase: per seed the test PSNR as is and with the first camera nudged."""
+    if not recs:
+        return []
+    lines = ["", *_head(["seed", "as is: test PSNR", "first camera nudged: test PSNR", "difference (dB)"], "rrrr")]
+    psnr = {(r.get("seed", 0), r["side"]): r["psnr"] for r in recs}
+    for seed in sorted({s for s, _ in psnr}):
+        a, b = psnr.get((seed, "new")), psnr.get((seed, "nudged"))
+        if a is not None and b is not None:
+            lines.append(f"| {seed} | {a:.3f} | {b:.3f} | {b - a:+.3f} |")
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------- phases
+
+
+def _seeds(args) -> list:
+    return [int(s) for s in args.seeds.split(",")]
+
+
+def _scenes(args, sizes) -> dict:
+    """The recipe's scene at each size (built once in --work)."""
+    return {size: build_scene(args.work / f"scene_ds{SIZES[size]}", SIZES[size]) for size in sizes}
+
+
+def run_cells(args, phase: str, cells: list, sides: list, trees: dict, scene_of: dict, rounds: int = 1) -> list:
+    """Each cell (size, init, seed) once per side and round, each in a fresh worker of the side's tree, who goes
+    first alternating cell by cell and round by round; every record saved to OUT/cpu_step_<phase>.json at once."""
+    records = []
+    meta = {"nudge_m": args.nudge} if phase == "sensitivity" else {"old_commit": args.old}
+    for r in range(rounds):
+        for k, (size, init, seed) in enumerate(cells):
+            for side in sides if (r + k) % 2 == 0 else sides[::-1]:
+                job = {
+                    "phase": phase, "side": side, "size": size, "init": init, "scene": str(scene_of[side][size]),
+                    "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
+                    "seed": seed,
+                }  # fmt: skip
+                rec = {"side": side, "size": size, "init": init, "seed": seed, **spawn(job, trees[side]), "round": r}
+                records.append(rec)
+                print(json.dumps({k: v for k, v in rec.items() if not isinstance(v, list)}), flush=True)
+                save(args.out / f"cpu_step_{phase}.json", {"machine": machine(), **meta, "records": records})
+    return records
+
+
+def run_grid(args, phase: str) -> list:
+    """`profile` and `steps`: every size x init of --sizes and --inits, old and new (steps: --repeats rounds)."""
+    sizes = args.sizes.split(",")
+    scenes = _scenes(args, sizes)
+    cells = [(size, init, 0) for size in sizes for init in args.inits.split(",")]
+    rounds = args.repeats if phase == "steps" else 1
+    return run_cells(args, phase, cells, args.side_list, args.trees, {s: scenes for s in args.side_list}, rounds)
+
+
+def run_trainings(args, phase: str) -> list:
+    """`train` and `trajectory`: per seed one training of each side at 621x187 from random 10k (trajectory:
+    --repeats rounds)."""
+    scenes = _scenes(args, ["621x187"])
+    cells = [("621x187", "random10k", seed) for seed in _seeds(args)]
+    rounds = args.repeats if phase == "trajectory" else 1
+    return run_cells(args, phase, cells, args.side_list, args.trees, {s: scenes for s in args.side_list}, rounds)
+
+
+def run_sensitivity(args) -> list:
+    """`sensitivity`: per seed the new side trained on the scene as is and with its first camera nudged."""
+    scenes = _scenes(args, ["621x187"])
+    nudged = {"621x187": nudged_scene(scenes["621x187"], args.nudge)}
+    cells = [("621x187", "random10k", seed) for seed in _seeds(args)]
+    trees = {"new": args.trees["new"], "nudged": args.trees["new"]}
+    return run_cells(args, "sensitivity", cells, ["new", "nudged"], trees, {"new": scenes, "nudged": nudged})
+
+
+def run_long(args) -> list:
     """The `long` phase: per seed, the sides' trainings in lockstep (old: its first --old-steps steps, new: all
     --iters, with its test PSNR); each side's end state profiled (--no-profile: not)."""
     scene = build_scene(args.work / "scene_recipe_ds1", 1, **RECIPE_ALIGN)
+    trees, sides = args.trees, args.side_list
     limits = {"old": min(args.old_steps, args.iters), "new": args.iters}
     records = []
-    for seed in map(int, args.seeds.split(",")):
+    for seed in _seeds(args):
         jobs = {
             side: {
                 "phase": "long",
@@ -780,14 +882,16 @@ def run_long(args, trees: dict, sides: list) -> None:
         for side, rec in lockstep(jobs, trees, steps, args.chunk, args.work, args.threads, deadline).items():
             records.append({"side": side, "seed": seed, "commit": _commit(trees[side]), **rec})
             save(args.out / "cpu_step_long.json", {"machine": machine(), "old_commit": args.old, "records": records})
+    return records
 
 
-def run_jobs(args, tree: Path) -> None:
+def run_jobs(args) -> list:
     """The `jobs` phase: trainings per hour of the recipe on this machine for each layout JOBSxTHREADS of
     --layouts: that many trainings at once (the next --seeds), each a real training and evaluation through the
-    protocol (what a sweep job runs) with OMP_NUM_THREADS = THREADS; layouts in the order given."""
+    protocol (what a sweep job runs) with OMP_NUM_THREADS = THREADS; layouts in the order given. The new side."""
+    tree = args.trees["new"]
     scene = build_scene(args.work / "scene_recipe_ds1", 1, **RECIPE_ALIGN)
-    seeds, records = [int(x) for x in args.seeds.split(",")], []
+    seeds, records = _seeds(args), []
     for layout in args.layouts.split(","):
         jobs, threads = (int(x) for x in layout.split("x"))
         mine, seeds = seeds[:jobs], seeds[jobs:] + seeds[:jobs]
@@ -803,15 +907,16 @@ def run_jobs(args, tree: Path) -> None:
         })  # fmt: skip
         print(json.dumps({k: v for k, v in records[-1].items() if k != "runs"}), flush=True)
         save(args.out / "cpu_step_jobs.json", {"machine": machine(), "records": records})
+    return records
 
 
 def _spawn_train(tree: Path, scene: Path, seed: int, iters: int, threads: int, tmp: Path):
+    """One `jobs` training started in the tree's own worker (not awaited)."""
     job = {"phase": "jobs", "side": "new", "size": "621x187", "init": "random10k", "scene": str(scene), "iters": iters,
            "seed": seed, "loss": RECIPE_LOSS, "tmp": str(tmp)}  # fmt: skip
     tmp.mkdir(parents=True)
-    env = _worker_env(tree, threads)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(job)]
-    return subprocess.Popen(cmd, env=env, cwd=tmp, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(worker_cmd(job), env=_worker_env(tree, threads), cwd=tree, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
 
 
 def _finish(proc) -> dict:
@@ -828,10 +933,38 @@ def _commit(tree: Path) -> str:
     return head + (" + uncommitted changes" if dirty else "")
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def _profile(args) -> list:
+    return run_grid(args, "profile")
+
+
+def _steps(args) -> list:
+    return run_grid(args, "steps")
+
+
+def _train(args) -> list:
+    return run_trainings(args, "train")
+
+
+def _trajectory(args) -> list:
+    return run_trainings(args, "trajectory")
+
+
+PHASES = {
+    "profile": Phase(_profile, "each part of a step timed alone, old and new", isolated=False),
+    "steps": Phase(_steps, "seconds per step and peak RSS per size x init, old and new", isolated=False),
+    "train": Phase(_train, "a whole training per seed with its test PSNR, old and new", isolated=False),
+    "trajectory": Phase(_trajectory, "every step's seconds of one real training, old and new", isolated=False),
+    "sensitivity": Phase(run_sensitivity, "test PSNR with the first camera nudged by --nudge (new)", isolated=False),
+    "long": Phase(run_long, "--iters trainings of the recipe, old and new in turns", isolated=False),
+    "jobs": Phase(run_jobs, "trainings per hour by --layouts JOBSxTHREADS (new)", isolated=False),
+}
+"""Every phase runs its cells in workers of their own (fresh processes of the side's tree): none needs isolating."""
+DEFAULT = ["profile", "steps", "train"]
+
+
+def add_arguments(ap) -> None:
+    """The sides, the cells and each phase's own options."""
     ap.add_argument("--out", type=Path, default=REPO / "docs" / "results")
-    ap.add_argument("--phases", default="profile,steps,train")
     ap.add_argument("--old", default=OLD_COMMIT, help="commit of the old side ('none': new side only)")
     ap.add_argument("--new", help="commit of the new side (default: this checkout as it is)")
     ap.add_argument("--sides", default="old,new")
@@ -850,60 +983,67 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline-s", type=float, help="long phase: end both sides (PSNR, profile) after this long")
     ap.add_argument("--layouts", default="1x2,2x1", help="jobs phase: JOBSxTHREADS, each run once, in this order")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "reliable_depth_cpu_step")
-    ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON and exit")
-    ap.add_argument("--worker", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
-        return 0
+    ap.add_argument("--tables", action="store_true", help="print the Markdown tables of OUT's JSON (runs no phase)")
+
+
+def check(args, parser) -> None:
+    """--tables runs no phase; every side's commit must have a worker of its own for each phase it runs."""
     if args.tables:
-        print(tables(args.out))
-        return 0
+        args.phases = []
+        return
+    sides = args.sides.split(",")
+    if not sides or set(sides) - {"old", "new"}:
+        parser.error(f"--sides {args.sides}: old, new or both")
+    args.side_list = [s for s in sides if s != "old" or args.old != "none"]
+    commits = {"old": args.old if "old" in args.side_list else None, "new": args.new}
+    for phase in args.phases:
+        for side in ["new"] if phase in ("sensitivity", "jobs") else args.side_list:
+            if commits[side]:
+                check_worker(parser, f"--{side} {commits[side]}", commits[side], phase)
+
+
+def check_worker(parser, flag: str, commit: str, phase: str) -> None:
+    """A one-line error unless `commit` is a commit here whose own benchmarks/cpu_step.py has a `phase` worker."""
+    known = ["git", "-C", str(REPO), "rev-parse", "--verify", "--quiet", f"{commit}^{{commit}}"]
+    if subprocess.run(known, capture_output=True).returncode != 0:
+        parser.error(f"{flag}: not a commit of {REPO}")
+    phases = worker_phases(commit)
+    if phases is None:
+        parser.error(f"{flag}: predates the cpu_step worker (no benchmarks/cpu_step.py); the oldest supported commit "
+                     f"is {WORKER_SINCE['profile']}")  # fmt: skip
+    if phase not in phases:
+        parser.error(f"{flag}: its benchmarks/cpu_step.py has no {phase} worker; the oldest commit with one is "
+                     f"{WORKER_SINCE[phase]}")  # fmt: skip
+
+
+def start(args) -> None:
+    """The folders and each side's tree: this checkout or a `git worktree` of --new, and one of --old."""
+    if args.tables:
+        return
     args.work.mkdir(parents=True, exist_ok=True)
     args.out.mkdir(parents=True, exist_ok=True)
-    trees = {"new": commit_tree(args.new, args.work) if args.new else REPO}
-    if "old" in args.sides.split(","):
-        trees["old"] = commit_tree(args.old, args.work)
-    sides = [s for s in args.sides.split(",") if s in trees]
-    scenes = {size: build_scene(args.work / f"scene_ds{ds}", ds) for size, ds in SIZES.items()}
-    for phase in args.phases.split(","):
-        if phase == "long":
-            run_long(args, trees, sides)
-            continue
-        if phase == "jobs":
-            run_jobs(args, trees["new"])
-            continue
-        records = []
-        cells = [(size, init, 0) for size in args.sizes.split(",") for init in args.inits.split(",")]
-        run_sides, scene_of = sides, {s: scenes for s in sides}
-        if phase in ("train", "sensitivity", "trajectory"):
-            cells = [("621x187", "random10k", int(seed)) for seed in args.seeds.split(",")]
-        if phase == "sensitivity":
-            run_sides = ["new", "nudged"]
-            scene_of = {"new": scenes, "nudged": {"621x187": nudged_scene(scenes["621x187"], args.nudge)}}
-            trees["nudged"] = REPO
-        rounds = args.repeats if phase in ("steps", "trajectory") else 1
-        for r in range(rounds):
-            for k, (size, init, seed) in enumerate(cells):
-                for side in run_sides if (r + k) % 2 == 0 else run_sides[::-1]:  # alternate who goes first
-                    job = {
-                        "phase": phase, "side": side, "size": size, "init": init, "scene": str(scene_of[side][size]),
-                        "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
-                        "seed": seed,
-                    }  # fmt: skip
-                    rec = {
-                        "side": side,
-                        "size": size,
-                        "init": init,
-                        "seed": seed,
-                        **spawn(job, trees[side]),
-                        "round": r,
-                    }
-                    records.append(rec)
-                    print(json.dumps({k: v for k, v in rec.items() if not isinstance(v, list)}), flush=True)
-                    meta = {"nudge_m": args.nudge} if phase == "sensitivity" else {"old_commit": args.old}
-                    save(args.out / f"cpu_step_{phase}.json", {"machine": machine(), **meta, "records": records})
+    args.trees = {"new": commit_tree(args.new, args.work) if args.new else REPO}
+    if "old" in args.side_list:
+        args.trees["old"] = commit_tree(args.old, args.work)
+
+
+def finish(args, results) -> int:
+    """--tables: the Markdown tables of OUT's JSON."""
+    if args.tables:
+        print(tables(args.out))
     return 0
+
+
+def main(argv=None) -> int:
+    """`--worker JOB`: one job of this tree's side (the worker protocol, its record on stdout's last line); anything
+    else is `python -m benchmarks cpu_step ...`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) == 2 and argv[0] == "--worker":
+        print(json.dumps(worker(json.loads(argv[1]))))
+        return 0
+    from benchmarks import registry
+
+    return registry.main(["cpu_step", *argv])
 
 
 if __name__ == "__main__":

@@ -1,13 +1,13 @@
 """The one entry point of the benchmarks: `python -m benchmarks <topic> [phase ...] [options]`, `--list`.
 
 A topic is a module of this package. A topic with phases declares them in `PHASES` (name -> Phase, in the order of
-a full run, which is the default) and its options in `add_arguments(parser)`; optionally `GROUPS` (a name for a
-list of phases), `check(args, parser)` (bad input: parser.error), `start(args)` (before the first phase) and
+a full run, which is the default unless `DEFAULT` names the phases of a run without any) and its options in
+`add_arguments(parser)`; optionally `GROUPS` (a name for a list of phases), `check(args, parser)` (bad input: parser.error), `start(args)` (before the first phase) and
 `finish(args, results) -> int` (after the last: merge, tables; its exit status). Each phase marked `isolated` runs in
 a freshly spawned interpreter of its own, the others in this one; `--in-process` runs them all here (quicker: the
 tests, debugging). A failing phase (one that raises, or returns False having recorded its own error) does not stop
 the ones after it; the run then exits 1 naming it. A topic without phases is its module's `main()`, handed the
-rest of the command line.
+rest of the command line. Phases are named as words or as `--phases a,b` (the same list, comma-separated).
 """
 
 from __future__ import annotations
@@ -80,6 +80,8 @@ def listing(topic: Optional[str] = None) -> str:
         lines.append(f"{name}: {summary(name)}")
         lines += [f"    {p:18s} {ph.description}" for p, ph in phases.items()]
         lines += [f"    {g:18s} = {' '.join(ps)}" for g, ps in getattr(module, "GROUPS", {}).items()]
+        if hasattr(module, "DEFAULT"):
+            lines.append(f"    {'(no phase named)':18s} = {' '.join(module.DEFAULT)}")
     return "\n".join(lines)
 
 
@@ -91,7 +93,7 @@ def expand(parser: argparse.ArgumentParser, module, words: Sequence[str]) -> Lis
         if word not in module.PHASES and word not in groups:
             parser.error(f"unknown phase {word!r} (choose from {', '.join([*module.PHASES, *groups])})")
         names += groups.get(word, [word])
-    return names or list(module.PHASES)
+    return names or list(getattr(module, "DEFAULT", module.PHASES))
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -114,6 +116,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         prog=prog, description=module.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("phases", nargs="*", metavar="PHASE", help="phases or groups (--list; default: every phase)")
+    parser.add_argument("--phases", dest="phase_list", default="", metavar="A,B", help="phases, comma-separated")
     parser.add_argument("--list", action="store_true", help="list the phases and exit")
     parser.add_argument("--in-process", action="store_true", help="run every phase in this process (tests, debugging)")
     module.add_arguments(parser)
@@ -121,7 +124,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.list:
         print(listing(topic))
         return 0
-    args.phases = expand(parser, module, args.phases)
+    args.phases = expand(parser, module, [*args.phases, *filter(None, args.phase_list.split(","))])
     if hasattr(module, "check"):
         module.check(args, parser)
     if hasattr(module, "start"):
