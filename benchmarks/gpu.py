@@ -115,10 +115,22 @@ def merge(out: Path, phases: Optional[List[str]] = None) -> Dict:
 
 
 def print_table(results: Dict) -> None:
+    """The merged record in a few lines: phases, timings, parity, alignment, the pipeline."""
     machine = results.get("machine") or {}
     print(f"\n== {machine.get('device')} ({'smoke' if results.get('smoke') else 'full'}) ==")
     for name, p in results.get("phases", {}).items():
         print(f"phase {name:18s} {p['status']:6s} {p['seconds']:8.1f} s  rasterizer calls {p['rasterizer_calls']}")
+    _print_timing(results)
+    _print_parity(results)
+    if "align" in results:
+        a = results["align"]
+        print(f"align {results['align_seconds_15_frames']:.2f} s: MAE {a['mae']:.2f} m over {a['frames_ok']} frames")
+    if results.get("pipeline"):
+        _print_pipeline(results["pipeline"])
+
+
+def _print_timing(results: Dict) -> None:
+    """The timing phase's per-iteration costs, the depth term's and the profiles."""
     for key, timing in results.get("timing", {}).items():
         print(f"-- per-iteration cost, {key} (variants interleaved step by step)")
         for name, tm in timing.items():
@@ -150,6 +162,10 @@ def print_table(results: Dict) -> None:
             f"profile {name}: wall {p['wall_ms_per_iter_profiled']:.2f} ms, GPU kernels {p['gpu_kernel_ms_per_iter']:.2f}"
             f" ms, {p['kernel_launches_per_iter']:.0f} launches per iteration"
         )
+
+
+def _print_parity(results: Dict) -> None:
+    """The parity phases: random scenes, the checkpoint's views and its gradients."""
     for key, rnd in results.get("parity_random", {}).items():
         acc = rnd["rgb_over_1e-3_explained"]
         print(
@@ -173,12 +189,10 @@ def print_table(results: Dict) -> None:
                 if k.startswith("grad")
             )
         )
-    if "align" in results:
-        a = results["align"]
-        print(f"align {results['align_seconds_15_frames']:.2f} s: MAE {a['mae']:.2f} m over {a['frames_ok']} frames")
-    pipe = results.get("pipeline")
-    if not pipe:
-        return
+
+
+def _print_pipeline(pipe: Dict) -> None:
+    """The pipeline phase: end to end against the trainings, its stages and each training's metrics."""
     line = "pipeline end to end %.1f s = %.2f x the RGB-only training (%.1f s)" % (
         pipe["end_to_end_seconds"],
         pipe["end_to_end_over_rgb_training"],

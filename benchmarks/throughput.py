@@ -260,7 +260,8 @@ def tables(results: Dict) -> str:
     return head + summary + "\n" + jobs
 
 
-def main(argv: Optional[List[str]] = None) -> None:
+def _parser() -> argparse.ArgumentParser:
+    """The options; most defaults depend on --smoke (filled in by _resolve)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_paths(parser, work_folder="throughput")
     parser.add_argument("--smoke", action="store_true", help="the CPU check: 10 iterations, 2 jobs, N = 1, 2")
@@ -281,22 +282,35 @@ def main(argv: Optional[List[str]] = None) -> None:
         help="budget check before each N: flat (no speed-up assumed) or linear (in proportion to N; optimistic)",
     )
     parser.add_argument("--budget-s", type=float, help="skip measurements that would end after this many seconds")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
+    """--smoke's defaults filled into `args` and the counts checked (a bad one is a parser error)."""
     smoke = args.smoke
-    iters = args.iters or (10 if smoke else 1000)
-    n_jobs = args.jobs or (2 if smoke else 8)
+    args.iters = args.iters or (10 if smoke else 1000)
+    args.jobs = args.jobs or (2 if smoke else 8)
     # measured in the order given (1 first): `--ns 1 8 4 2` measures the likely best N before the budget runs out
-    ns = list(dict.fromkeys(args.ns or ((1, 2) if smoke else (1, 2, 4, 8))))
-    repeat = args.repeat if args.repeat is not None else (1 if smoke else 2)
-    warmup = args.warmup_iters if args.warmup_iters is not None else (0 if smoke else 50)
-    for flag, value in (("--iters", iters), ("--jobs", n_jobs), *(("--ns", n) for n in ns)):
+    args.ns = list(dict.fromkeys(args.ns or ((1, 2) if smoke else (1, 2, 4, 8))))
+    args.repeat = args.repeat if args.repeat is not None else (1 if smoke else 2)
+    args.warmup_iters = args.warmup_iters if args.warmup_iters is not None else (0 if smoke else 50)
+    for flag, value in (("--iters", args.iters), ("--jobs", args.jobs), *(("--ns", n) for n in args.ns)):
         if value < 1:
             parser.error(f"{flag}: must be a positive integer, got {value}")
-    if repeat < 0 or repeat > n_jobs or warmup < 0:
-        parser.error(f"--repeat {repeat} must be in 0..--jobs ({n_jobs}); --warmup-iters {warmup} must be >= 0")
-    if ns[0] != 1:
+    if args.repeat < 0 or args.repeat > args.jobs or args.warmup_iters < 0:
+        parser.error(
+            f"--repeat {args.repeat} must be in 0..--jobs ({args.jobs}); --warmup-iters {args.warmup_iters} must be >= 0"
+        )
+    if args.ns[0] != 1:
         parser.error("--ns: must start with 1 (every other N is compared with it)")
     check_packed(parser, args.scene)
+    return args
+
+
+def main(argv: Optional[List[str]] = None) -> None:
+    """Warm-up, every measurement in turn (each recorded as it ends), then the tables (throughput.md)."""
+    parser = _parser()
+    args = _resolve(parser, parser.parse_args(argv))
 
     from benchmarks.scenes import unpack_scene
 
@@ -307,39 +321,47 @@ def main(argv: Optional[List[str]] = None) -> None:
     results = {
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
         "machine": machine_info(),
-        "smoke": smoke,
-        "iters": iters,
-        "jobs": n_jobs,
-        "ns": ns,
-        "repeat": repeat,
+        "smoke": args.smoke,
+        "iters": args.iters,
+        "jobs": args.jobs,
+        "ns": args.ns,
+        "repeat": args.repeat,
         "budget_s": args.budget_s,
         "predict": args.predict,
         "job": "sweep baseline: splatfacto-masked RGB-only training + test-view evaluation, seed = job index",
         "measurements": [],
     }
-
-    def save() -> None:
-        save_json(args.out / "throughput.json", results)
-
-    if warmup:
+    if args.warmup_iters:
         t = time.perf_counter()
-        run_jobs(scene, args.work / "warmup", [0], warmup, 1, deadline, print)
+        run_jobs(scene, args.work / "warmup", [0], args.warmup_iters, 1, deadline, print)
         results["warmup_seconds"] = time.perf_counter() - t
-    seeds = list(range(n_jobs))
+    measure(args, scene, results, deadline)
+    results["seconds"] = time.time() - start
+    results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    save_json(args.out / "throughput.json", results)
+    md = tables(results)
+    (args.out / "throughput.md").write_text(md)
+    print("\n" + md)
+
+
+def measure(args: argparse.Namespace, scene: Path, results: Dict, deadline: Optional[float]) -> None:
+    """N = 1, its repeat, then each N of --ns, into results["measurements"] (saved after each); a measurement the
+    budget cannot finish is recorded as skipped."""
+    seeds = list(range(args.jobs))
     plan_ = [("N=1", 1, seeds)]
-    if repeat:
-        plan_.append(("N=1 repeat", 1, seeds[:repeat]))
-    plan_ += [(f"N={n}", n, seeds) for n in ns[1:]]
+    if args.repeat:
+        plan_.append(("N=1 repeat", 1, seeds[: args.repeat]))
+    plan_ += [(f"N={n}", n, seeds) for n in args.ns[1:]]
     reference, last = None, None
     for label, n, job_seeds in plan_:
         why = skip_reason(last, len(job_seeds), time.time(), deadline, n, args.predict)
         if why is not None:
             results["measurements"].append({"label": label, "n": n, "skipped": why})
             print(f"[skip] {label}: {why}")
-            save()
+            save_json(args.out / "throughput.json", results)
             continue
         folder = args.work / label.replace("=", "").replace(" ", "_")
-        m = run_jobs(scene, folder, job_seeds, iters, n, deadline, print)
+        m = run_jobs(scene, folder, job_seeds, args.iters, n, deadline, print)
         m["label"] = label
         if reference is None:
             reference = m
@@ -347,11 +369,5 @@ def main(argv: Optional[List[str]] = None) -> None:
         results["measurements"].append(m)
         if label != "N=1 repeat":
             last = m
-        save()
+        save_json(args.out / "throughput.json", results)
         print(f"[done] {label}: {m['wall_seconds']:.1f} s, {m['trainings_per_hour']} trainings / h")
-    results["seconds"] = time.time() - start
-    results["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
-    save()
-    md = tables(results)
-    (args.out / "throughput.md").write_text(md)
-    print("\n" + md)
