@@ -1,13 +1,14 @@
 """The one entry point of the benchmarks: `python -m benchmarks <topic> [phase ...] [options]`, `--list`.
 
-A topic is a module of this package. A topic with phases declares them in `PHASES` (name -> Phase, in the order of
-a full run, which is the default unless `DEFAULT` names the phases of a run without any) and its options in
-`add_arguments(parser)`; optionally `GROUPS` (a name for a list of phases), `check(args, parser)` (bad input: parser.error), `start(args)` (before the first phase) and
-`finish(args, results) -> int` (after the last: merge, tables; its exit status). Each phase marked `isolated` runs in
-a freshly spawned interpreter of its own, the others in this one; `--in-process` runs them all here (quicker: the
-tests, debugging). A failing phase (one that raises, or returns False having recorded its own error) does not stop
-the ones after it; the run then exits 1 naming it. A topic without phases is its module's `main()`, handed the
-rest of the command line. Phases are named as words or as `--phases a,b` (the same list, comma-separated).
+A topic is a module of this package. A topic with phases declares them in `PHASES` (name -> Phase, in the order of a
+full run, which is the default unless `DEFAULT` names the phases of a run without any) and its options in
+`add_arguments(parser)`; optionally `GROUPS` (a name for a list of phases), `check(args, parser)` (bad input:
+parser.error), `start(args)` (before the first phase) and `finish(args, results) -> int` (after the last: merge, tables;
+its exit status). Each phase marked `isolated` runs in a freshly spawned interpreter of its own, the others in this one;
+`--in-process` runs them all here (quicker: the tests, debugging). A failing phase (one that raises, or returns False
+having recorded its own error) does not stop the ones after it; the run then exits 1 naming it. A topic without phases
+is its module's `main()`, handed the rest of the command line. Phases are named as words or as `--phases a,b` (the same
+list, comma-separated).
 """
 
 from __future__ import annotations

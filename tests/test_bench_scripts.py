@@ -328,3 +328,25 @@ def test_the_cpu_executor_shares_the_cores_out(monkeypatch):
     assert layout(cpu_jobs=2) == (2, 2) and layout(cpu_jobs=3) == (3, 1)
     assert layout(jobs_per_gpu=2) == (2, 2)
     assert layout(cpu_jobs=1, cpu_threads=3) == (1, 3)
+
+
+def test_cpu_step_refuses_a_commit_without_its_own_worker(tmp_path, capsys):
+    """cpu_step's sides each run their own worker: a commit whose tree has none for the phase is refused in one line
+    naming the oldest that has one (before any tree or scene is made); --phases a,b names phases as words do."""
+    from benchmarks import cpu_step
+
+    known = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", "b81a42b^{commit}"], capture_output=True)
+    if known.returncode != 0:
+        pytest.skip("a checkout without the history")
+    assert cpu_step.worker_phases("HEAD") == set(cpu_step.PHASES) == set(cpu_step.WORKERS)
+    paths = ["--work", str(tmp_path / "work"), "--out", str(tmp_path / "out")]
+    for argv, words in (
+        (["steps", "--old", "b81a42b"], ["--old b81a42b", "no benchmarks/cpu_step.py", "4fcc2d6"]),
+        (["--phases", "train,long", "--old", "7f8b243"], ["--old 7f8b243", "no long worker", "57719f9"]),
+    ):
+        with pytest.raises(SystemExit) as err:
+            registry.main(["cpu_step", *argv, *paths])
+        message = capsys.readouterr().err.strip().splitlines()[-1]
+        assert err.value.code == 2 and all(w in message for w in words), message
+    assert not (tmp_path / "work").exists()
+    assert registry.main(["cpu_step", "--tables", *paths]) == 0 and not (tmp_path / "work").exists()
