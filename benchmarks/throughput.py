@@ -299,7 +299,8 @@ def _resolve(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argpa
             parser.error(f"{flag}: must be a positive integer, got {value}")
     if args.repeat < 0 or args.repeat > args.jobs or args.warmup_iters < 0:
         parser.error(
-            f"--repeat {args.repeat} must be in 0..--jobs ({args.jobs}); --warmup-iters {args.warmup_iters} must be >= 0"
+            f"--repeat {args.repeat} must be in 0..--jobs ({args.jobs}); "
+            f"--warmup-iters {args.warmup_iters} must be >= 0"
         )
     if args.ns[0] != 1:
         parser.error("--ns: must start with 1 (every other N is compared with it)")
