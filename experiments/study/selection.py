@@ -145,7 +145,7 @@ def answer_selection(study: Dict, results: List[Path], base: Dict, source: str) 
     """The rules of configs/study/answer.yaml applied to the validation stages (never the test views); `base` is the
     screen's selection (lambdas, a fallback recipe) from `source`. `how` says how each choice was made."""
     if not {"val-forms", "val-align"} <= set(study["stages"]):  # e.g. issue 31's study: every arm in its YAML
-        how = "no val-forms and val-align stages: the arms (their lambdas too) are fixed in the config, none is chosen"
+        how = "no val-forms and val-align stages: the arms are fixed in the config (their lambdas too), none is chosen"
         return {"lambda": {}, "recipe": {}, "align_option": {}, "tau": {}, "how": {"recipe": how}}
     sel: Dict = {"lambda": base.get("lambda", {}), "recipe": {}, "align_option": {}, "tau": {}, "how": {}}
     sel["how"]["lambda"] = f"screen ({source}): per form the lambda with the higher validation PSNR, seed 0"
