@@ -175,7 +175,7 @@ def test_every_model_carries_its_between_metrics_and_diagnostics(tiny_run):
     text = report.entry_text(
         "x", report.answer_report(tiny_run["study"], tiny_run["out"])["pydnet-kitti, 4 iterations"]
     )
-    assert text.index("| row | seeds") < text.index("the between frames (15 frames") < text.index("diagnostics")
+    assert text.index("| row | (fold, seed)") < text.index("the between frames (15 frames") < text.index("diagnostics")
 
 
 def test_a_rerun_evaluates_nothing_again_and_an_edited_checkpoint_is_evaluated_afresh(tiny_run, monkeypatch):

@@ -262,11 +262,15 @@ def entry_text(name: str, entry: Dict) -> str:
 
 
 def _tables(entry: Dict) -> List[str]:
-    lines = ["| row | seeds | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|"]
+    folds = any(isinstance(u, (tuple, list)) for c in entry["rows"].values() for u in c["seeds"])
+    unit, same, per_unit = (
+        ("(fold, seed)", "same fold and seed", "per pair") if folds else ("seeds", "same seed", "per seed")
+    )
+    lines = [f"| row | {unit} | PSNR | SSIM | AbsRel |\n|---|---|---|---|---|"]
     for row, c in entry["rows"].items():
         cols = " | ".join(f"{c[m]['mean']:.3f} ± {c[m]['std']:.3f}" for m in ("psnr", "ssim", "depth_abs_rel"))
         lines.append(f"| {row} | {len(c['seeds'])} | {cols} |")
-    lines.append("\n| paired difference (same seed) | n | mean | 95 % CI | per seed |\n|---|---|---|---|---|")
+    lines.append(f"\n| paired difference ({same}) | n | mean | 95 % CI | {per_unit} |\n|---|---|---|---|---|")
     for name_, p in entry["contrasts"].items():
         ci = f"{p['lo']:+.3f} .. {p['hi']:+.3f}" if p["lo"] is not None else "n/a"
         per = ", ".join(f"{d:+.2f}" for d in p["per_seed"])
@@ -294,7 +298,8 @@ def diagnostics_lines(name: str, cells: Dict[str, Dict]) -> List[str]:
     short = [row for row, c in cells.items() if c["with"] < c["models"]]
     lines.append(
         "\nmissing: " + (f"diagnostics of some models in {', '.join(short)}; " if short else "")
-        + "the 1e-6 m camera nudge (plan: 10,000 iterations, 3 seeds of RGB-only) is not part of these records"
+        + "the 1e-6 m camera nudge (3 seeds of RGB-only; amendment 1: at 3000 iterations on the CPU, 10,000 on the "
+        "GPU) is not part of these records"
     )  # fmt: skip
     return lines
 
