@@ -59,6 +59,8 @@ def test_the_config_is_the_plans():
     )
     arms = {}
     for name, stage in study["stages"].items():
+        if name == "mip-1000":
+            continue  # the plan's Mip-NeRF-360 section: tests/test_study_method.py
         assert stage["views"] == "test" and stage["seeds"] == [0, 1]
         for part in stage["parts"]:
             for v in part["variants"]:

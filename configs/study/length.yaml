@@ -13,7 +13,8 @@
 #   OMP_NUM_THREADS=1 python -m experiments.study run --study configs/study/length.yaml --device cpu --jobs-per-gpu 2 \
 #     --stages len-3000 --work /tmp/study_length --out docs/results/study_length --results docs/results/study_length \
 #     --budget-s 36000 --job-s 3600
-#   (then --stages len-10000 --job-s 14400, len-10000-auto --job-s 14400, len-1000 --job-s 900). --job-s is a job's
+#   (then --stages len-10000 --job-s 14400, len-10000-auto --job-s 14400, len-1000 --job-s 900; Mip-NeRF-360:
+#   mip-1000 --job-s 660). --job-s is a job's
 #   expected wall time (none starts later than budget - job-s): under the present load a 1000-iteration training
 #   took 503-744 s two at once, and a 10,000-iteration one passes 90,000 Gaussians by step 2000 at 1.6-1.8 s a step
 #   (docs/benchmarks.md, "CPU: 10,000-iteration trainings"): hours each on this CPU.
@@ -69,6 +70,27 @@ stages:
     parts:
       - {variants: *pairs, taus: [1.0, 0.18]}
       - *auto
+  mip-1000:
+    # docs/study_length_plan.md, "Mip-NeRF-360": RGB-only and the paper's arm (MSE, lambda 0.1, tau 1 and 0.18) on
+    # Mip-NeRF-360 with configs/sfnd_mipnerf360.yaml's small CPU settings, the 5 folds, seed 0, at the longest length
+    # those settings allow in 10 minutes per training on this CPU. Measured before its runs (2026-12-18 16:11 UTC, one
+    # thread, beside the study's two trainings): 0.57 s per iteration (40 iterations in 22.9 s at 621x187), so 10
+    # minutes is about 1050 iterations; 1000 leaves the rest for the evaluations. Its own arm folders
+    # (test-1000-foldK-mipnerf360-...) and RGB-only models, apart from len-1000's Splatfacto ones.
+    views: test
+    iters: 1000
+    seeds: [0]
+    method: mipnerf360-masked
+    train:
+      mipnerf360:
+        train_num_rays_per_batch: 1024
+        nerf_mlp_width: 64
+        proposal_mlp_width: 32
+        num_proposal_samples_per_ray: [48, 32]
+        num_nerf_samples_per_ray: 24
+        eval_num_rays_per_chunk: 4096
+    parts:
+      - {variants: [paper], taus: [1.0, 0.18]}
 inits: [random]   # Splatfacto random_init, no ground-truth geometry (the paper's setting)
 train: {save_every: 1000, random_points: 10000}
 executor: local-gpus   # on a CPU-only machine: jobs_per_gpu trainings at once, one thread each

@@ -11,6 +11,7 @@ import numpy as np
 from experiments.study.records import stage_records
 from experiments.study.report import GOAL_DB, answer_report
 from experiments.study.selection import depth_selection
+from experiments.study.spec import DEFAULT_METHOD
 from experiments.study.sweeps import VALIDATION_STAGES
 from reliable_depth.figures import pyplot, save_figure
 
@@ -96,14 +97,17 @@ def answer_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequenc
 
 
 def length_series(rep: Dict) -> Dict[str, Dict[tuple, Dict[int, Dict]]]:
-    """Per arm, per (contrast, test set): the paired PSNR difference at each length (the report's sections)."""
+    """Per arm, per (contrast, test set): the paired PSNR difference at each length (the report's sections); another
+    backbone's arm (a stage's `method`) is a panel of its own, named by it."""
     out: Dict[str, Dict[tuple, Dict[int, Dict]]] = {}
     for entry in rep.values():
+        method = entry.get("method", DEFAULT_METHOD)
+        tag = "" if method == DEFAULT_METHOD else f" ({method})"
         for views, e in (("fold views", entry), ("between frames", entry.get("between"))):
             for a, b in (e or {}).get("pairs", []):
                 p = e["contrasts"].get(f"{a.label} - {b.label} (psnr)")
                 if p is not None and b.kind not in ("high", "random"):
-                    out.setdefault(a.arm, {}).setdefault((f"{a.what} - {b.what}", views), {})[entry["iters"]] = p
+                    out.setdefault(a.arm + tag, {}).setdefault((f"{a.what} - {b.what}", views), {})[entry["iters"]] = p
     return out
 
 

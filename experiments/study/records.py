@@ -29,7 +29,8 @@ class Record:
     result: RunResult
     machine: Optional[str] = None
     arm: Optional[Dict] = None
-    """answer-kind: {stage, prior, option, views} of the sweep group that trained it."""
+    """answer-kind: {stage, prior, option, views} of the sweep group that trained it (and its `method` where that is
+    not splatfacto-masked: the model's own is result.method)."""
     prior: Optional[Dict] = None
     """The network and fit that made its depth target (reliable_depth.alignment.provenance)."""
     fold: Optional[int] = None

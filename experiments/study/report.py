@@ -18,6 +18,7 @@ import numpy as np
 
 from experiments.study.records import Record, stage_records
 from experiments.study.selection import answer_selection, cell_mean, cells, depth_selection, own_fit_first
+from experiments.study.spec import DEFAULT_METHOD
 from reliable_depth.decode import to_plain
 
 GOAL_DB = 0.3
@@ -100,14 +101,14 @@ def paired(a: Dict, b: Dict, level: float = 0.95) -> Dict:
 
 
 def test_records(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None):
-    """The report stages' records by key, and per (prior, length) the jobs trained again under other code."""
+    """The report stages' records by key, and per (prior, length, method) the jobs trained again under other code."""
     jobs: Dict[str, Record] = {}
     twins: Dict[tuple, list] = {}
     for stage, spec in study["stages"].items():
         if spec.get("views") == "test":
             for key, r in stage_records(stage, [results]).items():
                 if key in jobs and jobs[key].result.code != r.result.code:  # one job, trained again by other code
-                    twins.setdefault((r.arm["prior"], r.result.iters), []).append((jobs[key], r))
+                    twins.setdefault((r.arm["prior"], r.result.iters, r.result.method), []).append((jobs[key], r))
                 jobs[key] = r
     if seeds is not None:
         jobs = {k: r for k, r in jobs.items() if r.result.seed in set(seeds)}
@@ -117,24 +118,32 @@ def test_records(study: Dict, results: Path, seeds: Optional[Sequence[int]] = No
 def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = None) -> Dict:
     """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior (and length, where the study
     has several: shortest first), from the report stages; `seeds`: only these (e.g. the pre-registered 0-4 beside
-    all 10). Where the records have them, each entry also holds the same on the between frames (`between`) and the
+    all 10). A backbone other than Splatfacto (a stage's `method`) has entries of its own, named by it (its rows
+    never pool with Splatfacto's). Where the records have them, each entry also holds the same on the between frames (`between`) and the
     diagnostics per row (`diagnostics`)."""
     jobs, twins = test_records(study, results, seeds)
     groups: Dict[tuple, Dict[Row, Dict]] = {}
     for r in jobs.values():
-        rows = groups.setdefault((r.arm["prior"], r.result.iters), {})
+        rows = groups.setdefault((r.arm["prior"], r.result.iters, r.result.method), {})
         rows.setdefault(row_of(r, study.get("paper", {}).get("name")), {})[r.unit] = r
-    several = len({n for _, n in groups}) > 1
+    several = len({n for _, n, _ in groups}) > 1
     priors = list(study.get("priors", {}))
     report: Dict = {}
-    for (prior, iters), rows in sorted(groups.items(), key=lambda g: (_index(priors, g[0][0]), g[0][1])):
-        entry = report_entry(rows, twins.get((prior, iters), []))
+
+    def order(g):
+        prior, iters, method = g[0]
+        return (_index(priors, prior), method != DEFAULT_METHOD, method, iters)
+
+    for (prior, iters, method), rows in sorted(groups.items(), key=order):
+        entry = report_entry(rows, twins.get((prior, iters, method), []))
         models = [r for recs in rows.values() for r in recs.values()]
         if any(r.between for r in models):
             entry["between"] = report_entry(rows, [], "between")
         if any(r.diagnostics for r in models):
             entry["diagnostics"] = {row.label: diagnostics_cell(rows[row]) for row in sorted(rows, key=Row.order)}
-        report[f"{prior}, {iters} iterations" if several else prior] = {"prior": prior, "iters": iters, **entry}
+        name = f"{prior}, {iters} iterations" if several else prior
+        name += "" if method == DEFAULT_METHOD else f", {method}"
+        report[name] = {"prior": prior, "iters": iters, "method": method, **entry}
     return report
 
 

@@ -5,10 +5,13 @@
   and two optional axes for every stage (a stage may override either):
     folds: [0, 1, 2, 3, 4]      # fold k: the scene prepared with test offset k (scenes.fold_scene); pairs by (fold, seed)
     iters: [1000, 3000, 10000]  # training lengths (a list; a single number is one length)
+  and per stage optionally `method` (the backbone, default splatfacto-masked) and `train` (merged into the study's
+  `train` for that stage's sweeps, e.g. `train: {mipnerf360: {...}}`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -60,6 +63,47 @@ def lengths(study: Dict, stage: str, override: Optional[int] = None) -> List[int
 def folds(study: Dict, stage: str) -> List[Optional[int]]:
     """The folds of a stage ([None]: no fold axis, the scene's own split)."""
     return list(study["stages"][stage].get("folds", study.get("folds")) or [None])
+
+
+DEFAULT_METHOD = "splatfacto-masked"
+
+
+def stage_method(study: Dict, stage: str) -> str:
+    """The backbone of an answer-kind stage: its `method`, else splatfacto-masked."""
+    from reliable_depth.protocol.config import METHODS
+
+    method = study["stages"][stage].get("method", DEFAULT_METHOD)
+    if method not in METHODS:
+        raise SystemExit(f"stage {stage}: method {method!r} is none of {', '.join(METHODS)}")
+    return method
+
+
+def stage_train(study: Dict, stage: str) -> Dict:
+    """The stage's own `train` settings (merged into the study's `train`; {} when it has none)."""
+    from reliable_depth.protocol.config import TrainConfig
+
+    train = study["stages"][stage].get("train") or {}
+    if not isinstance(train, dict):
+        raise SystemExit(f"stage {stage}: train must be a mapping of train settings, not {train!r}")
+    grid = {"method", "iters", "seed", "init"}  # the stage's method, length, seeds and the study's inits set these
+    allowed = {f.name for f in dataclasses.fields(TrainConfig)} - grid
+    bad = sorted(set(train) - allowed)
+    if bad:
+        raise SystemExit(
+            f"stage {stage}: train.{bad[0]} is not a train setting a stage may set (one of {', '.join(sorted(allowed))})"
+        )
+    for key, value in train.items():
+        if key in ("data", "splatfacto", "mipnerf360") and not isinstance(value, dict):
+            raise SystemExit(f"stage {stage}: train.{key} must be a mapping of its options, not {value!r}")
+    return train
+
+
+def merge_train(base: Dict, extra: Dict) -> Dict:
+    """`base` with `extra` over it; an option block (data, splatfacto, mipnerf360) merged field by field."""
+    out = dict(base)
+    for key, value in extra.items():
+        out[key] = {**out[key], **value} if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def several_lengths(study: Dict) -> bool:

@@ -24,7 +24,7 @@ VALIDATION_STAGES = ("screen", "validate", "options", "align-depth", "screen-see
 @dataclass
 class Arm:
     """One sweep group of an answer-kind stage: a prior with an alignment option (None: the prior's own fit) on one
-    view split, at one length, on one fold (None: the scene's own split)."""
+    view split, at one length, on one fold (None: the scene's own split), with one backbone (the stage's `method`)."""
 
     stage: str
     prior: str
@@ -32,20 +32,24 @@ class Arm:
     views: str
     iters: int
     fold: Optional[int] = None
+    method: str = specs.DEFAULT_METHOD
 
     def name(self) -> str:
         return self.prior + (f"+{self.option}" if self.option else "")
 
     def folder(self) -> str:
         fold = "" if self.fold is None else f"-fold{self.fold}"
-        return f"{'val' if self.views == 'validation' else 'test'}-{self.iters}{fold}-{self.name()}"
+        # another backbone's folder (and keys) apart from Splatfacto's at the same length and fold: its own baselines
+        method = "" if self.method == specs.DEFAULT_METHOD else f"-{self.method.removesuffix('-masked')}"
+        return f"{'val' if self.views == 'validation' else 'test'}-{self.iters}{fold}{method}-{self.name()}"
 
     def key(self, label: str) -> str:
         """A job's key in the study records: the same key in two stages is the same training."""
         return f"{self.folder()}/{label}"
 
     def record(self) -> Dict:
-        return {"stage": self.stage, "prior": self.prior, "option": self.option, "views": self.views}
+        out = {"stage": self.stage, "prior": self.prior, "option": self.option, "views": self.views}
+        return out if self.method == specs.DEFAULT_METHOD else {**out, "method": self.method}
 
 
 @dataclass
@@ -80,7 +84,7 @@ def _sweep(study: Dict, name: str, output: Path, scene: Path, variants: List, tr
         "scenes": [{"name": Path(scene).name, "data": str(scene)}],
         "variants": variants,
         "lambdas": [1.0],  # unused: every variant has its own lambdas
-        "train": {**study.get("train", {}), **train},
+        "train": specs.merge_train(study.get("train", {}), train),
         "executor": study.get("executor", "local-gpus"),
         "jobs_per_gpu": study.get("jobs_per_gpu", "auto"),
         **grid,
@@ -148,6 +152,7 @@ def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) 
     """The arms of a stage: every length and fold; every prior; with the stage's `options` each applicable one, else
     the selected one."""
     spec = study["stages"][stage]
+    method = specs.stage_method(study, stage)
     arms = []
     for n in specs.lengths(study, stage, iters):
         for fold in specs.folds(study, stage):
@@ -157,7 +162,9 @@ def stage_arms(study: Dict, stage: str, sel: Dict, iters: Optional[int] = None) 
                 else:
                     options = [sel.get("align_option", {}).get(prior)]
                 arms += [
-                    Arm(stage, prior, o, spec["views"], n, fold) for o in options if option_applies(study, prior, o)
+                    Arm(stage, prior, o, spec["views"], n, fold, method)
+                    for o in options
+                    if option_applies(study, prior, o)
                 ]
     return arms
 
@@ -195,6 +202,7 @@ def arm_sweeps(study: Dict, arm: Arm, scene: Path, work: Path, sel: Dict, train_
     spec = study["stages"][arm.stage]
     prior = study["priors"][arm.prior]
     align = {**prior.get("align", {}), **(study["align_options"][arm.option] if arm.option else {})}
+    train = specs.merge_train(specs.stage_train(study, arm.stage), {"iters": arm.iters, **(train_extra or {})})
     out = []
     for i, part in enumerate(spec["parts"]):
         variants = part_variants(study, arm, part, sel)
@@ -209,8 +217,9 @@ def arm_sweeps(study: Dict, arm: Arm, scene: Path, work: Path, sel: Dict, train_
                 work / arm.folder(),
                 scene,
                 variants,
-                {"iters": arm.iters, **(train_extra or {})},
+                train,
                 f"{specs.STUDY}.stages.{arm.stage}.parts[{i}]",
+                methods=[arm.method],
                 inits=study.get("inits", ["random"]),
                 taus=part["taus"],
                 seeds=spec["seeds"],
