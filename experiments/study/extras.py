@@ -120,7 +120,10 @@ def train_view_metrics(folder: Path, checkpoint: Optional[Path] = None) -> Dict:
         _, pipeline, _, _ = load_pipeline(model_config(folder))
         dm = pipeline.datamanager
         cameras = dm.train_dataset.cameras.to(dm.device)
-        views = [(cameras[i : i + 1], {**d, "image": d["image"].to(dm.device)}) for i, d in enumerate(dm.cached_train)]
+        # Splatfacto's full-image datamanager caches its views; Mip-NeRF-360's ray datamanager reads them from the set
+        cached = getattr(dm, "cached_train", None)
+        data = cached if cached is not None else [dm.train_dataset[i] for i in range(len(dm.train_dataset))]
+        views = [(cameras[i : i + 1], {**d, "image": d["image"].to(dm.device)}) for i, d in enumerate(data)]
         results = pipeline.get_average_image_metrics(views, "train", get_std=True)
         record = {"checkpoint_sha256": sha, "views": len(views), "results": results}
         write_json(folder / TRAIN_JSON, record)
