@@ -75,8 +75,11 @@ stages:
     # Mip-NeRF-360 with configs/sfnd_mipnerf360.yaml's small CPU settings, the 5 folds, seed 0, at the longest length
     # those settings allow in 10 minutes per training on this CPU. Measured before its runs (2026-12-18 16:11 UTC, one
     # thread, beside the study's two trainings): 0.57 s per iteration (40 iterations in 22.9 s at 621x187), so 10
-    # minutes is about 1050 iterations; 1000 leaves the rest for the evaluations. Its own arm folders
-    # (test-1000-foldK-mipnerf360-...) and RGB-only models, apart from len-1000's Splatfacto ones.
+    # minutes is about 1050 iterations of training; 1000 is the round length below it. The evaluations come on top:
+    # the smoke (310x93) rendered about 3000 rays/s, so each 621x187 view takes about 40 s (an RGB-only model renders
+    # its 3 test, 12 training (masks, diagnostics: twice) and 15 between views; a supervised one its test and
+    # between views). Its own arm folders (test-1000-foldK-mipnerf360-...) and RGB-only models, apart from
+    # len-1000's Splatfacto ones.
     views: test
     iters: 1000
     seeds: [0]
