@@ -21,46 +21,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tiny_pipeline
 import torch
+from tiny_pipeline import METHOD, ran, rerun
 
 from reliable_depth import io as rd_io
 from reliable_depth.io import file_hash
-from reliable_depth.protocol.config import PipelineConfig, SupervisionConfig, TrainConfig
 from reliable_depth.protocol.graph import Records
-from reliable_depth.protocol.run import run_pipeline
 from reliable_depth.protocol.training import evaluate
 from reliable_depth.trainer import write_checkpoint
-
-METHOD = "splatfacto-masked"
-
-
-def settings(scene: Path, out: Path) -> PipelineConfig:
-    return PipelineConfig(
-        data=scene,
-        output=out,
-        train=TrainConfig(iters=12, save_every=4, device="cpu", random_points=500),
-        supervision=SupervisionConfig(lam=0.05),
-    )
-
-
-def rerun(root: Path, out_name: str = "run") -> str:
-    logs = []
-    run_pipeline(settings(root / "scene", root / out_name), log=logs.append)
-    return "\n".join(logs)
-
-
-def ran(text: str):
-    return sorted(line.split()[2] for line in text.splitlines() if line.startswith("[run ]"))
 
 
 @pytest.fixture(scope="module")
 def finished(scene, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("finished")
-    # Without what other tests' runs wrote into the session's scene: this module counts its masks and renders.
-    derived = shutil.ignore_patterns("masks", "renders", "aligned", ".lock")
-    shutil.copytree(scene, root / "scene", symlinks=True, ignore=derived)
-    rerun(root)
-    return root
+    return tiny_pipeline.finished(scene, tmp_path_factory.mktemp("finished"))
 
 
 @pytest.fixture()

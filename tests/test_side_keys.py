@@ -16,43 +16,19 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import tiny_pipeline
+from tiny_pipeline import METHOD, ran, rerun
 
 from reliable_depth.data.scene import Scene
 from reliable_depth.io import file_hash, sha1_file, write_json
-from reliable_depth.protocol.config import PipelineConfig, PriorConfig, SupervisionConfig, TrainConfig
+from reliable_depth.protocol.config import PriorConfig
 from reliable_depth.protocol.graph import Records, digest
-from reliable_depth.protocol.run import run_pipeline
 from reliable_depth.protocol.stages import At, prior_stage
-
-METHOD = "splatfacto-masked"
-
-
-def settings(scene: Path, out: Path, lam: float = 0.05) -> PipelineConfig:
-    return PipelineConfig(
-        data=scene,
-        output=out,
-        train=TrainConfig(iters=12, save_every=4, device="cpu", random_points=500),
-        supervision=SupervisionConfig(lam=lam),
-    )
-
-
-def rerun(root: Path, lam: float = 0.05) -> str:
-    logs = []
-    run_pipeline(settings(root / "scene", root / "run", lam), log=logs.append)
-    return "\n".join(logs)
-
-
-def ran(text: str):
-    return sorted(line.split()[2] for line in text.splitlines() if line.startswith("[run ]"))
 
 
 @pytest.fixture(scope="module")
 def finished(scene, tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("finished")
-    derived = shutil.ignore_patterns("masks", "renders", "aligned", ".lock")
-    shutil.copytree(scene, root / "scene", symlinks=True, ignore=derived)
-    rerun(root)
-    return root
+    return tiny_pipeline.finished(scene, tmp_path_factory.mktemp("finished"))
 
 
 @pytest.fixture()

@@ -245,9 +245,23 @@ def run_stage(
     found = None
     if share is not None and not stale:  # changed outputs of its own are the shared folder's too: built again
         found = _shared_record(Path(share(key)), kind or stage, key, roots)
+    made = _built(build, Job(key, stale, record, found, basis), stage, why, roots)
+    new = {"key": key, "settings": settings, "reads": inputs, "upstream": up, **made}
+    records.put(stage, new)
+    if share is not None:
+        _share(
+            Path(share(key)), kind or stage, new, roots, found=found is not None and found["digest"] == new["digest"]
+        )
+    log(f"[done] {stage} in {new['seconds']:.1f} s")
+    return {**new["outputs"], "stage": stage, "key": key, "digest": new["digest"], "at": records.folder}
+
+
+def _built(build: Callable[[Job], Tuple[Dict, List[Path]]], job: Job, stage: str, why: str, roots: Roots) -> Dict:
+    """Run `build` (a folder it must write but cannot is one line naming the file) and record what it made: its
+    output values, the hashes of its files, their digest and the seconds it took."""
     t = time.perf_counter()
     try:
-        values, paths = build(Job(key, stale, record, found, basis))
+        values, paths = build(job)
     except OSError as err:
         if err.errno not in READ_ONLY:
             raise
@@ -256,23 +270,12 @@ def run_stage(
         ) from None
     seconds = time.perf_counter() - t
     files = {roots.label(f): file_hash(f) for f in files_below(paths)}
-    new = {
-        "key": key,
-        "settings": settings,
-        "reads": inputs,
-        "upstream": up,
+    return {
         "outputs": values,
         "files": files,
         "digest": digest({"outputs": values, "files": files}),
         "seconds": seconds,
     }
-    records.put(stage, new)
-    if share is not None:
-        _share(
-            Path(share(key)), kind or stage, new, roots, found=found is not None and found["digest"] == new["digest"]
-        )
-    log(f"[done] {stage} in {seconds:.1f} s")
-    return {**values, "stage": stage, "key": key, "digest": new["digest"], "at": records.folder}
 
 
 def _shared_record(folder: Path, kind: str, key: str, roots: Roots) -> Optional[Dict]:
