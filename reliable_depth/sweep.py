@@ -70,8 +70,12 @@ class VariantSpec:
     def check(self, where: str) -> None:
         self.model = decode_partial(DepthLossOptions, self.model, f"{where}.model")
 
+    def depth(self) -> DepthLossOptions:
+        """`model` laid over the default depth settings."""
+        return dataclasses.replace(DepthLossOptions(), **self.model)
+
     def supervision(self, lam: float) -> SupervisionConfig:
-        return SupervisionConfig(lam=lam, depth=dataclasses.replace(DepthLossOptions(), **self.model))
+        return SupervisionConfig(lam=lam, depth=self.depth())
 
 
 @dataclass
@@ -181,7 +185,7 @@ class SweepConfig:
             if vnames.count(v.name) > 1 or not v.name or "/" in v.name:
                 raise DataError(f"{where}.variants[{i}].name: {v.name!r} is empty, has '/' or is used twice")
             for m in self.methods:
-                check_depth(v.supervision(1.0).depth, 1.0, m, f"{where}.variants[{i}].model")
+                check_depth(v.depth(), 1.0, m, f"{where}.variants[{i}].model")
             for j, lam in enumerate(v.lambdas or []):
                 if lam <= 0:
                     raise DataError(f"{where}.variants[{i}].lambdas[{j}]: {lam!r} is not a positive depth weight")

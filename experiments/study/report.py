@@ -119,8 +119,8 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
     """Rows (mean +- std per metric) and paired contrasts (95 % t-intervals) per prior (and length, where the study
     has several: shortest first), from the report stages; `seeds`: only these (e.g. the pre-registered 0-4 beside
     all 10). A backbone other than Splatfacto (a stage's `method`) has entries of its own, named by it (its rows
-    never pool with Splatfacto's). Where the records have them, each entry also holds the same on the between frames (`between`) and the
-    diagnostics per row (`diagnostics`)."""
+    never pool with Splatfacto's). Where the records have them, each entry also holds the same on the between
+    frames (`between`) and the diagnostics per row (`diagnostics`)."""
     jobs, twins = test_records(study, results, seeds)
     groups: Dict[tuple, Dict[Row, Dict]] = {}
     for r in jobs.values():

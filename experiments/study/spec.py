@@ -80,7 +80,7 @@ def stage_method(study: Dict, stage: str) -> str:
 
 def stage_train(study: Dict, stage: str) -> Dict:
     """The stage's own `train` settings (merged into the study's `train`; {} when it has none)."""
-    from reliable_depth.protocol.config import TrainConfig
+    from reliable_depth.protocol.config import OPTION_BLOCKS, TrainConfig
 
     train = study["stages"][stage].get("train") or {}
     if not isinstance(train, dict):
@@ -89,11 +89,12 @@ def stage_train(study: Dict, stage: str) -> Dict:
     allowed = {f.name for f in dataclasses.fields(TrainConfig)} - grid
     bad = sorted(set(train) - allowed)
     if bad:
+        allowed_text = ", ".join(sorted(allowed))
         raise SystemExit(
-            f"stage {stage}: train.{bad[0]} is not a train setting a stage may set (one of {', '.join(sorted(allowed))})"
+            f"stage {stage}: train.{bad[0]} is not a train setting a stage may set (one of {allowed_text})"
         )
     for key, value in train.items():
-        if key in ("data", "splatfacto", "mipnerf360") and not isinstance(value, dict):
+        if key in OPTION_BLOCKS and not isinstance(value, dict):
             raise SystemExit(f"stage {stage}: train.{key} must be a mapping of its options, not {value!r}")
     return train
 

@@ -185,7 +185,8 @@ class SplatfactoMaskedModel(SplatfactoModel):
         return "RGB+ED"
 
     def _render_outputs(self, render, alpha, render_mode: str, camera: Cameras, H: int, W: int) -> Dict:
-        """get_outputs' dict from the rasterized render: RGB on the background, depth as the loss and display take it."""
+        """get_outputs' dict from the rasterized render: RGB on the background, depth as the loss and the display
+        take it."""
         # One split, not two slices: its backward is one concatenation instead of zero-filled copies and a sum.
         rgb, extra = (render, None) if render_mode == "RGB" else render.split([3, 1], dim=-1)
         background = self._get_background_color()

@@ -181,7 +181,7 @@ def _set_fields(options, defaults) -> Dict[str, Any]:
 class Options:
     """A block of nerfstudio settings of a training, each field named as in the TrainerConfig part that `OWNER`
     names for it (its dotted path); None keeps the method config's value (scaled to train.iters where it is a step
-    count). tests/test_config_flow.py pins every field to a field of the same name and type there."""
+    count). tests/test_settings_tree.py pins every field to a field of the same name and type there."""
 
     OWNER: ClassVar[Dict[str, str]] = {}
 
@@ -282,22 +282,23 @@ class MipNerf360Options(Options):
 
 OPTION_BLOCKS = {"data": DataOptions, "splatfacto": SplatfactoOptions, "mipnerf360": MipNerf360Options}
 """TrainConfig's option blocks by field name."""
+METHOD_BLOCK = {"splatfacto-masked": "splatfacto", "mipnerf360-masked": "mipnerf360"}
+"""The option block each method reads besides `data`."""
 
 
-def overrides_migration(where: str, overrides: Dict[str, Any], method: Optional[str] = None) -> DataError:
-    """The one-line error for a config that still has the dotted `overrides` (gone since the settings they set are
-    typed fields of train's option blocks), naming the replacement. `overrides` maps dotted paths to values, or (a
-    sweep's, `method` None) methods to such mappings."""
-    per_method = overrides if method is None else {method: overrides}
+def overrides_migration(where: str, overrides: Dict[str, Dict[str, Any]]) -> DataError:
+    """The one-line error for a sweep config that still has the dotted `overrides` ({method: {dotted path: value}};
+    gone since the settings they set are typed fields of train's option blocks), naming the replacement."""
     blocks: Dict[str, Dict[str, Any]] = {}
-    for m, paths in per_method.items():
-        own = {"splatfacto-masked": "splatfacto", "mipnerf360-masked": "mipnerf360"}.get(m)
+    for method, paths in overrides.items():
         for dotted, value in (paths or {}).items():
             prefix, _, name = str(dotted).rpartition(".")
-            block = next((b for b in ("data", own) if b and OPTION_BLOCKS[b].OWNER.get(name) == prefix), None)
+            owners = ("data", METHOD_BLOCK.get(method))
+            block = next((b for b in owners if b and OPTION_BLOCKS[b].OWNER.get(name) == prefix), None)
             if block is None:
+                fields = ", ".join(f"train.{b}" for b in OPTION_BLOCKS)
                 return DataError(
-                    f"{where}.overrides: dotted settings are gone and {dotted!r} is none of train.data, train.splatfacto, train.mipnerf360's fields"
+                    f"{where}.overrides: dotted settings are gone and {dotted!r} is none of {fields}'s fields"
                 )
             blocks.setdefault(block, {})[name] = value
     text = ", ".join(f"{b}: {{{', '.join(f'{k}: {v}' for k, v in f.items())}}}" for b, f in blocks.items())
@@ -340,7 +341,7 @@ class TrainConfig:
 
     def method_options(self) -> List[Options]:
         """The option blocks this training's method reads (the other method's block does not change it)."""
-        return [self.data, self.splatfacto if self.method == "splatfacto-masked" else self.mipnerf360]
+        return [self.data, getattr(self, METHOD_BLOCK[self.method])]
 
     def apply_options(self, config) -> None:
         """Set the set fields of this method's option blocks on its TrainerConfig."""
@@ -351,7 +352,7 @@ class TrainConfig:
         """What identifies the trained model: every field but how often it saves and how many set-aside trainings it
         keeps, with the option blocks as the {dotted TrainerConfig path: value} they set. That is the form the keys
         had before the blocks were typed fields, so a run folder trained then is still finished."""
-        skip = ("save_every", "keep_stale", "data", "splatfacto", "mipnerf360")
+        skip = ("save_every", "keep_stale", *OPTION_BLOCKS)
         settings = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in skip}
         settings["overrides"] = {path: v for block in self.method_options() for path, v in block.dotted().items()}
         return settings
@@ -392,7 +393,7 @@ class TrainConfig:
             raise DataError(f"{where}.random_scale: must be > 0, got {self.random_scale!r}")
         if self.init == "lidar" and self.method != "splatfacto-masked":
             raise DataError(f"{where}.init: lidar applies to splatfacto-masked only ({self.method} has no seed points)")
-        for name in ("data", "splatfacto", "mipnerf360"):
+        for name in OPTION_BLOCKS:
             getattr(self, name).check(f"{where}.{name}")
 
 

@@ -41,9 +41,12 @@ class At:
     records: Records
     log: Log = print
 
+    def roots(self) -> Roots:
+        """The two folders the records' file labels are relative to: the run folder and the scene."""
+        return Roots(self.records.folder, self.scene.root)
+
     def run(self, stage: str, build, settings=None, reads=None, upstream=(), kind=None, share=None) -> Dict:
-        roots = Roots(self.records.folder, self.scene.root)
-        return run_stage(self.records, roots, stage, build, settings, reads, upstream, self.log, kind, share)
+        return run_stage(self.records, self.roots(), stage, build, settings, reads, upstream, self.log, kind, share)
 
     def rel(self, path: Path) -> str:
         """A path as the records store it: relative to their folder (the run folder can move)."""
@@ -199,14 +202,13 @@ def train_stage(
     def build(job: Job):
         timing = Path(config.get_base_dir()) / TIMING_FILE
         before = timing.read_bytes() if job.stale and timing.is_file() else None
-        roots = Roots(at.records.folder, scene.root)
-        recorded = (job.previous["key"], recorded_below(job.previous, roots, out_dir)) if job.previous else None
+        recorded = (job.previous["key"], recorded_below(job.previous, at.roots(), out_dir)) if job.previous else None
         config_path = train(config, job.key, job.stale, at.log, cfg.keep_stale, recorded, job.basis)
         ckpt = checkpoints.final(config_path, cfg.iters)
         if not ckpt.exists():
             raise RuntimeError(f"{ckpt}: training ended without its final checkpoint")
         recorded = (at.records.get(stage) or {}).get("files", {})
-        if before is not None and recorded.get(Roots(at.records.folder, scene.root).label(ckpt)) == file_hash(ckpt):
+        if before is not None and recorded.get(at.roots().label(ckpt)) == file_hash(ckpt):
             # The retrain reproduced the recorded model: its record (result.json's speed) stays the one that made it.
             write_bytes(timing, before)
         return {"config": at.rel(config_path), "checkpoint": at.rel(ckpt), "depth_dir": config_depth_dir}, [ckpt]
