@@ -312,8 +312,8 @@ def grid_table(result: dict) -> str:
     """Markdown table old vs new per cell."""
     cells = {(c["gaussians"], c["size"], c["impl"]): c for c in result["cells"]}
     rows = [
-        "| Gaussians | size | old s/iter (n) | new s/iter (n) | speed-up | old / new CPU s/iter | old / new peak RSS MiB "
-        "| load avg (old, new) |",
+        "| Gaussians | size | old s/iter (n) | new s/iter (n) | speed-up | old / new CPU s/iter "
+        "| old / new peak RSS MiB | load avg (old, new) |",
         "|---:|---|---:|---:|---:|---:|---:|---|",
     ]
     for n, size in sorted(

@@ -159,8 +159,9 @@ def _print_timing(results: Dict) -> None:
         if name == "error":
             continue
         print(
-            f"profile {name}: wall {p['wall_ms_per_iter_profiled']:.2f} ms, GPU kernels {p['gpu_kernel_ms_per_iter']:.2f}"
-            f" ms, {p['kernel_launches_per_iter']:.0f} launches per iteration"
+            f"profile {name}: wall {p['wall_ms_per_iter_profiled']:.2f} ms, "
+            f"GPU kernels {p['gpu_kernel_ms_per_iter']:.2f} ms, "
+            f"{p['kernel_launches_per_iter']:.0f} launches per iteration"
         )
 
 
@@ -170,7 +171,8 @@ def _print_parity(results: Dict) -> None:
         acc = rnd["rgb_over_1e-3_explained"]
         print(
             f"parity {key}: rgb max {rnd['rgb']['max_abs']:.2e} mean {rnd['rgb']['mean_abs']:.1e}; >1e-3: "
-            f"{acc['pixels_over']} px, {acc['explained']} explained; max without them {acc['max_abs_without_explained_flips']}"
+            f"{acc['pixels_over']} px, {acc['explained']} explained; "
+            f"max without them {acc['max_abs_without_explained_flips']}"
         )
     for i, v in enumerate(results.get("parity_checkpoint", {}).get("views", [])):
         acc = v["rgb_over_1e-3_explained"]

@@ -207,7 +207,8 @@ class Pipeline(PipelineConfig):
     mask's validation -> depth-supervised model from a fresh initialisation -> its evaluation. Resumable: finished
     stages are skipped; a stage whose settings or inputs changed runs again (docs/pipeline.md). The defaults are the
     paper's setting (MSE depth loss, lambda 0.1, tau 0.18, random init: no ground-truth geometry at the start); the
-    study's recommended recipe is configs/recommended.yaml (`reliable-depth sweep --config configs/recommended.yaml`)."""
+    study's recommended recipe is configs/recommended.yaml
+    (`reliable-depth sweep --config configs/recommended.yaml`)."""
 
     def main(self) -> None:
         from reliable_depth.report import markdown_table, validation_tables

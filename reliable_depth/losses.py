@@ -337,7 +337,8 @@ def clipped_fallback(target: Tensor, valid: Tensor) -> Tensor:
 
 def depth_lambda_at(step: int, depth_lambda: float, schedule: str, final: float, steps: int) -> float:
     """The depth weight at `step`: constant, or log-linear ("exponential", Inria 3DGS `depth_l1_weight_init` 1.0 ->
-    `_final` 0.01 through `get_expon_lr_func`) from `depth_lambda` at step 0 to `final` at step steps - 1, held after."""
+    `_final` 0.01 through `get_expon_lr_func`) from `depth_lambda` at step 0 to `final` at step steps - 1, then
+    held."""
     if schedule == "constant" or depth_lambda == 0:
         return depth_lambda
     t = min(max(step / max(steps - 1, 1), 0.0), 1.0)

@@ -134,7 +134,7 @@ def _tile_chunks(tile_counts, tile_size, width, dtype, max_chunk_elements, depth
 
 
 def _block_ids(gauss_ids, counts, starts, active, k0, n_max, depth_block):
-    """The active tiles' Gaussians k0 .. k0 + depth_block in depth order: (valid [A, B], ids [A, B], 0 where invalid)."""
+    """The active tiles' Gaussians k0 .. k0 + depth_block in depth order: (valid [A, B], ids [A, B]: 0 if invalid)."""
     slot = k0 + torch.arange(min(depth_block, n_max - k0), device=gauss_ids.device)
     valid = slot[None, :] < counts[active][:, None]
     idx = torch.where(valid, starts[active][:, None] + slot[None, :], torch.zeros_like(slot)[None, :])

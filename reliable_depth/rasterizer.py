@@ -20,8 +20,9 @@ Upstream this mirrors (gsplat 1.4.0, Apache-2.0):
 Compositing (`composite_tiles`) is a `torch.autograd.Function` with that analytic backward, so no per-pair autograd
 graph is kept. Two kernels implement it: a compiled C++ one (`reliable_depth/_raster_kernels`, built on first use
 with the system compiler in a few seconds and cached; torch's threads take 16x16 tiles and visit only the pixels
-of each Gaussian's footprint, float32 eight pixels at a time with AVX2) and a pure-torch one (the fallback without a compiler, and the reference: tiles in chunks of similar depth complexity,
-Gaussians in depth blocks, so memory stays bounded). `composite_tiles_autograd` (tests/raster_reference.py) is the
+of each Gaussian's footprint, float32 eight pixels at a time with AVX2) and a pure-torch one (the fallback without
+a compiler, and the reference: tiles in chunks of similar depth complexity, Gaussians in depth blocks, so memory
+stays bounded). `composite_tiles_autograd` (tests/raster_reference.py) is the
 earlier compositing whose backward is autograd's, kept by the tests as a second reference.
 `RELIABLE_DEPTH_RASTER_KERNEL=torch|cpp` forces a kernel (torch: projection and SH on gsplat's torch pieces too).
 """

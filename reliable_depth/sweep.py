@@ -5,8 +5,8 @@ One RGB-only baseline per (scene, method, init, seed) is trained and shared by e
 also builds the group's masks, so jobs running in parallel never write the same files. A supervised job starts only
 after its baseline finished. Jobs run in sequence, N at a time on each local GPU (`executor: local-gpus`,
 `jobs_per_gpu`), or as Slurm jobs through submitit. Every stage is keyed on its settings and the content of its
-inputs (see reliable_depth/protocol/graph.py), so a rerun skips exactly what is finished under the same settings and redoes what a
-changed config touches; results.md is rewritten after each job.
+inputs (see reliable_depth/protocol/graph.py), so a rerun skips exactly what is finished under the same settings
+and redoes what a changed config touches; results.md is rewritten after each job.
 """
 
 from __future__ import annotations

@@ -114,7 +114,8 @@ def test_compare_renders_finds_and_accounts_a_real_difference():
 
 def test_parity_align_pipeline_phases_keep_the_recorded_keys(packed, tmp_path):
     """parity_random, align, pipeline and parity_checkpoint in smoke mode: each writes its record, the merged
-    gpu_bench.json has run 3's keys, at least (so later runs stay comparable) and the numbers agree with the files behind them."""
+    gpu_bench.json has run 3's keys, at least (so later runs stay comparable) and the numbers agree with the files
+    behind them."""
     from reliable_depth.io import read_json
 
     work, out = tmp_path / "work", tmp_path / "out"
@@ -229,8 +230,8 @@ def test_throughput_budget_skips_what_cannot_finish():
 
 
 def test_throughput_smoke(packed, tmp_path):
-    """python -m benchmarks throughput --smoke: 2 jobs at N = 1 and 2 plus one N = 1 repeat, through the sweep's executor; the
-    PSNR differences and throughput are those of the jobs' own result.json files."""
+    """python -m benchmarks throughput --smoke: 2 jobs at N = 1 and 2 plus one N = 1 repeat, through the sweep's
+    executor; the PSNR differences and throughput are those of the jobs' own result.json files."""
     out, work = tmp_path / "out", tmp_path / "work"
     cmd = [sys.executable, "-m", "benchmarks", "throughput", "--smoke", "--scene", str(packed)]
     proc = subprocess.run([*cmd, "--work", str(work), "--out", str(out)], cwd=ROOT, capture_output=True, text=True)

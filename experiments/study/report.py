@@ -259,7 +259,8 @@ def entry_text(name: str, entry: Dict) -> str:
     for row, g in entry["goal"].items():
         verdict = "met" if g["met"] else "not met: " + "; ".join(g["fails"])
         lines.append(
-            f"\ngoal (>= {GOAL_DB} dB over RGB-only and {g['own_global']}, CIs above 0, AbsRel no worse), {row}: {verdict}"
+            f"\ngoal (>= {GOAL_DB} dB over RGB-only and {g['own_global']}, CIs above 0, AbsRel no worse), "
+            f"{row}: {verdict}"
         )
     if "between" in entry:
         frames = ", ".join(str(f) for f in entry["between"]["frames"])

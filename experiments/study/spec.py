@@ -3,7 +3,7 @@
 - "depth": the frozen depth study (configs/study_depth.yaml): stages of single sweeps, the screen's rules.
 - "answer": a study with `priors` (configs/study/answer*.yaml): stages of parts per (prior, alignment option), seeds,
   and two optional axes for every stage (a stage may override either):
-    folds: [0, 1, 2, 3, 4]      # fold k: the scene prepared with test offset k (scenes.fold_scene); pairs by (fold, seed)
+    folds: [0, 1, 2, 3, 4]      # fold k: the scene prepared with test offset k (scenes.fold_scene); pairs: (fold, seed)
     iters: [1000, 3000, 10000]  # training lengths (a list; a single number is one length)
   and per stage optionally `method` (the backbone, default splatfacto-masked) and `train` (merged into the study's
   `train` for that stage's sweeps, e.g. `train: {mipnerf360: {...}}`).

@@ -1,4 +1,4 @@
-"""A scene folder and every path in it, in one place: what prepare-kitti / ns-process-data wrote and what the stages add.
+"""A scene folder and every path in it, in one place: what prepare-kitti / ns-process-data wrote, what the stages add.
 
     SCENE/transforms.json, images/          nerfstudio scene (any dataparser-readable layout)
     SCENE/lidar_depth/<stem>.npy            dense-ish ground truth for metrics and validation (KITTI); optional
