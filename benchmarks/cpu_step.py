@@ -27,7 +27,7 @@ Phases (each writes OUT/cpu_step_<phase>.json; `--tables` prints the Markdown ta
 - sensitivity: how far one training's test PSNR moves under a change far below any kernel's rounding: per seed,
   the new side trained twice, on the scene as is and on a copy whose first camera is moved by `--nudge` metres
   (1e-6: about one float32 ulp of its position); the bound on any same-seed comparison of two kernels that are not
-  bit-identical.
+  bit-identical. `--loss` picks what is trained (the recipe's depth loss at lambda 0.1, or rgb: RGB-only).
 - long: per seed, old and new trainings of the recipe taking turns of `--chunk` steps (old: its first
   `--old-steps`), each side's end state profiled.
 - jobs: trainings per hour of the recipe for each layout JOBSxTHREADS of `--layouts` (the new side).
@@ -124,6 +124,8 @@ def training_config(
         iters=iters, seed=seed, init=kind, random_points=n, device="cpu", save_every=10**9,
         data=DataOptions(max_seed_points=0), splatfacto=SplatfactoOptions(num_downscales=0 if full_res else None),
     )  # fmt: skip
+    if loss == "rgb":  # RGB-only, as the protocol's train_rgb stage builds it
+        return trainer_config(train, scene, out, "cpu")
     supervision = SupervisionConfig(lam=0.1)
     supervision.depth.depth_loss = loss
     return trainer_config(train, scene, out, "cpu", 0.1, supervision.model_settings(), None, "depth_prior")
@@ -810,14 +812,14 @@ def run_cells(args, phase: str, cells: list, sides: list, trees: dict, scene_of:
     """Each cell (size, init, seed) once per side and round, each in a fresh worker of the side's tree, who goes
     first alternating cell by cell and round by round; every record saved to OUT/cpu_step_<phase>.json at once."""
     records = []
-    meta = {"nudge_m": args.nudge} if phase == "sensitivity" else {"old_commit": args.old}
+    meta = {"nudge_m": args.nudge, "loss": args.loss} if phase == "sensitivity" else {"old_commit": args.old}
     for r in range(rounds):
         for k, (size, init, seed) in enumerate(cells):
             for side in sides if (r + k) % 2 == 0 else sides[::-1]:
                 job = {
                     "phase": phase, "side": side, "size": size, "init": init, "scene": str(scene_of[side][size]),
                     "warmup": args.warmup, "steps": args.steps, "repeats": 5, "iters": args.iters, "round": r,
-                    "seed": seed,
+                    "seed": seed, "loss": args.loss,
                 }  # fmt: skip
                 rec = {"side": side, "size": size, "init": init, "seed": seed, **spawn(job, trees[side]), "round": r}
                 records.append(rec)
@@ -976,6 +978,12 @@ def add_arguments(ap) -> None:
     ap.add_argument("--iters", type=int, default=1000)
     ap.add_argument("--seeds", default="0", help="train phase: one old/new pair of trainings per seed, e.g. 0,1,2")
     ap.add_argument("--nudge", type=float, default=1e-6, help="sensitivity phase: metres the first camera moves")
+    ap.add_argument(
+        "--loss",
+        choices=["rgb", "mse", "l1", "inverse-l1"],
+        default="inverse-l1",
+        help="train and sensitivity phases: the depth loss at lambda 0.1, or rgb (RGB-only, lambda 0)",
+    )
     ap.add_argument("--old-steps", type=int, default=3000, help="long phase: the old side's steps (a prefix)")
     ap.add_argument("--chunk", type=int, default=100, help="long phase: steps per turn of a side")
     ap.add_argument("--no-profile", action="store_true", help="long phase: no profile of the end state")

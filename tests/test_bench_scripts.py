@@ -276,6 +276,17 @@ def test_the_sensitivity_phase_nudges_only_the_first_camera(tmp_path):
     assert json.loads((scene / "transforms.json").read_text())["frames"] == frames  # the original is untouched
 
 
+def test_the_sensitivity_loss_rgb_trains_what_the_protocols_rgb_stage_trains(tmp_path):
+    """cpu_step --loss rgb builds the RGB-only training (lambda 0, no depth targets read), a depth loss its recipe."""
+    from benchmarks.cpu_step import training_config
+
+    rgb = training_config(tmp_path / "scene", "random10k", 50, tmp_path / "a", loss="rgb")
+    l1 = training_config(tmp_path / "scene", "random10k", 50, tmp_path / "b", loss="l1")
+    assert rgb.pipeline.model.depth_lambda == 0.0 and rgb.pipeline.datamanager.dataparser.depth_dir is None
+    assert l1.pipeline.model.depth_lambda == 0.1 and l1.pipeline.model.depth_loss == "l1"
+    assert l1.pipeline.datamanager.dataparser.depth_dir is not None
+
+
 def test_the_trajectory_tables_time_the_steps_a_training_takes(tmp_path):
     """cpu_step's trajectory phase: medians per 100-step window, old against new, and over the full-resolution
     steps only (Splatfacto trains at a quarter and a half of the resolution first)."""
