@@ -119,7 +119,7 @@ def length_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequenc
     series = length_series(answer_report(study, results, seeds))
     lengths = sorted({n for arm in series.values() for points in arm.values() for n in points})
     whats = sorted({what for arm in series.values() for what, _ in arm})
-    fig, axes = plt.subplots(1, max(len(series), 1), figsize=(4.2 * max(len(series), 1), 4), sharey=True, squeeze=False)
+    fig, axes = plt.subplots(1, max(len(series), 1), figsize=(4.2 * max(len(series), 1), 5), sharey=True, squeeze=False)
     for ax, (arm, lines) in zip(axes[0], series.items()):
         for k, ((what, views), points) in enumerate(sorted(lines.items())):
             xs = sorted(points)
@@ -140,7 +140,7 @@ def length_figure(study: Dict, results: Path, out: Path, seeds: Optional[Sequenc
         ax.minorticks_off()
         ax.set_title(arm, fontsize=9)
         ax.set_xlabel("iterations")
-        ax.legend(fontsize=6, loc="best")
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.14))  # below the panel: never over a bar
     axes[0][0].set_ylabel("paired PSNR difference (dB)")
     n = max((p["n"] for arm in series.values() for pts in arm.values() for p in pts.values()), default=0)
     fig.suptitle(f"{study['name']}: mean and 95 % t-interval of same (fold, seed) differences (n <= {n})", fontsize=9)
