@@ -246,7 +246,7 @@ def _row_metrics(cfg, job):
     else:
         effect, abs_rel = RECIPE[job.tau], {1.0: 0.40, 0.18: 0.39, "auto": 0.42}[job.tau]
     wobble = 0.001 * (-1) ** job.seed * (1 + len(str(job.tau)))
-    return {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5, "depth_abs_rel": abs_rel}
+    return {"psnr": 15.0 + 0.3 * job.seed + effect + wobble, "ssim": 0.5 + effect / 100, "depth_abs_rel": abs_rel}
 
 
 def test_the_report_pairs_rows_by_seed_and_states_the_goal(scene, tmp_path, monkeypatch, capsys):
@@ -270,6 +270,8 @@ def test_the_report_pairs_rows_by_seed_and_states_the_goal(scene, tmp_path, monk
         assert c[f"{form} tau 0.18 - {form} global (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
         assert c[f"{form} tau auto - RGB-only (psnr)"]["mean"] == pytest.approx(0.6, abs=1e-9)
         assert c[f"{form} global - RGB-only (psnr)"]["mean"] == pytest.approx(0.4, abs=1e-9)
+        assert c[f"{form} global - RGB-only (ssim)"]["mean"] == pytest.approx(0.004, abs=1e-9)  # SSIM pairs too
+        assert not any(k.endswith("(depth_rmse)") for k in c)  # a metric no record carries is not a contrast
         p = c[f"{form} tau auto - {form} global (psnr)"]
         ref = stats.t.interval(0.95, 1, loc=np.mean(p["per_seed"]), scale=stats.sem(p["per_seed"]))
         assert p["n"] == 2 and (p["lo"], p["hi"]) == pytest.approx(ref, rel=1e-9)

@@ -206,3 +206,55 @@ def test_a_rerun_evaluates_nothing_again_and_an_edited_checkpoint_is_evaluated_a
     (_folder(tiny_run, key) / extras.BETWEEN_JSON).unlink()
     extras.between_metrics(_folder(tiny_run, key), images)
     assert len({p.name.rsplit("_", 1)[1] for p in images.glob("eval_img_*.png")}) == 15  # one render per frame
+
+
+def _entry(iters: int, units: int, gain: float, method: str = "splatfacto-masked") -> dict:
+    rows = {"RGB-only": {"seeds": list(range(units))}, "l1 global": {"seeds": list(range(units))}}
+    ci = {"mean": gain, "lo": gain - 0.2, "hi": gain + 0.2, "n": units}
+    return {"iters": iters, "method": method, "rows": rows, "contrasts": {"l1 global - RGB-only (psnr)": ci}}
+
+
+def test_the_recommendation_rule_reads_the_longest_complete_length():
+    """The plan's rule: the longest length with every (fold, seed) pair of every row; a longer one still running
+    (fewer pairs) or another backbone's entry does not count; the gain's interval must lie above 0."""
+    rep = {"a": _entry(1000, 10, -0.5), "b": _entry(3000, 10, 0.3), "c": _entry(10000, 4, -1.0),
+           "d": _entry(30000, 10, -1.0, "mipnerf360-masked")}  # fmt: skip
+    rule = report.recommendation(rep, "l1 global", 10)
+    assert rule["iters"] == 3000 and rule["passes"] and rule["contrast"]["mean"] == 0.3
+    rep["b"] = _entry(3000, 10, 0.1)  # interval -0.1 .. +0.3: spans 0
+    assert report.recommendation(rep, "l1 global", 10) == {"iters": 3000, "contrast": rep["b"]["contrasts"][
+        "l1 global - RGB-only (psnr)"], "passes": False}  # fmt: skip
+    assert report.recommendation({"c": _entry(10000, 4, 1.0)}, "l1 global", 10)["iters"] is None
+
+
+def test_the_recommended_recipe_passes_the_rule_on_the_committed_length_study():
+    """configs/recommended.yaml's recipe (its loss form at its lambda and tau) passes the plan's rule on the
+    committed records of the length study: when a longer length completes, this reads it."""
+    from experiments.study.report import Row
+    from reliable_depth.sweep import load_sweep_config
+
+    recipe = load_sweep_config(ROOT / "configs" / "recommended.yaml")
+    (variant,), (tau,), (lam,) = recipe.variants, recipe.taus, recipe.lambdas
+    study = spec.load_answer(ROOT / "configs" / "study" / "length.yaml")
+    arms = [v for part in study["stages"]["len-3000"]["parts"] for v in part["variants"] if isinstance(v, dict)]
+    assert {"name": variant.name, "model": variant.model, "lambdas": [lam]} in arms  # the study ran this recipe
+    rep = report.answer_report(study, ROOT / "docs" / "results" / "study_length")
+    pairs = len(spec.folds(study, "len-3000")) * len(study["stages"]["len-3000"]["seeds"])
+    row = Row(variant.name, "global" if tau == 1.0 else "tau", None if tau == 1.0 else tau).label
+    rule = report.recommendation(rep, row, pairs)
+    assert rule["iters"] is not None and rule["passes"], rule
+
+
+def test_show_reproduces_the_length_tables_of_docs_study_md():
+    """`show`'s text for the committed len-3000 records (rows, contrasts, between frames, diagnostics, the code line,
+    every goal verdict) stands in docs/study.md digit for digit; other lengths, as they come, are read apart."""
+    doc = (ROOT / "docs" / "study.md").read_text()
+    rep = report.answer_report(spec.load_answer(ROOT / "configs" / "study" / "length.yaml"),
+                               ROOT / "docs" / "results" / "study_length")  # fmt: skip
+    ((name, entry),) = [(n, e) for n, e in rep.items() if e["iters"] == 3000 and e["method"] == "splatfacto-masked"]
+    text = report.entry_text(name, entry)
+    blocks = [b for b in text.split("\n\n") if b.startswith("|")]
+    lines = [line for line in text.splitlines() if line.startswith(("code (", "goal ("))]
+    assert len(blocks) >= 5 and sum(line.startswith("goal (") for line in lines) == 4  # the 4 masked rows
+    for part in blocks + lines:
+        assert part in doc, part.splitlines()[0]

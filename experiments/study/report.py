@@ -21,6 +21,9 @@ from experiments.study.selection import answer_selection, cell_mean, cells, dept
 from experiments.study.spec import DEFAULT_METHOD
 from reliable_depth.decode import to_plain
 
+CONTRAST_METRICS = ("psnr", "ssim", "depth_abs_rel", "depth_rmse")
+"""The paired contrasts of every row pair (the length plan's "test PSNR, SSIM and depth AbsRel / RMSE"); a metric
+that no pair's records carry is left out."""
 GOAL_DB = 0.3
 """Issue 23's goal: a masked row beats RGB-only and its own global run by >= this, each 95 % CI above 0, at no worse
 mean AbsRel than the global run's."""
@@ -147,6 +150,19 @@ def answer_report(study: Dict, results: Path, seeds: Optional[Sequence[int]] = N
     return report
 
 
+def recommendation(rep: Dict, row: str, pairs: int) -> Dict:
+    """The length plan's rule for `configs/recommended.yaml`: at the longest length whose Splatfacto rows all have
+    `pairs` (fold, seed) units (a length still running does not count), does `row` gain over RGB-only with a 95 %
+    interval above 0 on the fold views? `iters` None: no length is complete."""
+    done = [e for e in rep.values() if e["method"] == DEFAULT_METHOD and e["rows"]]
+    done = [e for e in done if all(len(c["seeds"]) == pairs for c in e["rows"].values())]
+    if not done:
+        return {"iters": None, "contrast": None, "passes": False}
+    entry = max(done, key=lambda e: e["iters"])
+    p = entry["contrasts"].get(f"{row} - RGB-only (psnr)")
+    return {"iters": entry["iters"], "contrast": p, "passes": bool(p and p["lo"] is not None and p["lo"] > 0)}
+
+
 def _index(names: List[str], name: str) -> int:
     return names.index(name) if name in names else len(names)
 
@@ -157,10 +173,12 @@ def report_entry(rows: Dict[Row, Dict], twins: list, views: str = "test") -> Dic
     entry: Dict = {"rows": {row.label: row_cell(rows[row], row, views) for row in order}, "contrasts": {}}
     entry["pairs"] = arm_contrasts(order)
     for a, b in entry["pairs"]:
-        for m in ("psnr", "depth_abs_rel"):
+        for m in CONTRAST_METRICS:
             pa = {u: r.metrics_of(views)[m] for u, r in rows[a].items() if r.metrics_of(views).get(m) is not None}
             pb = {u: r.metrics_of(views)[m] for u, r in rows[b].items() if r.metrics_of(views).get(m) is not None}
-            entry["contrasts"][f"{a.label} - {b.label} ({m})"] = paired(pa, pb)
+            p = paired(pa, pb)
+            if p["n"]:
+                entry["contrasts"][f"{a.label} - {b.label} ({m})"] = p
     entry["goal"] = {
         row.label: goal_verdict(entry, row.label, Row(row.arm, "global").label)
         for row in order
