@@ -240,8 +240,7 @@ def test_the_recommended_recipe_passes_the_rule_on_the_committed_length_study():
     assert {"name": variant.name, "model": variant.model, "lambdas": [lam]} in arms  # the study ran this recipe
     rep = report.answer_report(study, ROOT / "docs" / "results" / "study_length")
     pairs = len(spec.folds(study, "len-3000")) * len(study["stages"]["len-3000"]["seeds"])
-    row = Row(variant.name, "global" if tau == 1.0 else "tau", None if tau == 1.0 else tau).label
-    rule = report.recommendation(rep, row, pairs)
+    rule = report.recommendation(rep, Row.low_error(variant.name, tau).label, pairs)
     assert rule["iters"] is not None and rule["passes"], rule
 
 

@@ -47,6 +47,11 @@ class Row:
     def label(self) -> str:
         return self.what if self.arm is None else f"{self.arm} {self.what}"
 
+    @classmethod
+    def low_error(cls, arm: str, tau: float) -> "Row":
+        """The row of the arm's low-error mask at a fixed tau: tau 1 is global supervision."""
+        return cls(arm, "global") if tau == 1.0 else cls(arm, "tau", tau)
+
     def order(self) -> tuple:
         """RGB-only, then the paper's arm, then the others by name; in an arm global, fixed taus (largest first),
         tau auto, high, random."""
@@ -64,7 +69,7 @@ def row_of(r: Record, paper: str) -> Row:
         return Row(arm, res.mask_kind, res.tau)
     if res.tau_setting == "auto":
         return Row(arm, "auto")
-    return Row(arm, "global") if res.tau == 1.0 else Row(arm, "tau", res.tau)
+    return Row.low_error(arm, res.tau)
 
 
 def arm_contrasts(rows: Sequence[Row]) -> List[Tuple[Row, Row]]:
